@@ -1,0 +1,89 @@
+"""The world hook between the simulated devices and whatever they act on.
+
+The emulators report what the actuators did (gantry position, leg rotation) and
+the camera twin asks for depth frames. Everything the emulators know about the
+scene goes through :class:`World`; the granular slope implements it, and
+:class:`FlatWorld` is the minimal stand-in (an undisturbed plane) for device tests.
+
+Frames: gantry coordinates are millimetres of the two linear axes, origin at the
+homed corner. Depth frames are ``(height, width)`` ``uint16`` in the camera's depth
+units (1 mm by default, as a D435 ships), 0 meaning "no depth".
+
+Emulators run in their own threads; :class:`LockedWorld` serialises their calls.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class DepthCameraModel:
+    """Pinhole intrinsics of the depth stream (D435 depth at 640x480 by default)."""
+
+    width: int = 640
+    height: int = 480
+    fx: float = 385.0  # px
+    fy: float = 385.0  # px
+    ppx: float = 320.0  # px
+    ppy: float = 240.0  # px
+    depth_unit_m: float = 0.001  # metres per z16 count
+    fps: int = 15
+
+
+class World(Protocol):
+    camera: DepthCameraModel
+
+    def set_gantry(self, x_mm: float, y_mm: float) -> None:
+        """The gantry carriage is now at ``(x_mm, y_mm)``."""
+
+    def turn_leg(self, node_id: int, delta_rev: float) -> None:
+        """Leg ``node_id`` turned by ``delta_rev`` revolutions (signed) since the last call."""
+
+    def render_depth(self) -> np.ndarray:
+        """The scene as the camera sees it now: ``(height, width)`` uint16."""
+
+
+class FlatWorld:
+    """An undisturbed plane at ``distance_mm`` from the camera; legs dig nothing."""
+
+    def __init__(self, camera: DepthCameraModel | None = None, distance_mm: float = 600.0) -> None:
+        self.camera = camera or DepthCameraModel()
+        self.gantry_mm = (0.0, 0.0)
+        self.leg_rev: dict[int, float] = {}
+        counts = round(distance_mm / (self.camera.depth_unit_m * 1000.0))
+        self._frame = np.full((self.camera.height, self.camera.width), counts, dtype=np.uint16)
+
+    def set_gantry(self, x_mm: float, y_mm: float) -> None:
+        self.gantry_mm = (x_mm, y_mm)
+
+    def turn_leg(self, node_id: int, delta_rev: float) -> None:
+        self.leg_rev[node_id] = self.leg_rev.get(node_id, 0.0) + delta_rev
+
+    def render_depth(self) -> np.ndarray:
+        return self._frame.copy()
+
+
+class LockedWorld:
+    """Wraps a world so that calls from several emulator threads never interleave."""
+
+    def __init__(self, world: World) -> None:
+        self.inner = world
+        self.camera = world.camera
+        self.lock = threading.RLock()
+
+    def set_gantry(self, x_mm: float, y_mm: float) -> None:
+        with self.lock:
+            self.inner.set_gantry(x_mm, y_mm)
+
+    def turn_leg(self, node_id: int, delta_rev: float) -> None:
+        with self.lock:
+            self.inner.turn_leg(node_id, delta_rev)
+
+    def render_depth(self) -> np.ndarray:
+        with self.lock:
+            return self.inner.render_depth()

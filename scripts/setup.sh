@@ -1,0 +1,22 @@
+#!/usr/bin/env bash
+# Idempotent set-up of a fresh machine: Debian packages, then a virtual
+# environment in .venv with the project and its development tools.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+# pyrealsense2 loads libusb-1.0 even for its software device.
+if ! ldconfig -p | grep -q 'libusb-1.0.so.0'; then
+    SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
+    $SUDO apt-get update -qq
+    $SUDO apt-get install -y -qq libusb-1.0-0
+fi
+
+stamp=.venv/.installed
+if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
+    [ -x .venv/bin/python ] || python3 -m venv .venv
+    .venv/bin/python -m pip install -q --upgrade pip
+    # The CPU build, pinned first: an unpinned torch would resolve a multi-GB CUDA build.
+    .venv/bin/python -m pip install -q "torch==2.13.0"
+    .venv/bin/python -m pip install -q -e ".[dev]"
+    touch "$stamp"
+fi

@@ -1,0 +1,52 @@
+"""Shared fixtures: every test must leave no thread or asyncio task behind."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+SHARED = Path(__file__).resolve().parents[2] / "shared"
+
+
+@pytest.fixture(autouse=True)
+def no_leaked_threads() -> Iterator[None]:
+    before = set(threading.enumerate())
+    yield
+    deadline = time.monotonic() + 2.0
+    while True:
+        leaked = [
+            t for t in threading.enumerate() if t not in before and t.is_alive() and not t.daemon
+        ]
+        leaked += [
+            t
+            for t in threading.enumerate()
+            if t not in before and t.is_alive() and t.name.startswith("sim-")
+        ]
+        if not leaked or time.monotonic() > deadline:
+            break
+        time.sleep(0.02)
+    assert not leaked, f"test leaked threads: {[t.name for t in leaked]}"
+
+
+@pytest.fixture(autouse=True)
+async def no_leaked_tasks() -> None:
+    # Runs inside the test's event loop only for async tests (asyncio_mode=auto).
+    before = asyncio.all_tasks()
+    yield
+    await asyncio.sleep(0)
+    leaked = [t for t in asyncio.all_tasks() if t not in before and not t.done()]
+    leaked = [t for t in leaked if t is not asyncio.current_task()]
+    assert not leaked, f"test leaked tasks: {leaked}"
+
+
+@pytest.fixture
+def shared_dir() -> Path:
+    """The read-only shared folder beside the project (paper, data, reference)."""
+    if not SHARED.is_dir():
+        pytest.skip("../shared is absent")
+    return SHARED
