@@ -1,0 +1,891 @@
+"""ODrive legs over CANSimple (firmware 0.5.6) on any python-can interface.
+
+:class:`OdriveBus` owns one ``can.Bus`` and one ``can.Notifier`` (frames go to the
+asyncio loop) for every leg on that bus, e.g. a quadruped's two front legs. It
+arms each leg on open (clear errors, heartbeats seen, velocity control with the
+velocity ramp, closed loop) and hands out :class:`OdriveLeg` handles.
+
+The legs form one error group: the first fault on any node (stale heartbeat, an
+axis error, a drop out of closed loop, a failed send) is latched on the bus,
+every leg is commanded to IDLE, every pending call raises that fault, and new
+motion is refused until :meth:`OdriveBus.reset`.
+
+Watchdog: 0.5.x cannot configure ``axis.config.watchdog_timeout`` over CAN; the
+config states the expected value and the bus resends each armed leg's current
+setpoint every quarter of it. Every frame addressed to a node feeds its watchdog,
+RTR polls included, so while a leg moves only its control path talks to it
+(:meth:`OdriveLeg.request` is refused then).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import enum
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Self
+
+import can
+
+from drivers.faults import (
+    LegAxisError,
+    LegFault,
+    LegRejected,
+    LegSilent,
+    LegStateLost,
+    LegTransportLost,
+)
+from firmware_protocol import cansimple as cs
+
+log = logging.getLogger(__name__)
+
+_NODE_MASK = 0x7E0  # the node bits of an 11-bit CANSimple id
+
+
+@dataclass(frozen=True)
+class OdriveConfig:
+    interface: str = "virtual"  # python-can interface name (socketcan, pcan, slcan, virtual, ...)
+    channel: str = "grainctl"
+    bitrate: int = 250_000  # bit/s; ignored by interfaces configured outside (socketcan)
+    node_ids: tuple[int, ...] = (0,)
+    rev_per_s: float = 0.33  # rev/s of an excavation
+    # Expected controller.config.vel_ramp_rate, rev/s^2 (not settable over CANSimple 0.5).
+    vel_ramp_rev_s2: float = 10.0
+    pos_gain: float = 20.0  # (rev/s)/rev, sent at open; holds the end angle
+    heartbeat_period_s: float = 0.1  # axis.config.can.heartbeat_rate_ms
+    encoder_period_s: float = 0.01  # axis.config.can.encoder_rate_ms
+    # Expected axis.config.watchdog_timeout, s (not settable over CANSimple 0.5).
+    watchdog_timeout_s: float = 0.2
+    encoder_timeout_s: float = 0.1  # no encoder estimate for this long during motion -> fault
+    end_tolerance_deg: float = 5.0
+    settle_tolerance_deg: float = 1.0
+    settle_timeout_s: float = 0.5
+    arm_timeout_s: float = 1.0
+    request_timeout_s: float = 0.1
+    send_timeout_s: float = 0.01
+    device_prefix: str = "leg"
+
+    def __post_init__(self) -> None:
+        if not self.interface:
+            raise ValueError("interface must be a python-can interface name")
+        if self.bitrate <= 0:
+            raise ValueError("bitrate must be > 0")
+        if not self.node_ids:
+            raise ValueError("node_ids must name at least one node")
+        if len(set(self.node_ids)) != len(self.node_ids):
+            raise ValueError("node_ids must be distinct")
+        for n in self.node_ids:
+            if not isinstance(n, int) or not (0 <= n <= cs.MAX_NODE_ID):
+                raise ValueError(f"node_ids must be in 0..{cs.MAX_NODE_ID} (got {n!r})")
+        positive = (
+            "rev_per_s",
+            "vel_ramp_rev_s2",
+            "pos_gain",
+            "heartbeat_period_s",
+            "encoder_period_s",
+            "encoder_timeout_s",
+            "end_tolerance_deg",
+            "settle_tolerance_deg",
+            "settle_timeout_s",
+            "arm_timeout_s",
+            "request_timeout_s",
+            "send_timeout_s",
+        )
+        for name in positive:
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be > 0")
+        if self.rev_per_s > 10.0:
+            raise ValueError("rev_per_s must be <= 10")
+        if not (0 < self.watchdog_timeout_s <= 0.2):
+            raise ValueError("watchdog_timeout_s must be in (0, 0.2]")
+        if self.end_tolerance_deg > 90.0:
+            raise ValueError("end_tolerance_deg must be <= 90")
+        if self.settle_tolerance_deg > self.end_tolerance_deg:
+            raise ValueError("settle_tolerance_deg must be <= end_tolerance_deg")
+        if not self.device_prefix:
+            raise ValueError("device_prefix must not be empty")
+
+    @property
+    def stale_after_s(self) -> float:
+        """A heartbeat older than this is a silent leg (3 periods)."""
+        return 3.0 * self.heartbeat_period_s
+
+    @property
+    def feed_period_s(self) -> float:
+        """An armed leg gets a frame at least this often (4 per watchdog timeout)."""
+        return self.watchdog_timeout_s / 4.0
+
+    @property
+    def excavation_timeout_s(self) -> float:
+        return 2.0 / self.rev_per_s + self.rev_per_s / self.vel_ramp_rev_s2 + 1.0
+
+
+@dataclass(frozen=True)
+class Excavation:
+    """One finished revolution, measured on the encoder estimates (wall-clock times)."""
+
+    node_id: int
+    direction: int
+    start_rev: float
+    target_rev: float
+    end_rev: float
+    period_s: float  # from the velocity command to the first estimate within end tolerance
+    duration_s: float  # from the velocity command to settled
+    end_error_deg: float  # end - target once settled
+
+
+class _Mode(enum.Enum):
+    OPENING = "opening"  # waiting for the first heartbeat; errors are stale
+    DISARMED = "disarmed"  # IDLE on purpose
+    ARMING = "arming"
+    ARMED = "armed"  # in CLOSED_LOOP_CONTROL and expected to stay there
+    CLOSED = "closed"
+
+
+class _Phase(enum.Enum):
+    RUN = "run"  # velocity control at the excavation rate
+    APPROACH = "approach"  # position control towards the target
+    SETTLE = "settle"  # within end tolerance, waiting to settle
+
+
+class _Motion:
+    def __init__(
+        self, start: float, target: float, direction: int, t0: float, done: asyncio.Future[float]
+    ) -> None:
+        self.start = start
+        self.target = target
+        self.direction = direction
+        self.t0 = t0
+        self.done = done
+        self.phase = _Phase.RUN
+        self.prev_pos = start
+        self.t_reached: float | None = None
+
+
+def _describe(error: cs.AxisError) -> str:
+    names = [m.name for m in cs.AxisError if m.value and (error & m.value) and m.name]
+    rest = int(error) & ~sum(m.value for m in cs.AxisError)
+    if rest:
+        names.append(f"0x{rest:X}")
+    return "|".join(names) or "NONE"
+
+
+# While disarmed these are expected: the watchdog may expire in IDLE, and an e-stop
+# leaves ESTOP_REQUESTED until errors are cleared.
+_TOLERATED_DISARMED = cs.AxisError.WATCHDOG_TIMER_EXPIRED | cs.AxisError.ESTOP_REQUESTED
+
+
+class OdriveLeg:
+    """One axis on an :class:`OdriveBus`; get it from :meth:`OdriveBus.leg`."""
+
+    def __init__(self, owner: OdriveBus, node_id: int) -> None:
+        self._owner = owner
+        self._cfg = owner.config
+        self.node_id = node_id
+        self.name = f"{self._cfg.device_prefix}{node_id}"
+        self._mode = _Mode.OPENING
+        self._heartbeat: cs.Heartbeat | None = None
+        self._last_heartbeat: float | None = None
+        self._pos: float | None = None
+        self._vel = 0.0
+        self._last_estimate: float | None = None
+        self._setpoint: cs.CanFrame | None = None  # resent to feed the watchdog
+        self._last_sent = 0.0
+        self._hold_target: float | None = None
+        self._motion: _Motion | None = None
+        self._excavating = False
+        self._hb_watchers: list[tuple[Callable[[cs.Heartbeat], bool], asyncio.Future[None]]] = []
+        self._est_watchers: list[asyncio.Future[None]] = []
+        self._waiters: dict[cs.CmdId, list[asyncio.Future[cs.Message]]] = {}
+
+    # --- state ----------------------------------------------------------------------
+
+    @property
+    def state(self) -> cs.AxisState | None:
+        """The axis state of the last heartbeat (None before the first)."""
+        return self._heartbeat.axis_state if self._heartbeat else None
+
+    @property
+    def axis_error(self) -> cs.AxisError:
+        return self._heartbeat.axis_error if self._heartbeat else cs.AxisError.NONE
+
+    @property
+    def last_heartbeat(self) -> float | None:
+        """``time.monotonic()`` when the last heartbeat arrived."""
+        return self._last_heartbeat
+
+    @property
+    def position_rev(self) -> float | None:
+        """The last encoder position estimate (rev)."""
+        return self._pos
+
+    @property
+    def velocity_rev_s(self) -> float:
+        return self._vel
+
+    @property
+    def armed(self) -> bool:
+        return self._mode is _Mode.ARMED
+
+    @property
+    def moving(self) -> bool:
+        return self._motion is not None
+
+    # --- public commands ------------------------------------------------------------
+
+    async def excavate(self, direction: int = 1) -> Excavation:
+        """Turn exactly one revolution (``direction`` +1 or -1), then hold that angle."""
+        if direction not in (1, -1):
+            raise LegRejected(self.name, f"direction must be +1 or -1 (got {direction!r})")
+        self._owner._check_motion_allowed(self)
+        if self._excavating:
+            raise LegRejected(self.name, "an excavation is already in flight")
+        self._excavating = True
+        try:
+            return await self._excavate(direction)
+        finally:
+            self._excavating = False
+
+    async def stop(self) -> None:
+        """End any excavation and put the axis in IDLE (no torque)."""
+        if self._mode is _Mode.CLOSED or not self._owner._is_open:
+            return
+        self._abort(LegFault(self.name, "stopped"), mode=_Mode.DISARMED)
+        self._owner._send(self, cs.encode(self.node_id, cs.SetAxisState(cs.AxisState.IDLE)))
+
+    async def emergency_stop(self) -> None:
+        """CANSimple estop to every node of the bus; an e-stop is never partial."""
+        await self._owner.emergency_stop()
+
+    async def request(self, cmd: cs.CmdId, timeout_s: float | None = None) -> cs.Message:
+        """RTR round trip for the ``Get_*`` message ``cmd``; refused while the leg moves."""
+        if self._mode is _Mode.CLOSED or not self._owner._is_open:
+            raise LegRejected(self.name, "the leg is closed")
+        if self._motion is not None:
+            raise LegRejected(self.name, "only the control path may talk to a moving leg")
+        try:
+            frame = cs.request(self.node_id, cmd)
+        except cs.CanSimpleError as exc:
+            raise LegRejected(self.name, str(exc)) from None
+        wait = self._cfg.request_timeout_s if timeout_s is None else timeout_s
+        loop = asyncio.get_running_loop()
+        fut: asyncio.Future[cs.Message] = loop.create_future()
+        waiters = self._waiters.setdefault(cs.CmdId(cmd), [])
+        waiters.append(fut)
+        try:
+            self._owner._send(self, frame)
+            return await asyncio.wait_for(fut, wait)
+        except TimeoutError:
+            raise LegSilent(
+                self.name, f"no reply to {cs.CmdId(cmd).name} within {wait * 1000:.0f} ms"
+            ) from None
+        finally:
+            with contextlib.suppress(ValueError):
+                waiters.remove(fut)
+
+    async def close(self) -> None:
+        """Put this leg in IDLE and release it; safe to call twice. The bus stays open."""
+        if self._mode is _Mode.CLOSED:
+            return
+        if self._owner._is_open:
+            self._abort(LegFault(self.name, "closed"), mode=_Mode.DISARMED)
+            self._owner._send_quietly(
+                self, cs.encode(self.node_id, cs.SetAxisState(cs.AxisState.IDLE))
+            )
+        self._mode = _Mode.CLOSED
+
+    async def __aenter__(self) -> Self:
+        return self
+
+    async def __aexit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        await self.close()
+
+    # --- private hooks ----------------------------------------------------------------
+
+    async def _open(self) -> None:
+        cfg = self._cfg
+        first_wait = cfg.stale_after_s + cfg.heartbeat_period_s
+        if self._last_heartbeat is None:
+            await self._wait_heartbeat(
+                lambda hb: True,
+                first_wait,
+                lambda: LegSilent(self.name, f"no heartbeat within {first_wait:.2f} s"),
+            )
+        if self._pos is None:
+            fut = asyncio.get_running_loop().create_future()
+            self._est_watchers.append(fut)
+            try:
+                await asyncio.wait_for(fut, first_wait)
+            except TimeoutError:
+                raise LegSilent(
+                    self.name, f"no encoder estimate within {first_wait:.2f} s"
+                ) from None
+            finally:
+                with contextlib.suppress(ValueError):
+                    self._est_watchers.remove(fut)
+        await self._arm()
+
+    async def _arm(self) -> None:
+        cfg = self._cfg
+        node = self.node_id
+        self._mode = _Mode.ARMING
+        self._setpoint = None
+        self._hold_target = None
+        self._owner._send(self, cs.encode(node, cs.ClearErrors()))
+        await self._wait_cleared(cfg.arm_timeout_s)
+        self._owner._send(self, cs.encode(node, cs.SetPosGain(cfg.pos_gain)))
+        self._owner._send(
+            self,
+            cs.encode(
+                node, cs.SetControllerMode(cs.ControlMode.VELOCITY_CONTROL, cs.InputMode.VEL_RAMP)
+            ),
+        )
+        zero = cs.encode(node, cs.SetInputVel(0.0, 0.0))
+        self._owner._send(self, zero)
+        self._setpoint = zero
+        self._owner._send(self, cs.encode(node, cs.SetAxisState(cs.AxisState.CLOSED_LOOP_CONTROL)))
+
+        def refused() -> LegFault:
+            if self.axis_error:
+                return LegAxisError(
+                    self.name,
+                    int(self.axis_error),
+                    f"{_describe(self.axis_error)} while entering closed loop",
+                )
+            state = self.state.name if self.state is not None else "unknown"
+            return LegStateLost(self.name, f"did not enter closed loop (state {state})")
+
+        await self._wait_heartbeat(
+            lambda hb: (
+                hb.axis_state is cs.AxisState.CLOSED_LOOP_CONTROL
+                and hb.axis_error == cs.AxisError.NONE
+            ),
+            cfg.arm_timeout_s,
+            refused,
+        )
+        self._mode = _Mode.ARMED
+        log.info("%s armed at %.4f rev", self.name, self._pos or 0.0)
+
+    async def _wait_cleared(self, within_s: float) -> None:
+        await self._wait_heartbeat(
+            lambda hb: hb.axis_error == cs.AxisError.NONE,
+            within_s,
+            lambda: LegAxisError(
+                self.name, int(self.axis_error), f"{_describe(self.axis_error)} did not clear"
+            ),
+        )
+
+    async def _wait_heartbeat(
+        self,
+        predicate: Callable[[cs.Heartbeat], bool],
+        within_s: float,
+        on_timeout: Callable[[], LegFault],
+    ) -> None:
+        fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        entry = (predicate, fut)
+        self._hb_watchers.append(entry)
+        try:
+            await asyncio.wait_for(fut, within_s)
+        except TimeoutError:
+            fault = on_timeout()
+            self._owner._latch(fault)
+            raise fault from None
+        finally:
+            with contextlib.suppress(ValueError):
+                self._hb_watchers.remove(entry)
+
+    async def _excavate(self, direction: int) -> Excavation:
+        cfg = self._cfg
+        if self._mode is not _Mode.ARMED:
+            await self._arm()
+        assert self._pos is not None
+        pos = self._pos
+        tol = cfg.end_tolerance_deg / 360.0
+        hold = self._hold_target
+        start = hold if hold is not None and abs(pos - hold) <= tol else pos
+        target = start + direction
+        loop = asyncio.get_running_loop()
+        t0 = time.monotonic()
+        motion = _Motion(start, target, direction, t0, loop.create_future())
+        motion.prev_pos = pos
+        self._motion = motion
+        self._hold_target = None
+        try:
+            self._owner._send(
+                self,
+                cs.encode(
+                    self.node_id,
+                    cs.SetControllerMode(cs.ControlMode.VELOCITY_CONTROL, cs.InputMode.VEL_RAMP),
+                ),
+            )
+            run = cs.encode(self.node_id, cs.SetInputVel(direction * cfg.rev_per_s, 0.0))
+            self._owner._send(self, run)
+            self._setpoint = run
+            try:
+                t_end = await asyncio.wait_for(
+                    asyncio.shield(motion.done), cfg.excavation_timeout_s
+                )
+            except TimeoutError:
+                fault = LegFault(
+                    self.name,
+                    f"excavation did not finish within {cfg.excavation_timeout_s:.1f} s",
+                )
+                self._owner._latch(fault)
+                raise fault from None
+        except asyncio.CancelledError:
+            motion.done.cancel()
+            self._abort(LegFault(self.name, "excavation cancelled"), mode=_Mode.DISARMED)
+            self._owner._send_quietly(
+                self, cs.encode(self.node_id, cs.SetAxisState(cs.AxisState.IDLE))
+            )
+            raise
+        finally:
+            self._motion = None
+            if not motion.done.done():
+                motion.done.cancel()
+            elif not motion.done.cancelled():
+                motion.done.exception()  # retrieved here when a fault ended the motion early
+        end = self._pos
+        assert end is not None and motion.t_reached is not None
+        self._hold_target = target
+        result = Excavation(
+            node_id=self.node_id,
+            direction=direction,
+            start_rev=start,
+            target_rev=target,
+            end_rev=end,
+            period_s=motion.t_reached - t0,
+            duration_s=t_end - t0,
+            end_error_deg=(end - target) * 360.0,
+        )
+        log.info(
+            "%s excavated %+d rev in %.3f s, end error %.2f deg",
+            self.name,
+            direction,
+            result.period_s,
+            result.end_error_deg,
+        )
+        return result
+
+    def _enter_hold(self, target: float) -> None:
+        # 0.5.x quirk: Set_Controller_Mode into position control copies the current
+        # estimate into input_pos, so the mode goes first and the target after it.
+        node = self.node_id
+        self._owner._send(
+            self,
+            cs.encode(
+                node,
+                cs.SetControllerMode(cs.ControlMode.POSITION_CONTROL, cs.InputMode.PASSTHROUGH),
+            ),
+        )
+        hold = cs.encode(node, cs.SetInputPos(target, 0.0, 0.0))
+        self._owner._send(self, hold)
+        self._setpoint = hold
+
+    def _step_motion(self, now: float) -> None:
+        m = self._motion
+        if m is None or m.done.done() or self._pos is None:
+            return
+        cfg = self._cfg
+        pos = self._pos
+        err = pos - m.target
+        if m.phase is _Phase.RUN:
+            remaining = -err * m.direction
+            step = abs(pos - m.prev_pos)
+            # Hand over where the position loop asks for about the cruise speed,
+            # one estimate early so a coarse estimate stream does not overshoot.
+            handover = cfg.rev_per_s / cfg.pos_gain + step
+            if remaining <= handover:
+                try:
+                    self._enter_hold(m.target)
+                except LegTransportLost:
+                    return
+                m.phase = _Phase.APPROACH
+        m.prev_pos = pos
+        tol = cfg.end_tolerance_deg / 360.0
+        if m.phase is _Phase.APPROACH and abs(err) <= tol:
+            m.t_reached = now
+            m.phase = _Phase.SETTLE
+        if m.phase is _Phase.SETTLE:
+            assert m.t_reached is not None
+            settled = abs(err) <= cfg.settle_tolerance_deg / 360.0 and abs(self._vel) <= (
+                cfg.rev_per_s / 4.0
+            )
+            if settled or now - m.t_reached >= cfg.settle_timeout_s:
+                if abs(err) > tol:
+                    self._owner._latch(
+                        LegFault(self.name, f"did not settle: {err * 360.0:+.1f} deg off target")
+                    )
+                    return
+                m.done.set_result(now)
+
+    def _on_message(self, message: cs.Message, now: float) -> None:
+        if isinstance(message, cs.Heartbeat):
+            self._on_heartbeat(message, now)
+            return
+        if isinstance(message, cs.GetEncoderEstimates):
+            self._pos = message.pos_rev
+            self._vel = message.vel_rev_s
+            self._last_estimate = now
+            for watcher in self._est_watchers:
+                if not watcher.done():
+                    watcher.set_result(None)
+            self._step_motion(now)
+        if isinstance(message, cs.Request):
+            return
+        cmd = type(message).CMD
+        for fut in self._waiters.get(cmd, ()):
+            if not fut.done():
+                fut.set_result(message)
+
+    def _on_heartbeat(self, hb: cs.Heartbeat, now: float) -> None:
+        self._heartbeat = hb
+        self._last_heartbeat = now
+        for predicate, fut in list(self._hb_watchers):
+            if not fut.done() and predicate(hb):
+                fut.set_result(None)
+        if self._owner._fault is not None:
+            return
+        if self._mode is _Mode.ARMED:
+            if hb.axis_error:
+                self._owner._latch(
+                    LegAxisError(self.name, int(hb.axis_error), _describe(hb.axis_error))
+                )
+            elif hb.axis_state is not cs.AxisState.CLOSED_LOOP_CONTROL:
+                self._owner._latch(
+                    LegStateLost(self.name, f"axis left closed loop: {hb.axis_state.name}")
+                )
+        elif self._mode is _Mode.DISARMED:
+            unexpected = cs.AxisError(hb.axis_error & ~_TOLERATED_DISARMED)
+            if unexpected:
+                self._owner._latch(
+                    LegAxisError(self.name, int(hb.axis_error), _describe(unexpected))
+                )
+
+    def _on_tick(self, now: float) -> None:
+        cfg = self._cfg
+        if self._mode in (_Mode.OPENING, _Mode.CLOSED):
+            return
+        if self._last_heartbeat is not None and now - self._last_heartbeat > cfg.stale_after_s:
+            age = now - self._last_heartbeat
+            self._owner._latch(LegSilent(self.name, f"last heartbeat {age * 1000:.0f} ms ago"))
+            return
+        if (
+            self._motion is not None
+            and self._last_estimate is not None
+            and now - self._last_estimate > cfg.encoder_timeout_s
+        ):
+            age = now - self._last_estimate
+            self._owner._latch(
+                LegSilent(self.name, f"last encoder estimate {age * 1000:.0f} ms ago")
+            )
+            return
+        if (
+            self._mode in (_Mode.ARMING, _Mode.ARMED)
+            and self._setpoint is not None
+            and now - self._last_sent >= cfg.feed_period_s
+        ):
+            with contextlib.suppress(LegTransportLost):
+                self._owner._send(self, self._setpoint)
+
+    def _abort(self, fault: LegFault, mode: _Mode) -> None:
+        """Stop feeding, forget the setpoint and fail everything waiting on this leg."""
+        if self._mode is not _Mode.CLOSED:
+            self._mode = mode if self._mode is not _Mode.OPENING else self._mode
+        self._setpoint = None
+        self._hold_target = None
+        if self._motion is not None and not self._motion.done.done():
+            self._motion.done.set_exception(fault)
+        for _, fut in self._hb_watchers:
+            if not fut.done():
+                fut.set_exception(fault)
+        for fut in self._est_watchers:
+            if not fut.done():
+                fut.set_exception(fault)
+        for waiters in self._waiters.values():
+            for w in waiters:
+                if not w.done():
+                    w.set_exception(fault)
+
+
+class _Receiver(can.Listener):
+    def __init__(self, owner: OdriveBus) -> None:
+        self._owner = owner
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self._owner._on_frame(msg)
+
+    def on_error(self, exc: Exception) -> None:
+        self._owner._on_receive_error(exc)
+
+
+class OdriveBus:
+    """One CAN bus with one or more ODrive legs: ``async with OdriveBus(cfg) as bus``.
+
+    ``bus`` is an already open ``can.BusABC`` to use instead of opening
+    ``config.interface``/``config.channel``; it is shut down by :meth:`close` too.
+    ``on_fault`` is called (in the event loop) once when a fault latches.
+    """
+
+    def __init__(
+        self,
+        config: OdriveConfig | None = None,
+        *,
+        bus: can.BusABC | None = None,
+        on_fault: Callable[[LegFault], None] | None = None,
+    ) -> None:
+        self.config = config or OdriveConfig()
+        self._given_bus = bus
+        self._on_fault_cb = on_fault
+        self._bus: can.BusABC | None = None
+        self._notifier: can.Notifier | None = None
+        self._tick_task: asyncio.Task[None] | None = None
+        self._legs = {n: OdriveLeg(self, n) for n in self.config.node_ids}
+        self._fault: LegFault | None = None
+        self._estopped = False
+        self._is_open = False
+        self._closed = False
+        self.bad_frames = 0
+        self.device = f"{self.config.device_prefix}bus"
+
+    # --- public -----------------------------------------------------------------------
+
+    @property
+    def legs(self) -> tuple[OdriveLeg, ...]:
+        return tuple(self._legs.values())
+
+    def leg(self, node_id: int) -> OdriveLeg:
+        try:
+            return self._legs[node_id]
+        except KeyError:
+            raise LegRejected(
+                f"{self.config.device_prefix}{node_id}", "node is not on this bus"
+            ) from None
+
+    @property
+    def fault(self) -> LegFault | None:
+        """The latched fault, if any."""
+        return self._fault
+
+    @property
+    def estopped(self) -> bool:
+        return self._estopped
+
+    async def open(self) -> None:
+        """Open the CAN bus and arm every leg; raises the first fault (everything closed then)."""
+        if self._is_open or self._closed:
+            raise LegRejected(self.device, "open() is called once per OdriveBus")
+        cfg = self.config
+        loop = asyncio.get_running_loop()
+        filters: list[can.typechecking.CanFilter] = [
+            {"can_id": n << cs.CMD_ID_BITS, "can_mask": _NODE_MASK, "extended": False}
+            for n in cfg.node_ids
+        ]
+        if self._given_bus is not None:
+            self._bus = self._given_bus
+        else:
+            try:
+                self._bus = can.Bus(
+                    interface=cfg.interface,
+                    channel=cfg.channel,
+                    bitrate=cfg.bitrate,
+                    can_filters=filters,
+                )
+            except (can.CanError, OSError, ImportError, ValueError) as exc:
+                self._closed = True
+                raise LegTransportLost(
+                    self.device, f"cannot open {cfg.interface}:{cfg.channel}: {exc}"
+                ) from exc
+        self._is_open = True
+        # A short notifier timeout keeps close() from blocking the loop for long.
+        self._notifier = can.Notifier(self._bus, [_Receiver(self)], timeout=0.02, loop=loop)
+        self._tick_task = loop.create_task(self._tick_loop(), name=f"{self.device}-tick")
+        try:
+            results = await asyncio.gather(
+                *(leg._open() for leg in self._legs.values()), return_exceptions=True
+            )
+            for r in results:
+                if isinstance(r, BaseException):
+                    raise self._fault or r
+        except BaseException:
+            await self.close()
+            raise
+
+    async def close(self) -> None:
+        """Put every leg in IDLE, stop the notifier, shut the bus; safe to call twice."""
+        if self._closed:
+            return
+        self._closed = True
+        if self._is_open:
+            for leg in self._legs.values():
+                leg._abort(LegFault(leg.name, "bus closed"), mode=_Mode.DISARMED)
+            for leg in self._legs.values():
+                if leg._mode is not _Mode.CLOSED:
+                    self._send_quietly(
+                        leg, cs.encode(leg.node_id, cs.SetAxisState(cs.AxisState.IDLE))
+                    )
+                leg._mode = _Mode.CLOSED
+        self._is_open = False
+        if self._tick_task is not None:
+            self._tick_task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._tick_task
+            self._tick_task = None
+        if self._notifier is not None:
+            self._notifier.stop(timeout=0.5)
+            self._notifier = None
+        if self._bus is not None:
+            with contextlib.suppress(can.CanError, OSError):
+                self._bus.shutdown()
+            self._bus = None
+
+    async def __aenter__(self) -> Self:
+        await self.open()
+        return self
+
+    async def __aexit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        await self.close()
+
+    async def emergency_stop(self) -> None:
+        """CANSimple estop to every node at once, then latch; raises if a send failed."""
+        if not self._is_open:
+            return
+        failed: list[LegTransportLost] = []
+        for leg in self._legs.values():
+            try:
+                self._send(leg, cs.encode(leg.node_id, cs.Estop()), latch=False)
+            except LegTransportLost as exc:
+                failed.append(exc)
+        self._estopped = True
+        for leg in self._legs.values():
+            leg._abort(LegFault(leg.name, "emergency stop"), mode=_Mode.DISARMED)
+        log.warning("emergency stop sent to nodes %s", list(self._legs))
+        if failed:
+            self._latch(failed[0])
+            raise failed[0]
+
+    async def stop(self) -> None:
+        """Stop every leg (IDLE)."""
+        for leg in self._legs.values():
+            await leg.stop()
+
+    async def reset(self) -> None:
+        """Clear a latched fault or e-stop and the axes' errors; legs stay IDLE.
+
+        Raises the fault again when it is still active (stale heartbeat, error
+        that does not clear). Motion re-arms on the next :meth:`OdriveLeg.excavate`.
+        """
+        if not self._is_open:
+            raise LegRejected(self.device, "the bus is not open")
+        self._fault = None
+        self._estopped = False
+        for leg in self._legs.values():
+            if leg._mode is not _Mode.CLOSED:
+                leg._mode = _Mode.ARMING  # errors are judged by the waits below
+                self._send(leg, cs.encode(leg.node_id, cs.ClearErrors()))
+        for leg in self._legs.values():
+            if leg._mode is not _Mode.CLOSED:
+                await leg._wait_cleared(self.config.stale_after_s + self.config.heartbeat_period_s)
+                leg._mode = _Mode.DISARMED
+
+    # --- private hooks ----------------------------------------------------------------
+
+    def _check_motion_allowed(self, leg: OdriveLeg) -> None:
+        if not self._is_open or leg._mode is _Mode.CLOSED:
+            raise LegRejected(leg.name, "the leg is closed")
+        if self._fault is not None:
+            raise self._fault
+        if self._estopped:
+            raise LegRejected(leg.name, "emergency stop latched; reset() first")
+
+    def _send(self, leg: OdriveLeg, frame: cs.CanFrame, *, latch: bool = True) -> None:
+        bus = self._bus
+        if bus is None:
+            raise LegTransportLost(leg.name, "the bus is closed")
+        msg = can.Message(
+            arbitration_id=frame.arbitration_id,
+            data=frame.data,
+            is_extended_id=False,
+            is_remote_frame=frame.is_remote,
+            dlc=frame.dlc,
+        )
+        try:
+            bus.send(msg, timeout=self.config.send_timeout_s)
+        except (can.CanError, OSError) as exc:
+            fault = LegTransportLost(leg.name, f"send failed: {exc}")
+            if latch:
+                self._latch(fault)
+            raise fault from exc
+        leg._last_sent = time.monotonic()
+
+    def _send_quietly(self, leg: OdriveLeg, frame: cs.CanFrame) -> None:
+        try:
+            self._send(leg, frame, latch=False)
+        except LegTransportLost as exc:
+            log.warning("%s", exc)
+
+    def _latch(self, fault: LegFault) -> None:
+        """First fault wins: every leg goes IDLE and every waiter gets ``fault``."""
+        if self._fault is not None or not self._is_open:
+            return
+        self._fault = fault
+        log.error("leg fault latched: %s", fault)
+        for leg in self._legs.values():
+            leg._abort(fault, mode=_Mode.DISARMED)
+        for leg in self._legs.values():
+            if leg._mode is not _Mode.CLOSED:
+                self._send_quietly(leg, cs.encode(leg.node_id, cs.SetAxisState(cs.AxisState.IDLE)))
+        if self._on_fault_cb is not None:
+            try:
+                self._on_fault_cb(fault)
+            except Exception:
+                log.exception("on_fault callback failed")
+
+    def _on_frame(self, msg: can.Message) -> None:
+        if not self._is_open:
+            return
+        now = time.monotonic()
+        if msg.is_error_frame or msg.is_extended_id:
+            return
+        leg = self._legs.get(msg.arbitration_id >> cs.CMD_ID_BITS)
+        if leg is None or leg._mode is _Mode.CLOSED:
+            return
+        try:
+            decoded = cs.decode(
+                cs.CanFrame(msg.arbitration_id, bytes(msg.data), bool(msg.is_remote_frame))
+            )
+        except cs.CanSimpleError as exc:
+            self.bad_frames += 1
+            log.warning("%s: dropped malformed frame 0x%03X: %s", leg.name, msg.arbitration_id, exc)
+            return
+        leg._on_message(decoded.message, now)
+
+    def _on_receive_error(self, exc: Exception) -> None:
+        self._latch(LegTransportLost(self.device, f"receive failed: {exc}"))
+
+    async def _tick_loop(self) -> None:
+        period = min(0.01, self.config.feed_period_s / 4.0)
+        while True:
+            await asyncio.sleep(period)
+            now = time.monotonic()
+            for leg in self._legs.values():
+                leg._on_tick(now)
+
+
+__all__ = ["Excavation", "OdriveBus", "OdriveConfig", "OdriveLeg"]

@@ -1,0 +1,259 @@
+"""The ODrive emulator on a raw python-can virtual bus (no driver in the way)."""
+
+from __future__ import annotations
+
+import struct
+import threading
+import time
+import uuid
+from collections.abc import Callable, Iterator
+
+import can
+import pytest
+
+from drivers.sim.odrive_emulator import FaultyBus, OdriveEmulator, ReceivedFrame
+from drivers.sim.world import FlatWorld
+from firmware_protocol import cansimple as cs
+
+
+@pytest.fixture
+def channel() -> str:
+    return f"emu-{uuid.uuid4().hex[:8]}"
+
+
+@pytest.fixture
+def host(channel: str) -> Iterator[can.BusABC]:
+    bus = can.Bus(interface="virtual", channel=channel)
+    yield bus
+    bus.shutdown()
+
+
+def send(bus: can.BusABC, node: int, message: cs.Message) -> None:
+    frame = cs.encode(node, message)
+    bus.send(
+        can.Message(
+            arbitration_id=frame.arbitration_id,
+            data=frame.data,
+            is_extended_id=False,
+            is_remote_frame=frame.is_remote,
+            dlc=frame.dlc,
+        )
+    )
+
+
+def recv_until(
+    bus: can.BusABC, want: Callable[[int, cs.Message], bool], timeout: float = 1.0
+) -> tuple[float, int, cs.Message]:
+    deadline = time.monotonic() + timeout
+    while (left := deadline - time.monotonic()) > 0:
+        msg = bus.recv(left)
+        if msg is None:
+            break
+        d = cs.decode(cs.CanFrame(msg.arbitration_id, bytes(msg.data), msg.is_remote_frame))
+        if want(d.node_id, d.message):
+            return time.monotonic(), d.node_id, d.message
+    raise AssertionError("the wanted frame did not arrive")
+
+
+def heartbeat_of(node: int, pred: Callable[[cs.Heartbeat], bool] = lambda hb: True) -> Callable:
+    return lambda n, m: n == node and isinstance(m, cs.Heartbeat) and pred(m)
+
+
+def arm(bus: can.BusABC, node: int = 0) -> None:
+    send(bus, node, cs.SetControllerMode(cs.ControlMode.VELOCITY_CONTROL, cs.InputMode.VEL_RAMP))
+    send(bus, node, cs.SetAxisState(cs.AxisState.CLOSED_LOOP_CONTROL))
+
+
+def test_periodic_traffic_keeps_wall_clock_rates_at_any_speedup(
+    channel: str, host: can.BusABC
+) -> None:
+    with OdriveEmulator(channel=channel, node_ids=(0, 5), speedup=20.0):
+        counts: dict[tuple[int, type], int] = {}
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 0.5:
+            msg = host.recv(0.05)
+            if msg is None:
+                continue
+            d = cs.decode(cs.CanFrame(msg.arbitration_id, bytes(msg.data)))
+            key = (d.node_id, type(d.message))
+            counts[key] = counts.get(key, 0) + 1
+    for node in (0, 5):
+        assert 4 <= counts[(node, cs.Heartbeat)] <= 7  # 100 ms
+        assert 35 <= counts[(node, cs.GetEncoderEstimates)] <= 55  # 10 ms
+
+
+def test_thread_is_named_and_close_is_idempotent(channel: str) -> None:
+    emu = OdriveEmulator(channel=channel).start()
+    assert "sim-odrive" in [t.name for t in threading.enumerate()]
+    emu.close()
+    emu.close()
+    assert "sim-odrive" not in [t.name for t in threading.enumerate()]
+
+
+def test_rtr_requests_get_replies(channel: str, host: can.BusABC) -> None:
+    with OdriveEmulator(channel=channel, node_ids=(2,), bus_voltage_v=24.0):
+        msg = can.Message(
+            arbitration_id=(2 << 5) | 0x17, is_extended_id=False, is_remote_frame=True, dlc=8
+        )
+        host.send(msg)
+        _, node, reply = recv_until(host, lambda n, m: isinstance(m, cs.GetBusVoltageCurrent))
+        assert node == 2
+        assert isinstance(reply, cs.GetBusVoltageCurrent)
+        assert reply.bus_voltage_v == pytest.approx(24.0)
+        # 0.5.6 also answers a data frame of length 0.
+        host.send(can.Message(arbitration_id=(2 << 5) | 0x0A, data=b"", is_extended_id=False))
+        recv_until(host, lambda n, m: isinstance(m, cs.GetEncoderCount))
+        send(host, 2, cs.GetAdcVoltageRequest(3))
+        recv_until(host, lambda n, m: isinstance(m, cs.GetAdcVoltage))
+
+
+def test_bad_frames_are_counted_and_ignored(channel: str, host: can.BusABC) -> None:
+    with OdriveEmulator(channel=channel) as emu:
+        host.send(can.Message(arbitration_id=0x00D, data=b"\x01\x02", is_extended_id=False))
+        host.send(can.Message(arbitration_id=0x01F, data=b"", is_extended_id=False))
+        nan_vel = struct.pack("<ff", float("nan"), 0.0)  # the codec never encodes this
+        host.send(can.Message(arbitration_id=0x00D, data=nan_vel, is_extended_id=False))
+        deadline = time.monotonic() + 1.0
+        while emu.bad_frames < 3 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert emu.bad_frames == 3
+        recv_until(host, heartbeat_of(0))  # still alive
+        assert emu.axis(0).input_vel_rev_s == 0.0
+
+
+def test_velocity_ramp_and_world_rotation(channel: str, host: can.BusABC) -> None:
+    world = FlatWorld()
+    with OdriveEmulator(channel=channel, world=world, speedup=5.0, vel_ramp_rev_s2=10.0) as emu:
+        arm(host)
+        t_cmd = time.monotonic()
+        send(host, 0, cs.SetInputVel(1.0))
+        # The ramp takes 0.1 s simulated = 20 ms wall at speedup 5.
+        t_full, _, _ = recv_until(
+            host,
+            lambda n, m: isinstance(m, cs.GetEncoderEstimates) and m.vel_rev_s >= 1.0,
+        )
+        assert 0.01 <= t_full - t_cmd <= 0.08
+        while time.monotonic() - t_cmd < 0.2:
+            send(host, 0, cs.SetInputVel(1.0))  # keep the watchdog fed
+            time.sleep(0.02)
+        send(host, 0, cs.SetAxisState(cs.AxisState.IDLE))
+        recv_until(host, heartbeat_of(0, lambda hb: hb.axis_state is cs.AxisState.IDLE))
+        snap = emu.axis(0)
+    # About 0.2 s wall x 5 x 1 rev/s, less the ramp.
+    assert 0.8 <= snap.pos_rev <= 1.3
+    assert world.leg_rev[0] == pytest.approx(snap.pos_rev, abs=1e-9)
+
+
+def test_position_mode_switch_copies_the_estimate_into_input_pos(
+    channel: str, host: can.BusABC
+) -> None:
+    with OdriveEmulator(channel=channel, speedup=10.0) as emu:
+        arm(host)
+        send(host, 0, cs.SetInputPos(5.0))  # ignored in velocity control
+        send(host, 0, cs.SetInputVel(1.0))
+        time.sleep(0.05)
+        send(
+            host, 0, cs.SetControllerMode(cs.ControlMode.POSITION_CONTROL, cs.InputMode.PASSTHROUGH)
+        )
+        time.sleep(0.02)
+        snap = emu.axis(0)
+        assert snap.input_pos_rev != pytest.approx(5.0)
+        assert abs(snap.input_pos_rev - snap.pos_rev) < 0.5
+        send(host, 0, cs.SetInputPos(2.0))
+        deadline = time.monotonic() + 1.0
+        while abs(emu.axis(0).pos_rev - 2.0) > 1e-3 and time.monotonic() < deadline:
+            send(host, 0, cs.SetInputPos(2.0))
+            time.sleep(0.02)
+        assert emu.axis(0).pos_rev == pytest.approx(2.0, abs=1e-3)
+
+
+def test_watchdog_trips_to_idle_when_not_fed(channel: str, host: can.BusABC) -> None:
+    with OdriveEmulator(channel=channel, watchdog_timeout_s=0.2) as emu:
+        arm(host)
+        # Fed every 50 ms for 0.5 s: no trip.
+        t0 = t_last = time.monotonic()
+        while t_last - t0 < 0.5:
+            time.sleep(0.05)
+            send(host, 0, cs.SetInputVel(0.0))
+            t_last = time.monotonic()
+        assert emu.axis(0).state is cs.AxisState.CLOSED_LOOP_CONTROL
+        t_trip, _, hb = recv_until(
+            host,
+            heartbeat_of(0, lambda hb: bool(hb.axis_error & cs.AxisError.WATCHDOG_TIMER_EXPIRED)),
+        )
+        assert isinstance(hb, cs.Heartbeat)
+        assert hb.axis_state is cs.AxisState.IDLE
+        assert 0.2 <= t_trip - t_last <= 0.35  # trip after 0.2 s, seen on the next heartbeat
+        assert emu.axis(0).watchdog_trips == 1
+
+
+def test_estop_latches_until_errors_are_cleared(channel: str, host: can.BusABC) -> None:
+    with OdriveEmulator(channel=channel, watchdog_timeout_s=0.0) as emu:
+        arm(host)
+        recv_until(
+            host, heartbeat_of(0, lambda hb: hb.axis_state is cs.AxisState.CLOSED_LOOP_CONTROL)
+        )
+        send(host, 0, cs.Estop())
+        recv_until(host, heartbeat_of(0, lambda hb: hb.axis_error == cs.AxisError.ESTOP_REQUESTED))
+        assert emu.axis(0).state is cs.AxisState.IDLE
+        send(host, 0, cs.SetAxisState(cs.AxisState.CLOSED_LOOP_CONTROL))
+        time.sleep(0.05)
+        assert emu.axis(0).state is cs.AxisState.IDLE  # refused while the error is set
+        send(host, 0, cs.ClearErrors())
+        send(host, 0, cs.SetAxisState(cs.AxisState.CLOSED_LOOP_CONTROL))
+        recv_until(
+            host, heartbeat_of(0, lambda hb: hb.axis_state is cs.AxisState.CLOSED_LOOP_CONTROL)
+        )
+        assert emu.axis(0).axis_error == cs.AxisError.NONE
+
+
+def test_fault_injection_and_restore(channel: str, host: can.BusABC) -> None:
+    with OdriveEmulator(channel=channel, node_ids=(0, 1), watchdog_timeout_s=0.0) as emu:
+        emu.stop_heartbeats(0)
+        stopped_wall = time.time()  # virtual-bus timestamps are wall clock
+        seen: dict[int, int] = {0: 0, 1: 0}
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 0.35:
+            msg = host.recv(0.05)
+            is_heartbeat = msg is not None and msg.arbitration_id & 0x1F == 0x01
+            if msg is not None and is_heartbeat and msg.timestamp > stopped_wall + 0.005:
+                seen[msg.arbitration_id >> 5] += 1
+        assert seen[0] == 0  # node 0 silent for 3 periods ...
+        assert seen[1] >= 3  # ... while node 1 goes on
+        emu.restore()
+        recv_until(host, heartbeat_of(0))
+        arm(host, 1)
+        closed = cs.AxisState.CLOSED_LOOP_CONTROL
+        recv_until(host, heartbeat_of(1, lambda hb: hb.axis_state is closed))
+        emu.set_axis_error(1, cs.AxisError.MOTOR_FAILED)
+        _, _, hb = recv_until(host, heartbeat_of(1, lambda hb: bool(hb.axis_error)))
+        assert isinstance(hb, cs.Heartbeat)
+        assert hb.axis_error == cs.AxisError.MOTOR_FAILED
+        assert hb.axis_state is cs.AxisState.IDLE
+
+
+def test_received_frames_are_logged_with_monotonic_times(channel: str, host: can.BusABC) -> None:
+    with OdriveEmulator(channel=channel) as emu:
+        t0 = time.monotonic()
+        send(host, 0, cs.Estop())
+        deadline = time.monotonic() + 1.0
+        frames: list[ReceivedFrame] = []
+        while not frames and time.monotonic() < deadline:
+            frames = [f for f in emu.received(since=t0) if f.cmd_id == cs.CmdId.ESTOP]
+            time.sleep(0.005)
+        assert len(frames) == 1
+        assert frames[0].node_id == 0
+        assert 0 <= frames[0].t - t0 < 0.05
+
+
+def test_faulty_bus_fails_sends_like_a_dead_interface(channel: str) -> None:
+    bus = FaultyBus(can.Bus(interface="virtual", channel=channel))
+    try:
+        bus.send(can.Message(arbitration_id=0x001, data=b"", is_extended_id=False))
+        bus.fail_sends()
+        with pytest.raises(can.CanOperationError):
+            bus.send(can.Message(arbitration_id=0x001, data=b"", is_extended_id=False))
+        bus.restore()
+        bus.send(can.Message(arbitration_id=0x001, data=b"", is_extended_id=False))
+    finally:
+        bus.shutdown()

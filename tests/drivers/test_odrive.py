@@ -1,0 +1,453 @@
+"""OdriveBus/OdriveLeg against the ODrive emulator on a virtual CAN bus.
+
+The same bodies rerun on a real bus with ``-m hardware`` and
+``GRAINCTL_HW_CAN=interface:channel`` (e.g. ``socketcan:can0``; legs at node 0,
+and node 1 for the two-leg tests); tests that inject faults skip there.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import os
+import statistics
+import time
+import uuid
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import can
+import pytest
+
+from drivers.faults import (
+    DeviceFault,
+    LegAxisError,
+    LegFault,
+    LegRejected,
+    LegSilent,
+    LegStateLost,
+    LegTransportLost,
+)
+from drivers.odrive import OdriveBus, OdriveConfig, OdriveLeg
+from drivers.sim.odrive_emulator import FaultyBus, OdriveEmulator
+from drivers.sim.world import FlatWorld
+from firmware_protocol import cansimple as cs
+
+HW_CAN = os.environ.get("GRAINCTL_HW_CAN", "")
+CLOSED = cs.AxisState.CLOSED_LOOP_CONTROL
+IDLE = cs.AxisState.IDLE
+
+
+@dataclass
+class Rig:
+    config: OdriveConfig
+    emulator: OdriveEmulator | None
+    world: FlatWorld | None
+
+    @property
+    def emu(self) -> OdriveEmulator:
+        if self.emulator is None:
+            pytest.skip("needs the emulator to inject the fault")
+        return self.emulator
+
+
+@pytest.fixture(params=["sim", pytest.param("hw", marks=pytest.mark.hardware)])
+def make_rig(request: pytest.FixtureRequest) -> Iterator[Callable[..., Rig]]:
+    emulators: list[OdriveEmulator] = []
+
+    def make(node_ids: tuple[int, ...] = (0,), speedup: float = 10.0, **cfg: Any) -> Rig:
+        if request.param == "hw":
+            if ":" not in HW_CAN:
+                pytest.skip("set GRAINCTL_HW_CAN=interface:channel")
+            interface, channel = HW_CAN.split(":", 1)
+            config = OdriveConfig(interface=interface, channel=channel, node_ids=node_ids, **cfg)
+            return Rig(config, None, None)
+        channel = f"odrive-test-{uuid.uuid4().hex[:8]}"
+        world = FlatWorld()
+        emulator = OdriveEmulator(channel=channel, node_ids=node_ids, world=world, speedup=speedup)
+        emulators.append(emulator.start())
+        return Rig(OdriveConfig(channel=channel, node_ids=node_ids, **cfg), emulator, world)
+
+    yield make
+    for emulator in emulators:
+        emulator.close()
+
+
+async def until(predicate: Callable[[], bool], within_s: float = 1.0, what: str = "") -> float:
+    """Wait for ``predicate``; returns ``time.monotonic()`` when it held."""
+    deadline = time.monotonic() + within_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what or predicate}")
+        await asyncio.sleep(0.002)
+    return time.monotonic()
+
+
+async def moving(*legs: OdriveLeg, by_rev: float = 0.02) -> None:
+    starts = [leg.position_rev or 0.0 for leg in legs]
+    await until(
+        lambda: all(
+            abs((leg.position_rev or 0.0) - s) >= by_rev
+            for leg, s in zip(legs, starts, strict=True)
+        ),
+        what="legs moving",
+    )
+
+
+def freeze_event_loop(seconds: float) -> None:
+    """Block the loop as a hung control path would; emulator threads keep running."""
+    time.sleep(seconds)
+
+
+# --- config ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [
+        ({"node_ids": ()}, "node_ids"),
+        ({"node_ids": (0, 0)}, "node_ids"),
+        ({"node_ids": (64,)}, "node_ids"),
+        ({"rev_per_s": 0.0}, "rev_per_s"),
+        ({"watchdog_timeout_s": 0.5}, "watchdog_timeout_s"),
+        ({"heartbeat_period_s": -1.0}, "heartbeat_period_s"),
+        ({"end_tolerance_deg": 0.5, "settle_tolerance_deg": 1.0}, "settle_tolerance_deg"),
+        ({"bitrate": 0}, "bitrate"),
+    ],
+)
+def test_config_rejects_bad_values_naming_the_field(kwargs: dict[str, Any], field: str) -> None:
+    with pytest.raises(ValueError, match=field):
+        OdriveConfig(**kwargs)
+
+
+def test_config_derived_deadlines() -> None:
+    cfg = OdriveConfig()
+    assert cfg.stale_after_s == pytest.approx(0.3)
+    assert cfg.feed_period_s <= cfg.watchdog_timeout_s / 2
+
+
+# --- open -----------------------------------------------------------------------------
+
+
+async def test_open_clears_errors_and_arms_every_leg(make_rig: Callable[..., Rig]) -> None:
+    rig = make_rig(node_ids=(0, 1))
+    if rig.emulator is not None:
+        rig.emulator.set_axis_error(0, cs.AxisError.ESTOP_REQUESTED)  # left from a last session
+    t0 = time.monotonic()
+    async with OdriveBus(rig.config) as bus:
+        assert time.monotonic() - t0 < 1.0
+        for leg in bus.legs:
+            assert leg.armed
+            assert leg.state is CLOSED
+            assert leg.axis_error == cs.AxisError.NONE
+            assert leg.position_rev is not None
+            assert leg.last_heartbeat is not None
+            assert time.monotonic() - leg.last_heartbeat <= rig.config.stale_after_s
+        if rig.emulator is not None:
+            for node in (0, 1):
+                snap = rig.emulator.axis(node)
+                assert snap.state is CLOSED
+                assert snap.control_mode is cs.ControlMode.VELOCITY_CONTROL
+                assert snap.input_mode is cs.InputMode.VEL_RAMP
+                assert snap.pos_gain == pytest.approx(rig.config.pos_gain)
+            cmds = [f.cmd_id for f in rig.emulator.received(since=t0) if f.node_id == 0]
+            assert (
+                cmds.index(cs.CmdId.CLEAR_ERRORS)
+                < cmds.index(cs.CmdId.SET_CONTROLLER_MODE)
+                < cmds.index(cs.CmdId.SET_AXIS_STATE)
+            )
+
+
+async def test_open_without_a_controller_is_silent() -> None:
+    cfg = OdriveConfig(channel=f"nobody-{uuid.uuid4().hex[:8]}")
+    t0 = time.monotonic()
+    with pytest.raises(LegSilent):
+        async with OdriveBus(cfg):
+            pass
+    assert time.monotonic() - t0 < 0.6
+
+
+# --- excavation -----------------------------------------------------------------------
+
+
+async def test_excavation_turns_one_revolution_and_holds(make_rig: Callable[..., Rig]) -> None:
+    rig = make_rig(speedup=10.0)
+    tol = rig.config.end_tolerance_deg
+    async with OdriveBus(rig.config) as bus:
+        leg = bus.leg(0)
+        start = leg.position_rev
+        assert start is not None
+        result = await leg.excavate()
+        assert result.target_rev == pytest.approx(start + 1.0)
+        assert abs(result.end_error_deg) <= tol
+        assert leg.position_rev == pytest.approx(start + 1.0, abs=tol / 360.0)
+        if rig.world is not None:
+            assert rig.world.leg_rev[0] == pytest.approx(1.0, abs=tol / 360.0)
+        # Holding: three watchdog timeouts later still in closed loop at that angle.
+        await asyncio.sleep(3 * rig.config.watchdog_timeout_s)
+        assert leg.armed
+        assert leg.state is CLOSED
+        assert leg.position_rev == pytest.approx(start + 1.0, abs=1.0 / 360.0)
+        if rig.emulator is not None:
+            assert rig.emulator.axis(0).watchdog_trips == 0
+            assert rig.emulator.axis(0).state is CLOSED
+        back = await leg.excavate(-1)
+        assert back.target_rev == pytest.approx(start)  # exactly the start angle again
+        assert leg.position_rev == pytest.approx(start, abs=tol / 360.0)
+
+
+async def test_period_at_real_speed_and_watchdog_fed_while_moving(
+    make_rig: Callable[..., Rig],
+) -> None:
+    rig = make_rig(speedup=1.0)
+    async with OdriveBus(rig.config) as bus:
+        t0 = time.monotonic()
+        result = await bus.leg(0).excavate()
+        assert result.period_s == pytest.approx(1.0 / rig.config.rev_per_s, rel=0.02)
+        assert abs(result.end_error_deg) <= rig.config.end_tolerance_deg
+        if rig.emulator is not None:
+            times = [f.t for f in rig.emulator.received(since=t0) if f.node_id == 0]
+            times = [t for t in times if t <= t0 + result.duration_s]
+            gaps = [b - a for a, b in itertools.pairwise(times)]
+            assert len(times) >= 2 * result.duration_s / rig.config.watchdog_timeout_s
+            # Fed at least twice per watchdog timeout; a loaded CI box may stretch one gap.
+            half = rig.config.watchdog_timeout_s / 2
+            assert sum(g > half for g in gaps) <= 1
+            assert max(gaps) < rig.config.watchdog_timeout_s
+            assert rig.emulator.axis(0).watchdog_trips == 0
+
+
+async def test_watchdog_trips_when_the_control_path_freezes(make_rig: Callable[..., Rig]) -> None:
+    rig = make_rig(speedup=10.0)
+    emu = rig.emu
+    async with OdriveBus(rig.config) as bus:
+        leg = bus.leg(0)
+        await leg.excavate()
+        freeze_event_loop(2.5 * rig.config.watchdog_timeout_s)
+        snap = emu.axis(0)
+        assert snap.state is IDLE
+        assert snap.axis_error & cs.AxisError.WATCHDOG_TIMER_EXPIRED
+        assert snap.watchdog_trips == 1
+        await until(lambda: bus.fault is not None, 0.3, "the driver noticing")
+        assert isinstance(bus.fault, LegAxisError)
+        assert bus.fault.axis_error & cs.AxisError.WATCHDOG_TIMER_EXPIRED
+        with pytest.raises(LegAxisError):
+            await leg.excavate()
+
+
+async def test_cancelled_excavation_leaves_the_leg_idle(make_rig: Callable[..., Rig]) -> None:
+    rig = make_rig(speedup=1.0)
+    async with OdriveBus(rig.config) as bus:
+        leg = bus.leg(0)
+        task = asyncio.create_task(leg.excavate())
+        await moving(leg)
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        assert not leg.armed
+        await until(lambda: leg.state is IDLE, 0.3, "IDLE heartbeat")
+        if rig.emulator is not None:
+            assert rig.emulator.axis(0).state is IDLE
+
+
+# --- faults ---------------------------------------------------------------------------
+
+
+async def test_stale_heartbeats_are_a_silent_leg(make_rig: Callable[..., Rig]) -> None:
+    rig = make_rig(speedup=1.0)
+    emu = rig.emu
+    faults: list[tuple[float, LegFault]] = []
+    async with OdriveBus(
+        rig.config, on_fault=lambda f: faults.append((time.monotonic(), f))
+    ) as bus:
+        leg = bus.leg(0)
+        task = asyncio.create_task(leg.excavate())
+        await moving(leg)
+        emu.stop_heartbeats(0)
+        with pytest.raises(LegSilent) as info:
+            await task
+        assert info.value.device == "leg0"
+        t_fault, fault = faults[0]
+        assert fault is info.value
+        assert leg.last_heartbeat is not None
+        assert rig.config.stale_after_s < t_fault - leg.last_heartbeat <= 0.35
+        await until(lambda: emu.axis(0).state is IDLE, 0.2, "the leg idled")
+
+
+async def test_encoder_silence_during_motion_is_a_silent_leg(make_rig: Callable[..., Rig]) -> None:
+    rig = make_rig(speedup=1.0)
+    emu = rig.emu
+    async with OdriveBus(rig.config) as bus:
+        leg = bus.leg(0)
+        task = asyncio.create_task(leg.excavate())
+        await moving(leg)
+        emu.stop_estimates(0)
+        t0 = time.monotonic()
+        with pytest.raises(LegSilent, match="encoder"):
+            await task
+        assert time.monotonic() - t0 <= rig.config.encoder_timeout_s + 0.1
+        await until(lambda: emu.axis(0).state is IDLE, 0.2, "the leg idled")
+
+
+async def test_drop_out_of_closed_loop_is_state_lost(make_rig: Callable[..., Rig]) -> None:
+    rig = make_rig(speedup=1.0)
+    emu = rig.emu
+    async with OdriveBus(rig.config) as bus:
+        leg = bus.leg(0)
+        task = asyncio.create_task(leg.excavate())
+        await moving(leg)
+        emu.drop_closed_loop(0)
+        t0 = time.monotonic()
+        with pytest.raises(LegStateLost):
+            await task
+        assert time.monotonic() - t0 <= rig.config.heartbeat_period_s + 0.05
+        with pytest.raises(LegStateLost):  # latched
+            await leg.excavate()
+
+
+async def test_axis_error_is_reported_with_its_bits(make_rig: Callable[..., Rig]) -> None:
+    rig = make_rig(speedup=1.0)
+    emu = rig.emu
+    async with OdriveBus(rig.config) as bus:
+        leg = bus.leg(0)
+        task = asyncio.create_task(leg.excavate())
+        await moving(leg)
+        emu.set_axis_error(0, cs.AxisError.MOTOR_FAILED)
+        with pytest.raises(LegAxisError) as info:
+            await task
+        assert info.value.axis_error == cs.AxisError.MOTOR_FAILED
+        assert "MOTOR_FAILED" in str(info.value)
+
+
+async def test_failed_sends_are_transport_lost_and_the_watchdog_stops_the_leg(
+    make_rig: Callable[..., Rig],
+) -> None:
+    rig = make_rig(speedup=1.0)
+    emu = rig.emu
+    faulty = FaultyBus(can.Bus(interface="virtual", channel=rig.config.channel))
+    async with OdriveBus(rig.config, bus=faulty) as bus:
+        leg = bus.leg(0)
+        task = asyncio.create_task(leg.excavate())
+        await moving(leg)
+        faulty.fail_sends()
+        with pytest.raises(LegTransportLost) as info:
+            await task
+        assert "send failed" in str(info.value)
+        # Nothing reaches the ODrive now; its watchdog is what stops the leg.
+        await until(
+            lambda: bool(emu.axis(0).axis_error & cs.AxisError.WATCHDOG_TIMER_EXPIRED),
+            rig.config.watchdog_timeout_s + 0.15,
+            "the ODrive watchdog",
+        )
+        assert emu.axis(0).state is IDLE
+
+
+async def test_a_fault_on_one_node_stops_the_other(make_rig: Callable[..., Rig]) -> None:
+    rig = make_rig(node_ids=(0, 1), speedup=1.0)
+    emu = rig.emu
+    async with OdriveBus(rig.config) as bus:
+        legs = [bus.leg(0), bus.leg(1)]
+        tasks = [asyncio.create_task(leg.excavate()) for leg in legs]
+        await moving(*legs)
+        emu.set_axis_error(0, cs.AxisError.ENCODER_FAILED)
+        results = await asyncio.gather(*tasks, return_exceptions=True)
+        assert all(isinstance(r, LegAxisError) and r.device == "leg0" for r in results)
+        await until(lambda: emu.axis(1).state is IDLE, 0.2, "leg1 idled")
+        still = emu.axis(1).pos_rev
+        await asyncio.sleep(0.1)
+        assert emu.axis(1).pos_rev == still
+        with pytest.raises(LegAxisError):
+            await legs[1].excavate()
+
+
+async def test_emergency_stop_reaches_every_node_within_50_ms(
+    make_rig: Callable[..., Rig],
+) -> None:
+    rig = make_rig(node_ids=(0, 1), speedup=10.0)
+    async with OdriveBus(rig.config) as bus:
+        legs = [bus.leg(0), bus.leg(1)]
+        tasks = [asyncio.create_task(leg.excavate()) for leg in legs]
+        await moving(*legs)
+        t0 = time.monotonic()
+        await bus.emergency_stop()
+        assert time.monotonic() - t0 <= 0.05
+        results = await asyncio.gather(*tasks, return_exceptions=True)
+        assert all(isinstance(r, LegFault) for r in results)
+        if rig.emulator is not None:
+            emu = rig.emulator
+
+            def estops() -> dict[int, float]:
+                return {
+                    f.node_id: f.t for f in emu.received(since=t0) if f.cmd_id == cs.CmdId.ESTOP
+                }
+
+            await until(lambda: len(estops()) == 2, 0.2, "estop frames on the bus")
+            assert max(estops().values()) - t0 <= 0.05
+            for node in (0, 1):
+                snap = emu.axis(node)
+                assert snap.state is IDLE
+                assert snap.axis_error & cs.AxisError.ESTOP_REQUESTED
+        assert bus.estopped
+        await bus.emergency_stop()  # idempotent
+        with pytest.raises(LegRejected, match="emergency stop"):
+            await legs[0].excavate()
+        await bus.reset()
+        assert not bus.estopped
+        assert not legs[0].armed  # a reset never starts motion
+        result = await legs[0].excavate()
+        assert abs(result.end_error_deg) <= rig.config.end_tolerance_deg
+
+
+# --- requests and lifecycle -------------------------------------------------------------
+
+
+async def test_rtr_round_trip_and_refusal_while_moving(make_rig: Callable[..., Rig]) -> None:
+    rig = make_rig(speedup=5.0)
+    async with OdriveBus(rig.config) as bus:
+        leg = bus.leg(0)
+        rtts = []
+        reply: cs.Message | None = None
+        for _ in range(30):
+            t = time.perf_counter()
+            reply = await leg.request(cs.CmdId.GET_BUS_VOLTAGE_CURRENT)
+            rtts.append(time.perf_counter() - t)
+        assert isinstance(reply, cs.GetBusVoltageCurrent)
+        assert 10.0 < reply.bus_voltage_v < 60.0
+        assert statistics.median(rtts) <= 0.005
+        with pytest.raises(LegRejected):
+            await leg.request(cs.CmdId.HEARTBEAT)  # 0.5.6 does not answer heartbeat requests
+        task = asyncio.create_task(leg.excavate())
+        await moving(leg)
+        with pytest.raises(LegRejected, match="control path"):
+            await leg.request(cs.CmdId.GET_ENCODER_ESTIMATES)
+        with pytest.raises(LegRejected, match="in flight"):
+            await leg.excavate()
+        await task
+        estimate = await leg.request(cs.CmdId.GET_ENCODER_ESTIMATES)
+        assert isinstance(estimate, cs.GetEncoderEstimates)
+
+
+async def test_close_twice_idles_the_legs(make_rig: Callable[..., Rig]) -> None:
+    rig = make_rig(node_ids=(0, 1), speedup=10.0)
+    async with OdriveBus(rig.config) as bus:
+        leg0, leg1 = bus.leg(0), bus.leg(1)
+        await leg0.excavate()
+        await leg0.close()
+        await leg0.close()
+        assert leg1.armed  # the other leg is untouched
+        with pytest.raises(LegRejected):
+            await leg0.excavate()
+        if rig.emulator is not None:
+            await until(lambda: rig.emu.axis(0).state is IDLE, 0.2, "leg0 idle")
+        t_close = time.monotonic()
+        await bus.close()
+        await bus.close()
+        assert time.monotonic() - t_close < 0.5
+        with pytest.raises(LegRejected):
+            await leg1.excavate()
+        with pytest.raises(DeviceFault):
+            bus.leg(7)
+    if rig.emulator is not None:
+        await until(lambda: rig.emu.axis(1).state is IDLE, 0.2, "leg1 idle")
+        assert rig.emu.axis(1).watchdog_trips == 0  # idled on purpose, not by the watchdog
