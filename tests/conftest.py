@@ -19,8 +19,14 @@ def no_leaked_threads() -> Iterator[None]:
     yield
     deadline = time.monotonic() + 2.0
     while True:
+        # asyncio_N threads are an event loop's default executor, shut down with the loop.
         leaked = [
-            t for t in threading.enumerate() if t not in before and t.is_alive() and not t.daemon
+            t
+            for t in threading.enumerate()
+            if t not in before
+            and t.is_alive()
+            and not t.daemon
+            and not t.name.startswith("asyncio_")
         ]
         leaked += [
             t

@@ -1,0 +1,1 @@
+"""Benchmarks runnable as ``grainctl bench <name>``: each module exposes ``run(quick) -> dict``."""

@@ -1,0 +1,85 @@
+"""The ``grainctl`` command line. Subcommands import what they need lazily."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import logging
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from grainctl.errors import GrainctlError
+
+BENCHES = ("devices", "sim")
+
+
+def _add_config(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", type=Path, default=None, help="TOML config (default: config.toml)")
+
+
+def _cmd_check_config(args: argparse.Namespace) -> int:
+    from grainctl.config import load_settings
+
+    settings = load_settings(args.config)
+    print(json.dumps(settings.model_dump(mode="json"), indent=2))
+    return 0
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    module = importlib.import_module(f"bench.{args.name}")
+    result = module.run(quick=args.quick)
+    print(json.dumps(result, indent=None if args.json else 2, sort_keys=True))
+    return 0
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    from grainctl.config import load_settings
+    from grainctl.serve import serve
+
+    settings = load_settings(args.config)
+    return serve(settings, host=args.host, port=args.port, config_path=args.config)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="grainctl", description=__doc__)
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("serve", help="run the daemon (simulated rig by default)")
+    _add_config(p)
+    p.add_argument("--host", default=None, help="bind address (default from config)")
+    p.add_argument("--port", type=int, default=None, help="TCP port (default from config)")
+    p.set_defaults(func=_cmd_serve)
+
+    p = sub.add_parser("check-config", help="validate a config file and print it resolved")
+    _add_config(p)
+    p.set_defaults(func=_cmd_check_config)
+
+    p = sub.add_parser("bench", help="run a benchmark and print one JSON object")
+    p.add_argument("name", choices=BENCHES)
+    p.add_argument("--json", action="store_true", help="compact single-line JSON")
+    p.add_argument("--quick", action="store_true", help="fewer repetitions (smoke run)")
+    p.set_defaults(func=_cmd_bench)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+    try:
+        return int(args.func(args))
+    except GrainctlError as err:
+        print(f"grainctl: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

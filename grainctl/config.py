@@ -1,0 +1,115 @@
+"""The one configuration file, parsed into validated, frozen settings.
+
+Each device section is the driver's own config dataclass, wrapped by pydantic so
+that types are checked, ranges are checked by the dataclass itself, and unknown
+keys are rejected. A bad file stops start-up with a :class:`ConfigError` naming
+the key and the reason.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import tomllib
+from pathlib import Path
+from typing import Any, Literal, TypeVar
+
+import pydantic
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from drivers.grbl import GrblConfig
+from drivers.odrive import OdriveConfig
+from drivers.realsense import CameraConfig
+from drivers.sim.granular import GranularConfig
+from drivers.sim.rig import SimConfig
+from grainctl.errors import ConfigError
+
+DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "config.toml"
+DATA_DIR_ENV = "GRAINCTL_DATA_DIR"
+
+_T = TypeVar("_T")
+_STRICT = ConfigDict(extra="forbid")
+
+
+def _checked(cls: type[_T]) -> type[_T]:
+    """A pydantic view of a driver's frozen dataclass that rejects unknown keys."""
+    assert dataclasses.is_dataclass(cls)
+    return pydantic.dataclasses.dataclass(cls, config=_STRICT, frozen=True)  # type: ignore[return-value]
+
+
+_Gantry = _checked(GrblConfig)
+_Legs = _checked(OdriveConfig)
+_Camera = _checked(CameraConfig)
+_World = _checked(GranularConfig)
+_Sim = _checked(SimConfig)
+
+
+class RigSettings(BaseModel):
+    model_config = _STRICT
+    # "sim": every device is an emulator speaking the real wire protocol.
+    backend: Literal["sim", "hardware"] = "sim"
+    # "gantry": one leg on the 2-axis gantry; "quadruped": the front legs, no gantry.
+    mode: Literal["gantry", "quadruped"] = "gantry"
+    data_dir: str = Field("data", min_length=1)
+
+
+class ApiSettings(BaseModel):
+    model_config = _STRICT
+    host: str = "127.0.0.1"  # loopback unless told otherwise
+    port: int = Field(8000, ge=1, le=65535)
+    # Bearer token for mutating endpoints; $GRAINCTL_API_TOKEN overrides it, and
+    # when both are empty a token is generated at start and printed once.
+    token: str = ""
+    cors_origins: tuple[str, ...] = ()  # CORS is off unless origins are listed
+
+
+class Settings(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    rig: RigSettings = RigSettings()
+    api: ApiSettings = ApiSettings()
+    gantry: _Gantry = _Gantry()  # type: ignore[valid-type]
+    legs: _Legs = _Legs()  # type: ignore[valid-type]
+    camera: _Camera = _Camera()  # type: ignore[valid-type]
+    sim: _Sim = _Sim()  # type: ignore[valid-type]
+    world: _World = _World()  # type: ignore[valid-type]
+
+    def data_dir(self, base: Path | None = None) -> Path:
+        """The data directory: ``$GRAINCTL_DATA_DIR`` if set, else ``rig.data_dir``
+        (relative paths are relative to ``base``, the config file's folder)."""
+        raw = os.environ.get(DATA_DIR_ENV) or self.rig.data_dir
+        path = Path(raw).expanduser()
+        if not path.is_absolute() and base is not None:
+            path = base / path
+        return path
+
+
+def _describe(err: ValidationError) -> str:
+    lines = []
+    for e in err.errors():
+        key = ".".join(str(p) for p in e["loc"]) or "(top level)"
+        msg = e["msg"].removeprefix("Value error, ")
+        if e["type"] in ("extra_forbidden", "unexpected_keyword_argument"):
+            msg = "unknown key"
+        lines.append(f"{key}: {msg}")
+    return "; ".join(lines)
+
+
+def parse_settings(data: dict[str, Any], source: str = "<config>") -> Settings:
+    try:
+        return Settings.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(f"{source}: {_describe(err)}") from None
+
+
+def load_settings(path: Path | str | None = None) -> Settings:
+    """Read and validate a TOML config file (the embedded default when ``path`` is None)."""
+    path = Path(path) if path is not None else DEFAULT_CONFIG
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot read config file: {err.strerror or err}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{path}: not valid TOML: {err}") from None
+    return parse_settings(data, str(path))

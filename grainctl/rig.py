@@ -1,0 +1,148 @@
+"""The rig as the application sees it: every device opened in order from settings,
+stopped together, and closed by one shutdown path.
+
+On the simulated backend the :class:`drivers.sim.rig.SimRig` is started first and the
+same drivers are pointed at its emulators.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from collections.abc import Callable
+from types import TracebackType
+
+from drivers.faults import DeviceFault
+from drivers.grbl import GrblGantry
+from drivers.odrive import OdriveBus, OdriveLeg
+from drivers.realsense import RealSenseCamera
+from drivers.sim.rig import SimRig
+from drivers.sim.world import DepthCameraModel, FlatWorld, World
+from grainctl.config import Settings
+
+logger = logging.getLogger(__name__)
+
+
+def build_world(settings: Settings) -> World:
+    """The simulated scene named by ``sim.world``, seen by a camera matching ``camera``."""
+    cam = settings.camera
+    model = DepthCameraModel(width=cam.width, height=cam.height, fps=cam.fps)
+    if settings.sim.world == "flat":
+        return FlatWorld(model)
+    from drivers.sim.granular import GranularWorld
+
+    return GranularWorld(settings.world, camera=model, seed=settings.sim.seed)
+
+
+class Rig:
+    """``async with Rig(settings) as rig``: gantry (absent on the quadruped), legs, camera.
+
+    ``on_fault`` is called in the event loop when a device latches a fault on its own
+    (a leg heartbeat lost while no command is running, say).
+    """
+
+    def __init__(
+        self,
+        settings: Settings,
+        *,
+        world: World | None = None,
+        on_fault: Callable[[DeviceFault], None] | None = None,
+    ) -> None:
+        self.settings = settings
+        self._world = world
+        self._on_fault = on_fault
+        self.sim: SimRig | None = None
+        self.gantry: GrblGantry | None = None
+        self.legs: OdriveBus | None = None
+        self.camera: RealSenseCamera | None = None
+        self._closed = False
+        self._close_lock = asyncio.Lock()
+
+    async def __aenter__(self) -> Rig:
+        await self.open()
+        return self
+
+    async def __aexit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        await self.close()
+
+    @property
+    def has_gantry(self) -> bool:
+        return self.settings.rig.mode == "gantry"
+
+    def leg(self, node_id: int | None = None) -> OdriveLeg:
+        """The leg ``node_id`` (default: the first configured node)."""
+        assert self.legs is not None, "rig is not open"
+        return self.legs.leg(self.settings.legs.node_ids[0] if node_id is None else node_id)
+
+    async def open(self) -> None:
+        """Start the simulator (if configured), open the camera and legs, home the gantry.
+        Raises the first :class:`DeviceFault`; whatever was opened is closed again."""
+        s = self.settings
+        gantry_cfg = s.gantry if self.has_gantry else None
+        legs_cfg = s.legs
+        source = None
+        try:
+            if s.rig.backend == "sim":
+                world = self._world if self._world is not None else build_world(s)
+                self.sim = SimRig(
+                    s.sim, gantry=gantry_cfg, legs=legs_cfg, camera=s.camera, world=world
+                )
+                await asyncio.to_thread(self.sim.start)
+                gantry_cfg = self.sim.gantry_config
+                legs_cfg = self.sim.legs_config
+                source = self.sim.camera_source
+            self.camera = RealSenseCamera(s.camera, source=source)
+            await self.camera.open()
+            self.legs = OdriveBus(legs_cfg, on_fault=self._on_fault)
+            await self.legs.open()
+            if gantry_cfg is not None:
+                self.gantry = GrblGantry(gantry_cfg)
+                await self.gantry.open()
+        except BaseException:
+            await self.close()
+            raise
+
+    async def emergency_stop(self) -> None:
+        """E-stop every actuator at once; never raises, never waits on a queue."""
+        stops = []
+        if self.gantry is not None:
+            stops.append(self.gantry.emergency_stop())
+        if self.legs is not None:
+            stops.append(self.legs.emergency_stop())
+        for result in await asyncio.gather(*stops, return_exceptions=True):
+            if isinstance(result, BaseException):
+                logger.error("emergency stop: %s", result)
+
+    async def stop(self) -> None:
+        """Stop motion (feed hold and flush; legs to IDLE) without e-stopping."""
+        stops = []
+        if self.gantry is not None:
+            stops.append(self.gantry.stop())
+        if self.legs is not None:
+            stops.extend(leg.stop() for leg in self.legs.legs)
+        for result in await asyncio.gather(*stops, return_exceptions=True):
+            if isinstance(result, BaseException):
+                logger.error("stop: %s", result)
+
+    async def close(self) -> None:
+        """The one shutdown path: actuators stopped, devices closed, simulator down.
+        Runs once; later calls return at once."""
+        async with self._close_lock:
+            if self._closed:
+                return
+            self._closed = True
+            for device in (self.gantry, self.legs, self.camera):
+                if device is not None:
+                    try:
+                        await device.close()
+                    except Exception:
+                        logger.exception("closing %s failed", type(device).__name__)
+            if self.sim is not None:
+                with contextlib.suppress(Exception):
+                    await asyncio.to_thread(self.sim.close)

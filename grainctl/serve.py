@@ -1,0 +1,35 @@
+"""``grainctl serve``: the daemon and its API in one asyncio process (uvicorn)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import uvicorn
+
+from grainctl.api import create_app
+from grainctl.config import Settings
+
+
+def serve(
+    settings: Settings,
+    *,
+    host: str | None = None,
+    port: int | None = None,
+    config_path: Path | None = None,
+) -> int:
+    app = create_app(settings)
+    server = uvicorn.Server(
+        uvicorn.Config(
+            app,
+            host=host or settings.api.host,
+            port=port if port is not None else settings.api.port,
+            lifespan="on",
+            log_level="info",
+            # One process owns the devices: no reload, no workers.
+            workers=1,
+        )
+    )
+    # uvicorn turns SIGINT/SIGTERM into a graceful exit, which runs the lifespan's
+    # shutdown: every device is stopped and closed once.
+    server.run()
+    return 0

@@ -1,0 +1,64 @@
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from grainctl.config import DEFAULT_CONFIG, load_settings, parse_settings
+from grainctl.errors import ConfigError
+
+
+def test_embedded_default_is_the_simulated_rig() -> None:
+    s = load_settings()
+    assert s.rig.backend == "sim"
+    assert s.api.host == "127.0.0.1"
+    assert s.legs.rev_per_s == pytest.approx(0.33)
+    assert DEFAULT_CONFIG.is_file()
+
+
+@pytest.mark.parametrize(
+    ("data", "key"),
+    [
+        ({"gantry": {"feeed_mm_min": 10}}, "gantry.feeed_mm_min: unknown key"),
+        ({"nonsense": {}}, "nonsense: unknown key"),
+        ({"rig": {"backend": "mars"}}, "rig.backend"),
+        ({"api": {"port": 70000}}, "api.port"),
+        ({"gantry": {"feed_mm_min": -5}}, "feed_mm_min must be > 0"),
+        ({"legs": {"watchdog_timeout_s": 1.0}}, "watchdog_timeout_s must be in (0, 0.2]"),
+        ({"world": {"tilt_deg": 40}}, "tilt_deg must be within 0-35"),
+        ({"sim": {"speedup": 0}}, "speedup must be in"),
+        ({"legs": {"node_ids": "zero"}}, "legs.node_ids"),
+    ],
+)
+def test_bad_values_name_the_key(data: dict, key: str) -> None:
+    with pytest.raises(ConfigError) as err:
+        parse_settings(data, "rig.toml")
+    assert key in str(err.value)
+    assert str(err.value).startswith("rig.toml:")
+
+
+def test_broken_toml_and_missing_file(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[gantry\nport = 1\n")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_settings(bad)
+    with pytest.raises(ConfigError, match="cannot read config file"):
+        load_settings(tmp_path / "absent.toml")
+
+
+def test_values_are_typed_and_frozen(tmp_path: Path) -> None:
+    path = tmp_path / "rig.toml"
+    path.write_text("[gantry]\nsoft_limit_x_mm = [10, 400]\n[legs]\nnode_ids = [0, 1]\n")
+    s = load_settings(path)
+    assert s.gantry.soft_limit_x_mm == (10.0, 400.0)
+    assert s.legs.node_ids == (0, 1)
+    with pytest.raises(Exception):  # noqa: B017 - pydantic's and dataclasses' frozen errors
+        s.gantry.port = "/dev/null"  # type: ignore[misc]
+
+
+def test_data_dir_environment_override(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    s = parse_settings({"rig": {"data_dir": "trials"}})
+    monkeypatch.delenv("GRAINCTL_DATA_DIR", raising=False)
+    assert s.data_dir(tmp_path) == tmp_path / "trials"
+    monkeypatch.setenv("GRAINCTL_DATA_DIR", str(tmp_path / "elsewhere"))
+    assert s.data_dir(tmp_path) == tmp_path / "elsewhere"

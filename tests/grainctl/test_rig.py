@@ -1,0 +1,50 @@
+from __future__ import annotations
+
+import pytest
+
+from drivers.faults import GantryRejected
+from drivers.sim.world import FlatWorld
+from grainctl.config import parse_settings
+from grainctl.rig import Rig
+
+
+def _settings(**rig: str) -> object:
+    return parse_settings({"rig": rig, "sim": {"world": "flat", "speedup": 20.0}})
+
+
+async def test_sim_rig_moves_digs_and_sees() -> None:
+    world = FlatWorld()
+    async with Rig(_settings(), world=world) as rig:  # type: ignore[arg-type]
+        assert rig.gantry is not None and rig.gantry.homed
+        await rig.gantry.move_to(120.0, 240.0)
+        status = await rig.gantry.wait_idle()
+        assert status.position_mm == pytest.approx((120.0, 240.0), abs=0.01)
+        assert world.gantry_mm == pytest.approx((120.0, 240.0), abs=0.01)
+        dig = await rig.leg().excavate()
+        assert abs(dig.end_error_deg) <= 5.0
+        assert world.leg_rev[0] == pytest.approx(1.0, abs=5.0 / 360.0)
+        assert rig.camera is not None
+        frame = await rig.camera.next_frame()
+        assert frame.depth.shape == (480, 640)
+        assert int(frame.depth[240, 320]) == 600
+        with pytest.raises(GantryRejected):
+            await rig.gantry.move_to(700.0, 10.0)  # outside the soft limits
+        await rig.close()
+        await rig.close()
+
+
+async def test_quadruped_has_two_legs_and_no_gantry() -> None:
+    s = parse_settings(
+        {
+            "rig": {"mode": "quadruped"},
+            "legs": {"node_ids": [1, 2]},
+            "sim": {"world": "flat", "speedup": 20.0},
+        }
+    )
+    world = FlatWorld()
+    async with Rig(s, world=world) as rig:
+        assert rig.gantry is None and rig.sim is not None and rig.sim.grbl is None
+        await rig.leg(2).excavate()
+        await rig.emergency_stop()
+        assert rig.legs is not None and rig.legs.estopped
+    assert set(world.leg_rev) == {2}
