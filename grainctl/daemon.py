@@ -23,6 +23,7 @@ from typing import Any
 
 from drivers.faults import DeviceFault
 from grainctl.config import Settings
+from grainctl.events import EventBus
 from grainctl.rig import Rig
 
 logger = logging.getLogger(__name__)
@@ -48,6 +49,8 @@ class Daemon:
         self.last_fault: dict[str, str] = {}  # device name -> last fault message
         self.started_at = time.time()
         self.rig: Rig | None = None
+        self.events = EventBus()
+        self._background: set[asyncio.Task[None]] = set()
         self._shutdown_done = False
 
     async def start(self) -> None:
@@ -86,13 +89,16 @@ class Daemon:
             self._latch_fault(fault)
             raise Conflict(f"fault still active: {fault}") from None
         logger.info("reset: %s cleared", self.state)
-        self.state, self.reason = RigState.IDLE, ""
+        self._set_state(RigState.IDLE, "")
 
     async def shutdown(self) -> None:
         """The one shutdown path: stop and close every device, once."""
         if self._shutdown_done:
             return
         self._shutdown_done = True
+        for task in list(self._background):
+            task.cancel()
+        await asyncio.gather(*self._background, return_exceptions=True)
         if self.rig is not None:
             await self.rig.close()
 
@@ -139,16 +145,26 @@ class Daemon:
 
     # --- private ----------------------------------------------------------------------
 
+    def _set_state(self, state: RigState, reason: str) -> None:
+        changed = (state, reason) != (self.state, self.reason)
+        self.state, self.reason = state, reason
+        if changed:
+            self.events.publish("state", {"state": str(state), "reason": reason})
+
     def _latch(self, state: RigState, reason: str) -> None:
         logger.warning("%s: %s", state, reason)
-        self.state, self.reason = state, reason
+        self._set_state(state, reason)
 
     def _latch_fault(self, fault: DeviceFault) -> None:
         self.last_fault[fault.device] = fault.reason
+        self.events.publish("fault", {"device": fault.device, "reason": fault.reason})
         if self.state is not RigState.ESTOPPED:
             self._latch(RigState.FAULT, str(fault))
 
     def _on_device_fault(self, fault: DeviceFault) -> None:
+        """A device latched a fault on its own: everything else stops too."""
         self._latch_fault(fault)
         if self.rig is not None:
-            asyncio.get_running_loop().create_task(self.rig.stop(), name="stop-on-fault")
+            task = asyncio.get_running_loop().create_task(self.rig.stop(), name="stop-on-fault")
+            self._background.add(task)
+            task.add_done_callback(self._background.discard)

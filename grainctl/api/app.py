@@ -10,7 +10,7 @@ from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 
 from grainctl import __version__
-from grainctl.api import system
+from grainctl.api import events, system
 from grainctl.api.auth import resolve_token
 from grainctl.config import Settings
 from grainctl.daemon import Daemon
@@ -45,4 +45,5 @@ def create_app(settings: Settings, *, token: str | None = None) -> FastAPI:
             allow_headers=["Authorization", "Content-Type"],
         )
     app.include_router(system.router)
+    app.include_router(events.router)
     return app
