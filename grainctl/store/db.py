@@ -1,0 +1,769 @@
+"""The durable trial store: SQLite (WAL) for trials and steps, 16-bit PNG frames beside it.
+
+Layout of the store's folder::
+
+    trials.sqlite (+ -wal, -shm)   trials and steps, ``PRAGMA user_version`` = schema
+    frames/<trial id>/<step>.png   raw depth of each step, uint16 mm
+    store.lock                     held (flock) by the one process that writes
+
+Durability: every write is one short transaction committed with ``synchronous=FULL``
+(the WAL is fsynced at each commit). ``add_step`` writes and fsyncs the frame file
+before the step row is committed, inside the same transaction, so a committed row
+never points at a missing frame; a crash between the two leaves an orphan frame that
+:meth:`TrialStore.check_integrity` reports (it is never deleted). At open, trials left
+``pending``, ``running`` or ``awaiting_reset`` by a dead process become ``interrupted``.
+
+Threads: one writer connection, serialised by a lock, so writes may come from the
+daemon's event loop (each is a few ms: PNG encode, two fsyncs, one commit) or from a
+worker thread (``asyncio.to_thread``). Reads use one read-only connection per thread;
+under WAL they never wait for the writer and each read sees one committed snapshot.
+Only one process may open a store for writing (``StoreLocked`` otherwise); any number
+may open it with ``readonly=True`` (no recovery, no writes).
+"""
+
+from __future__ import annotations
+
+import errno
+import fcntl
+import json
+import logging
+import math
+import os
+import sqlite3
+import threading
+import time
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, cast
+
+import numpy as np
+
+from grainctl.store.errors import (
+    IllegalTransition,
+    StoreError,
+    StoreLocked,
+    StoreReadOnly,
+    TrialNotFound,
+    from_os_error,
+    from_sqlite_error,
+)
+from grainctl.store.frames import (
+    TEMP_SUFFIX,
+    DepthLike,
+    FileOps,
+    encode_png,
+    ensure_dir,
+    read_frame,
+    sha256,
+    to_mm,
+    write_atomic,
+)
+from grainctl.store.records import (
+    LIVE,
+    TERMINAL,
+    ObstaclePos,
+    StepRecord,
+    TrialKind,
+    TrialRecord,
+    TrialStatus,
+    allowed,
+    jsonable,
+)
+
+logger = logging.getLogger(__name__)
+
+SCHEMA_VERSION = 1
+DB_NAME = "trials.sqlite"
+FRAMES_DIR = "frames"
+LOCK_NAME = "store.lock"
+
+_STATUSES = ", ".join(f"'{s}'" for s in TrialStatus)
+_KINDS = ", ".join(f"'{k}'" for k in TrialKind)
+_SCHEMA = f"""
+CREATE TABLE trials (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    kind TEXT NOT NULL CHECK (kind IN ({_KINDS})),
+    method TEXT NOT NULL,
+    task TEXT,
+    config TEXT NOT NULL,
+    targets TEXT NOT NULL,
+    seed INTEGER,
+    status TEXT NOT NULL CHECK (status IN ({_STATUSES})),
+    success INTEGER CHECK (success IN (0, 1)),
+    reason TEXT,
+    created_at REAL NOT NULL,
+    started_at REAL,
+    ended_at REAL,
+    CHECK ((status = 'completed') = (success IS NOT NULL))
+);
+CREATE INDEX trials_by_status ON trials (status, id);
+CREATE TABLE steps (
+    trial_id INTEGER NOT NULL REFERENCES trials (id),
+    idx INTEGER NOT NULL CHECK (idx >= 0),
+    started_at REAL,
+    ended_at REAL,
+    recorded_at REAL NOT NULL,
+    action_index INTEGER CHECK (action_index >= 0),
+    action_x_mm REAL,
+    action_y_mm REAL,
+    obstacles_before TEXT NOT NULL,
+    obstacles_after TEXT NOT NULL,
+    predictions TEXT NOT NULL,
+    frame_path TEXT UNIQUE,
+    frame_sha256 TEXT,
+    ground_truth TEXT NOT NULL,
+    PRIMARY KEY (trial_id, idx)
+);
+"""
+
+_TRIAL_COLS = (
+    "id, kind, method, task, config, targets, seed, status, success, reason, created_at, "
+    "started_at, ended_at, (SELECT COUNT(*) FROM steps WHERE steps.trial_id = trials.id)"
+)
+_STEP_COLS = (
+    "trial_id, idx, started_at, ended_at, recorded_at, action_index, action_x_mm, "
+    "action_y_mm, obstacles_before, obstacles_after, predictions, frame_path, frame_sha256, "
+    "ground_truth"
+)
+
+Fault = Literal["full", "readonly"]
+
+
+@dataclass(frozen=True)
+class IntegrityReport:
+    """Result of :meth:`TrialStore.check_integrity`.
+
+    ``problems`` are damage (database errors, committed steps whose frame is missing,
+    unreadable or altered); ``warnings`` are leftovers of interrupted writes (orphan
+    frames with no committed step, temp files), which lose nothing. ``ok`` means no
+    problems."""
+
+    root: str
+    n_trials: int
+    n_steps: int
+    n_frames_checked: int
+    sqlite: tuple[str, ...] = field(default_factory=tuple)
+    missing_frames: tuple[str, ...] = field(default_factory=tuple)
+    bad_frames: tuple[str, ...] = field(default_factory=tuple)
+    orphan_frames: tuple[str, ...] = field(default_factory=tuple)
+    partial_files: tuple[str, ...] = field(default_factory=tuple)
+
+    @property
+    def problems(self) -> tuple[str, ...]:
+        return (
+            tuple(f"database: {m}" for m in self.sqlite)
+            + tuple(f"missing frame: {m}" for m in self.missing_frames)
+            + tuple(f"bad frame: {m}" for m in self.bad_frames)
+        )
+
+    @property
+    def warnings(self) -> tuple[str, ...]:
+        return tuple(f"orphan frame (no committed step): {p}" for p in self.orphan_frames) + tuple(
+            f"partial file of an interrupted write: {p}" for p in self.partial_files
+        )
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+
+def _dumps(value: Any) -> str:
+    return json.dumps(jsonable(value), allow_nan=False, separators=(",", ":"))
+
+
+def _obstacles(values: Sequence[Any]) -> list[ObstaclePos]:
+    out = [ObstaclePos.coerce(v) for v in values]
+    ids = [o.id for o in out]
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"obstacle ids repeat: {ids}")
+    return out
+
+
+def _trial_from_row(row: Sequence[Any]) -> TrialRecord:
+    return TrialRecord(
+        id=int(row[0]),
+        kind=str(row[1]),
+        method=str(row[2]),
+        task=row[3],
+        config=json.loads(row[4]),
+        targets=json.loads(row[5]),
+        seed=row[6],
+        status=TrialStatus(row[7]),
+        success=None if row[8] is None else bool(row[8]),
+        reason=row[9],
+        created_at=float(row[10]),
+        started_at=row[11],
+        ended_at=row[12],
+        n_steps=int(row[13]),
+    )
+
+
+def _step_from_row(row: Sequence[Any]) -> StepRecord:
+    pos = None if row[6] is None or row[7] is None else (float(row[6]), float(row[7]))
+    return StepRecord(
+        trial_id=int(row[0]),
+        index=int(row[1]),
+        started_at=row[2],
+        ended_at=row[3],
+        recorded_at=float(row[4]),
+        action_index=row[5],
+        action_pos_mm=pos,
+        obstacles_before=tuple(ObstaclePos.coerce(o) for o in json.loads(row[8])),
+        obstacles_after=tuple(ObstaclePos.coerce(o) for o in json.loads(row[9])),
+        predictions=json.loads(row[10]),
+        frame_path=row[11],
+        frame_sha256=row[12],
+        ground_truth=json.loads(row[13]),
+    )
+
+
+class TrialStore:
+    """The trial store in folder ``root`` (created when absent, unless ``readonly``).
+
+    ``file_ops`` is the filesystem layer frames are written through (tests pass one
+    that fails on demand; :meth:`inject_fault` drives the default one).
+    """
+
+    def __init__(
+        self, root: Path | str, *, readonly: bool = False, file_ops: FileOps | None = None
+    ) -> None:
+        self.root = Path(root)
+        self.readonly = readonly
+        self._ops = file_ops or FileOps()
+        self._wlock = threading.RLock()
+        self._writer: sqlite3.Connection | None = None
+        self._lock_fd: int | None = None
+        self._local = threading.local()
+        self._readers: list[sqlite3.Connection] = []
+        self._readers_lock = threading.Lock()
+        self._closed = False
+        self._default_max_pages = 0
+        self.recovered: tuple[int, ...] = ()
+        try:
+            if readonly:
+                if not self.db_path.is_file():
+                    raise StoreError(f"{self.db_path}: no trial store here")
+                self._check_schema(self._reader())
+            else:
+                self._open_writer()
+        except BaseException:
+            self.close()
+            raise
+
+    @property
+    def db_path(self) -> Path:
+        return self.root / DB_NAME
+
+    @property
+    def frames_dir(self) -> Path:
+        return self.root / FRAMES_DIR
+
+    def __repr__(self) -> str:
+        mode = "readonly" if self.readonly else "writer"
+        return f"TrialStore({str(self.root)!r}, {mode}{', closed' if self._closed else ''})"
+
+    def __enter__(self) -> TrialStore:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ open / close
+
+    def _open_writer(self) -> None:
+        ensure_dir(self.root, self._ops)
+        ensure_dir(self.frames_dir, self._ops)
+        lock_path = self.root / LOCK_NAME
+        try:
+            self._lock_fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as err:
+            raise from_os_error(err, f"opening {lock_path}") from None
+        try:
+            fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise StoreLocked(
+                f"{self.root}: trial store is open for writing by another process"
+            ) from None
+        created = not self.db_path.exists()
+        try:
+            conn = sqlite3.connect(
+                self.db_path, isolation_level=None, check_same_thread=False, timeout=5.0
+            )
+        except sqlite3.Error as err:
+            raise from_sqlite_error(err, f"opening {self.db_path}") from None
+        self._writer = conn
+        try:
+            mode = conn.execute("PRAGMA journal_mode=WAL").fetchone()[0]
+            if str(mode).lower() != "wal":
+                raise StoreError(f"{self.db_path}: cannot use WAL journal (got {mode!r})")
+            conn.execute("PRAGMA synchronous=FULL")
+            conn.execute("PRAGMA foreign_keys=ON")
+            self._default_max_pages = int(conn.execute("PRAGMA max_page_count").fetchone()[0])
+        except sqlite3.Error as err:
+            raise from_sqlite_error(err, f"opening {self.db_path}") from None
+        if created:
+            try:
+                self._ops.fsync_dir(self.root)
+            except OSError as err:
+                raise from_os_error(err, f"syncing folder {self.root}") from None
+        with self._tx("creating the schema") as c:
+            version = int(c.execute("PRAGMA user_version").fetchone()[0])
+            if version == 0:
+                for stmt in _SCHEMA.split(";"):
+                    if stmt.strip():
+                        c.execute(stmt)
+                c.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
+                logger.info("%s: new trial store (schema %d)", self.root, SCHEMA_VERSION)
+            elif version != SCHEMA_VERSION:
+                raise StoreError(
+                    f"{self.db_path}: schema version {version}, this grainctl reads "
+                    f"{SCHEMA_VERSION}"
+                )
+        self.recovered = self._recover()
+
+    def _check_schema(self, conn: sqlite3.Connection) -> None:
+        try:
+            version = int(conn.execute("PRAGMA user_version").fetchone()[0])
+        except sqlite3.Error as err:
+            raise from_sqlite_error(err, f"opening {self.db_path}") from None
+        if version != SCHEMA_VERSION:
+            raise StoreError(
+                f"{self.db_path}: schema version {version}, this grainctl reads {SCHEMA_VERSION}"
+            )
+
+    def _recover(self) -> tuple[int, ...]:
+        now = time.time()
+        live = tuple(str(s) for s in LIVE)
+        marks = ",".join("?" * len(live))
+        with self._tx("marking unfinished trials interrupted") as c:
+            rows = c.execute(
+                f"SELECT id, status FROM trials WHERE status IN ({marks}) ORDER BY id", live
+            ).fetchall()
+            for trial_id, status in rows:
+                reason = (
+                    f"the process stopped while the trial was {status}; marked interrupted "
+                    f"when the store was next opened ({time.strftime('%Y-%m-%d %H:%M:%S')})"
+                )
+                c.execute(
+                    "UPDATE trials SET status = ?, success = NULL, reason = ?, "
+                    "ended_at = ? WHERE id = ?",
+                    (str(TrialStatus.INTERRUPTED), reason, now, trial_id),
+                )
+        for trial_id, status in rows:
+            logger.warning("trial %d was left %s: now interrupted", trial_id, status)
+        return tuple(int(r[0]) for r in rows)
+
+    def close(self) -> None:
+        """Close every connection and release the write lock. Safe to call twice."""
+        if self._closed:
+            return
+        self._closed = True
+        with self._readers_lock:
+            readers, self._readers = self._readers, []
+        for conn in readers:
+            try:
+                conn.close()
+            except sqlite3.Error as err:
+                logger.warning("closing a reader of %s: %s", self.db_path, err)
+        with self._wlock:
+            if self._writer is not None:
+                try:
+                    self._writer.close()
+                except sqlite3.Error as err:
+                    logger.warning("closing %s: %s", self.db_path, err)
+                self._writer = None
+        if self._lock_fd is not None:
+            os.close(self._lock_fd)
+            self._lock_fd = None
+
+    # ------------------------------------------------------------------ connections
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise StoreError(f"{self.root}: trial store is closed")
+
+    @contextmanager
+    def _tx(self, what: str) -> Iterator[sqlite3.Connection]:
+        """One write transaction (``BEGIN IMMEDIATE`` .. ``COMMIT``) under the writer lock."""
+        self._check_open()
+        if self.readonly or self._writer is None:
+            raise StoreReadOnly(f"{self.root}: trial store opened read-only; cannot {what}")
+        with self._wlock:
+            conn = self._writer
+            try:
+                conn.execute("BEGIN IMMEDIATE")
+                yield conn
+                conn.execute("COMMIT")
+            except sqlite3.Error as err:
+                self._rollback(conn)
+                raise from_sqlite_error(err, what) from None
+            except BaseException:
+                self._rollback(conn)
+                raise
+
+    def _rollback(self, conn: sqlite3.Connection) -> None:
+        if conn.in_transaction:
+            try:
+                conn.execute("ROLLBACK")
+            except sqlite3.Error as err:
+                logger.warning("rollback on %s failed: %s", self.db_path, err)
+
+    def _reader(self) -> sqlite3.Connection:
+        self._check_open()
+        conn: sqlite3.Connection | None = getattr(self._local, "conn", None)
+        if conn is not None:
+            return conn
+        uri = self.db_path.resolve().as_uri() + "?mode=ro"
+        try:
+            conn = sqlite3.connect(uri, uri=True, isolation_level=None, check_same_thread=False)
+            conn.execute("PRAGMA query_only=ON")
+        except sqlite3.Error as err:
+            raise from_sqlite_error(err, f"opening {self.db_path} for reading") from None
+        with self._readers_lock:
+            if self._closed:
+                conn.close()
+                raise StoreError(f"{self.root}: trial store is closed")
+            self._readers.append(conn)
+        self._local.conn = conn
+        return conn
+
+    @contextmanager
+    def _snapshot(self, what: str) -> Iterator[sqlite3.Connection]:
+        """A read transaction: every query inside sees the same committed state."""
+        conn = self._reader()
+        try:
+            conn.execute("BEGIN")
+            yield conn
+            conn.execute("COMMIT")
+        except sqlite3.Error as err:
+            self._rollback(conn)
+            raise from_sqlite_error(err, what) from None
+        except BaseException:
+            self._rollback(conn)
+            raise
+
+    # ------------------------------------------------------------------ writes
+
+    def create_trial(
+        self,
+        kind: str,
+        method: str,
+        *,
+        task: str | None = None,
+        config: Mapping[str, Any] | None = None,
+        targets: Any = None,
+        seed: int | None = None,
+        status: str = TrialStatus.RUNNING,
+    ) -> TrialRecord:
+        """Record a new trial as ``running`` (or ``pending``), committed before returning:
+        call this before any motion."""
+        try:
+            kind_v = TrialKind(kind)
+        except ValueError:
+            raise ValueError(f"kind must be one of {[str(k) for k in TrialKind]}") from None
+        st = TrialStatus(status)
+        if st not in (TrialStatus.PENDING, TrialStatus.RUNNING):
+            raise ValueError("status of a new trial must be pending or running")
+        if not method:
+            raise ValueError("method must not be empty")
+        if seed is not None and not isinstance(seed, (int, np.integer)):
+            raise ValueError("seed must be an integer or None")
+        now = time.time()
+        values = (
+            str(kind_v),
+            str(method),
+            task,
+            _dumps(dict(config or {})),
+            _dumps(targets if targets is not None else []),
+            None if seed is None else int(seed),
+            str(st),
+            now,
+            now if st is TrialStatus.RUNNING else None,
+        )
+        with self._tx("recording a new trial") as c:
+            cur = c.execute(
+                "INSERT INTO trials (kind, method, task, config, targets, seed, status, "
+                "created_at, started_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                values,
+            )
+            trial_id = int(cur.lastrowid or 0)
+            record = self._get_trial(c, trial_id)
+        logger.info("trial %d recorded (%s, %s, %s)", trial_id, kind_v, method, st)
+        return record
+
+    def set_status(
+        self,
+        trial_id: int,
+        status: str,
+        *,
+        success: bool | None = None,
+        reason: str | None = None,
+    ) -> TrialRecord:
+        """Move a trial along its life cycle; ``success`` is required for ``completed`` and
+        refused otherwise. Terminal statuses are final (:class:`IllegalTransition`)."""
+        new = TrialStatus(status)
+        if new is TrialStatus.COMPLETED and not isinstance(success, bool):
+            raise ValueError("success must be True or False when a trial is completed")
+        if new is not TrialStatus.COMPLETED and success is not None:
+            raise ValueError("success is only given when a trial is completed")
+        now = time.time()
+        with self._tx(f"setting trial {trial_id} {new}") as c:
+            row = c.execute(
+                "SELECT status, started_at FROM trials WHERE id = ?", (trial_id,)
+            ).fetchone()
+            if row is None:
+                raise TrialNotFound(f"trial {trial_id} not found")
+            old = TrialStatus(row[0])
+            if not allowed(old, new):
+                final = " (terminal)" if old in TERMINAL else ""
+                raise IllegalTransition(f"trial {trial_id} is {old}{final}; it cannot become {new}")
+            c.execute(
+                "UPDATE trials SET status = ?, success = ?, reason = COALESCE(?, reason), "
+                "started_at = COALESCE(started_at, ?), ended_at = ? WHERE id = ?",
+                (
+                    str(new),
+                    None if success is None else int(success),
+                    reason,
+                    now if new is TrialStatus.RUNNING else None,
+                    now if new in TERMINAL else None,
+                    trial_id,
+                ),
+            )
+            record = self._get_trial(c, trial_id)
+        logger.info("trial %d: %s -> %s", trial_id, old, new)
+        return record
+
+    def add_step(
+        self,
+        trial_id: int,
+        frame: DepthLike | np.ndarray | None,
+        *,
+        action_index: int | None,
+        action_pos_mm: tuple[float, float] | None = None,
+        obstacles_before: Sequence[Any] = (),
+        obstacles_after: Sequence[Any] = (),
+        predictions: Any = None,
+        ground_truth: Any = None,
+        started_at: float | None = None,
+        ended_at: float | None = None,
+        depth_scale_m: float | None = None,
+    ) -> StepRecord:
+        """Record the next step of a running trial; durable when it returns.
+
+        ``frame`` is the depth observed before the action: a camera frame (converted to mm
+        with its own depth scale), an ``(H, W)`` array in units of ``depth_scale_m``
+        (default mm), or None when there is no frame. ``action_index`` is None for an
+        observation without excavation. Obstacles are ``ObstaclePos`` or
+        ``{id, x_cm, y_cm}``. The step index is the trial's next one (0, 1, ...).
+        If this raises, nothing of the step was committed and it can be retried.
+        """
+        if action_index is not None and (
+            not isinstance(action_index, (int, np.integer)) or action_index < 0
+        ):
+            raise ValueError("action_index must be an integer >= 0 or None")
+        pos: tuple[float, float] | None = None
+        if action_pos_mm is not None:
+            pos = (float(action_pos_mm[0]), float(action_pos_mm[1]))
+            if not all(math.isfinite(v) for v in pos):
+                raise ValueError("action_pos_mm must be finite")
+        before = _dumps(_obstacles(obstacles_before))
+        after = _dumps(_obstacles(obstacles_after))
+        preds = _dumps(predictions)
+        truth = _dumps(ground_truth)
+        png = encode_png(to_mm(frame, depth_scale_m)) if frame is not None else None
+        now = time.time()
+        with self._tx(f"recording a step of trial {trial_id}") as c:
+            row = c.execute("SELECT status FROM trials WHERE id = ?", (trial_id,)).fetchone()
+            if row is None:
+                raise TrialNotFound(f"trial {trial_id} not found")
+            if row[0] != TrialStatus.RUNNING:
+                raise IllegalTransition(f"trial {trial_id} is {row[0]}; steps need running")
+            index = int(
+                c.execute(
+                    "SELECT COALESCE(MAX(idx) + 1, 0) FROM steps WHERE trial_id = ?", (trial_id,)
+                ).fetchone()[0]
+            )
+            rel: str | None = None
+            digest: str | None = None
+            if png is not None:
+                rel = f"{FRAMES_DIR}/{trial_id}/{index}.png"
+                path = self.root / rel
+                ensure_dir(path.parent, self._ops)
+                write_atomic(path, png, self._ops)
+                digest = sha256(png)
+            c.execute(
+                f"INSERT INTO steps ({_STEP_COLS}) VALUES "
+                "(?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (
+                    trial_id,
+                    index,
+                    started_at,
+                    ended_at,
+                    now,
+                    None if action_index is None else int(action_index),
+                    None if pos is None else pos[0],
+                    None if pos is None else pos[1],
+                    before,
+                    after,
+                    preds,
+                    rel,
+                    digest,
+                    truth,
+                ),
+            )
+            record = self._get_step(c, trial_id, index)
+        logger.debug("trial %d step %d recorded", trial_id, index)
+        return record
+
+    def inject_fault(self, fault: Fault | None) -> None:
+        """Test hook: make the disk under the store ``"full"`` (frame writes fail with
+        ENOSPC, the database cannot grow) or ``"readonly"`` (every write fails), or clear
+        it (None). Status updates still fit on a full disk, as they rewrite existing pages."""
+        if fault not in (None, "full", "readonly"):
+            raise ValueError("fault must be 'full', 'readonly' or None")
+        with self._wlock:
+            self._check_open()
+            conn = self._writer
+            if conn is None:
+                raise StoreReadOnly(f"{self.root}: trial store opened read-only")
+            self._ops.inject({"full": errno.ENOSPC, "readonly": errno.EROFS, None: None}[fault])
+            pages = self._default_max_pages
+            if fault == "full":
+                pages = int(conn.execute("PRAGMA page_count").fetchone()[0])
+            conn.execute(f"PRAGMA max_page_count={pages}")
+            conn.execute(f"PRAGMA query_only={'ON' if fault == 'readonly' else 'OFF'}")
+        logger.warning("store fault injected: %s", fault)
+
+    # ------------------------------------------------------------------ reads
+
+    def _get_trial(self, conn: sqlite3.Connection, trial_id: int) -> TrialRecord:
+        row = conn.execute(f"SELECT {_TRIAL_COLS} FROM trials WHERE id = ?", (trial_id,)).fetchone()
+        if row is None:
+            raise TrialNotFound(f"trial {trial_id} not found")
+        return _trial_from_row(row)
+
+    def _get_step(self, conn: sqlite3.Connection, trial_id: int, index: int) -> StepRecord:
+        row = conn.execute(
+            f"SELECT {_STEP_COLS} FROM steps WHERE trial_id = ? AND idx = ?", (trial_id, index)
+        ).fetchone()
+        if row is None:
+            raise StoreError(f"trial {trial_id} has no step {index}")
+        return _step_from_row(row)
+
+    def get_trial(self, trial_id: int) -> TrialRecord:
+        with self._snapshot(f"reading trial {trial_id}") as c:
+            return self._get_trial(c, trial_id)
+
+    def list_trials(
+        self, offset: int = 0, limit: int = 50, status: str | None = None
+    ) -> list[TrialRecord]:
+        """Trials newest first, ``limit`` of them from ``offset``, optionally of one status."""
+        if offset < 0:
+            raise ValueError("offset must be >= 0")
+        if limit < 0:
+            raise ValueError("limit must be >= 0")
+        where, args = "", cast(tuple[Any, ...], ())
+        if status is not None:
+            where, args = "WHERE status = ?", (str(TrialStatus(status)),)
+        with self._snapshot("listing trials") as c:
+            rows = c.execute(
+                f"SELECT {_TRIAL_COLS} FROM trials {where} ORDER BY id DESC LIMIT ? OFFSET ?",
+                (*args, limit, offset),
+            ).fetchall()
+        return [_trial_from_row(r) for r in rows]
+
+    def count_trials(self, status: str | None = None) -> int:
+        where, args = "", cast(tuple[Any, ...], ())
+        if status is not None:
+            where, args = "WHERE status = ?", (str(TrialStatus(status)),)
+        with self._snapshot("counting trials") as c:
+            return int(c.execute(f"SELECT COUNT(*) FROM trials {where}", args).fetchone()[0])
+
+    def steps(self, trial_id: int) -> list[StepRecord]:
+        """Every committed step of a trial, by index."""
+        with self._snapshot(f"reading the steps of trial {trial_id}") as c:
+            self._get_trial(c, trial_id)
+            rows = c.execute(
+                f"SELECT {_STEP_COLS} FROM steps WHERE trial_id = ? ORDER BY idx", (trial_id,)
+            ).fetchall()
+        return [_step_from_row(r) for r in rows]
+
+    def step(self, trial_id: int, index: int) -> StepRecord:
+        with self._snapshot(f"reading trial {trial_id} step {index}") as c:
+            return self._get_step(c, trial_id, index)
+
+    def frame_file(self, step: StepRecord) -> Path:
+        if step.frame_path is None:
+            raise StoreError(f"trial {step.trial_id} step {step.index} has no frame")
+        path = (self.root / step.frame_path).resolve()
+        if not path.is_relative_to(self.root.resolve()):
+            raise StoreError(f"trial {step.trial_id} step {step.index}: frame path outside store")
+        return path
+
+    def load_frame(self, step: StepRecord) -> np.ndarray:
+        """The step's raw depth, ``(H, W)`` uint16 mm (0 = no depth), checksum verified."""
+        return read_frame(self.frame_file(step), step.frame_sha256)
+
+    def check_integrity(self, decode: bool = True) -> IntegrityReport:
+        """Check the database and every committed step's frame (present, and with
+        ``decode``, matching its checksum and decoding); list orphan and partial files.
+        Reports only: nothing is repaired or deleted."""
+        self._check_open()
+        frames: set[str] = set()
+        partial: list[str] = []
+        if self.frames_dir.is_dir():
+            for dirpath, _dirs, files in os.walk(self.frames_dir):
+                for name in files:
+                    rel = (Path(dirpath) / name).relative_to(self.root).as_posix()
+                    if name.endswith(TEMP_SUFFIX):
+                        partial.append(rel)
+                    else:
+                        frames.add(rel)
+        with self._snapshot("checking integrity") as c:
+            sqlite_msgs = [str(r[0]) for r in c.execute("PRAGMA integrity_check").fetchall()]
+            sqlite_msgs = [m for m in sqlite_msgs if m != "ok"]
+            sqlite_msgs += [
+                f"step of missing trial {r[2]} in table {r[0]}"
+                for r in c.execute("PRAGMA foreign_key_check").fetchall()
+            ]
+            n_trials = int(c.execute("SELECT COUNT(*) FROM trials").fetchone()[0])
+            rows = c.execute(
+                "SELECT trial_id, idx, frame_path, frame_sha256 FROM steps ORDER BY trial_id, idx"
+            ).fetchall()
+        missing: list[str] = []
+        bad: list[str] = []
+        referenced: set[str] = set()
+        checked = 0
+        for trial_id, idx, rel, digest in rows:
+            if rel is None:
+                continue
+            referenced.add(rel)
+            where = f"trial {trial_id} step {idx}: {rel}"
+            path = self.root / rel
+            if not path.is_file():
+                missing.append(where)
+                continue
+            if decode:
+                checked += 1
+                try:
+                    read_frame(path, digest)
+                except StoreError as err:
+                    bad.append(f"{where}: {err}")
+        report = IntegrityReport(
+            root=str(self.root),
+            n_trials=n_trials,
+            n_steps=len(rows),
+            n_frames_checked=checked,
+            sqlite=tuple(sqlite_msgs),
+            missing_frames=tuple(missing),
+            bad_frames=tuple(bad),
+            orphan_frames=tuple(sorted(frames - referenced)),
+            partial_files=tuple(sorted(partial)),
+        )
+        for line in report.problems:
+            logger.error("%s: %s", self.root, line)
+        for line in report.warnings:
+            logger.warning("%s: %s", self.root, line)
+        return report
