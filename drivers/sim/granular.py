@@ -1,0 +1,929 @@
+"""The simulated granular slope: avalanche physics behind the simulated rig.
+
+Model
+-----
+The tank (60 x 60 cm of 6 mm BBs, tilted by ``tilt_deg`` about the across-slope
+axis) is a height field ``h[v, u]`` on a 2.5 mm grid: the grain surface along the
+tank's normal, relative to the prepared (smoothed) surface plane. Frame: ``u``
+across the slope (0-60 cm, left to right as the camera sees it), ``v`` downhill
+(0-60 cm), origin at the uphill-left corner.
+
+Stability is judged in the gravity frame. For two neighbouring cells the surface
+between them makes an angle with the horizontal; going downhill that angle is
+``tilt + atan(drop / dx)``, going uphill ``atan(rise / dx) - tilt``, across the slope
+the steepest descent combines the sideways drop with the tilt. Each cell carries
+its own angles (a critical-slope cellular model, Bak, Tang & Wiesenfeld 1987;
+Kadanoff et al. 1989), drawn per trial around the material's angle of repose as a
+spatially correlated random field (``repose_std_deg``, ``repose_corr_cm``): this is
+what makes outcomes vary from trial to trial as real ones do. Converted to height
+differences per edge these criteria are exact and linear in ``h``, so relaxation is a
+threshold rule on the tank-frame heights:
+
+- an edge *starts* to flow when its drop exceeds the cell's start angle
+  (``repose_deg + hysteresis_deg``) and then relaxes to the stop angle
+  (``repose_deg``): the pair of cells exchanges half the excess over the stop angle.
+  The start/stop hysteresis is the one Daerr & Douady (1999) measured on inclined
+  granular layers; with it a disturbed region flows down to the stop angle and
+  steepens its upslope edge, so the failure retreats upslope (their "type B",
+  retrogressive avalanches) for as far as the margin between stop angle and tilt
+  allows.
+- Exchanges are antisymmetric, so the grain volume is conserved to float rounding
+  (tank walls are closed boundaries).
+
+Relaxation runs until no edge exceeds its start angle. Red-black sweeps over pairs
+of cells are vectorised with numpy and confined to the bounding box of what moved
+in the previous sweep; long-range transport (a failure retreating 20 cm upslope
+moves its grains through ~80 cells) is accelerated by a geometric multigrid
+V-cycle: after a few sweeps on the 2.5 mm grid the heights are averaged onto 5 mm,
+1 cm and 2 cm grids (their angles are the weakest of each block, so a coarse
+level never holds what a fine level would release), relaxed there, and the coarse
+changes are interpolated back (mass exactly preserved) before the fine grid
+finishes. numpy, not torch: the work is many small array operations on views
+(strided red-black halves of a window of a few thousand cells), where numpy's
+per-call overhead is several times lower than torch's on CPU.
+
+The leg
+-------
+A C-shaped leg (``leg_width_cm`` wide along its axis, tip radius ``leg_reach_cm``)
+turns about an axis parallel to ``u`` at ``leg_axis_height_cm`` above the prepared
+surface, so its tip sweeps a circle in the v-z plane. Positive rotation
+(``turn_leg`` with ``delta_rev > 0``, ``excavate_at(direction=+1)``) moves the tip
+downhill (+v) when it is at the bottom: material is thrown downhill; negative
+rotation throws it uphill. The leg is parked pointing up (angle 0) and digs when its
+tip passes the bottom (half a revolution); everything under the swept circle is
+removed: ``throw_fraction`` of it lands ``throw_cm`` beyond the end of the sweep in
+the rotation direction (jittered per dig), the rest is pushed into a heap just past
+the sweep. The avalanche that follows is the world's reaction. ``turn_leg`` fed one
+revolution in small deltas digs exactly once, at the same instant of the
+revolution, so it produces the same physics as ``excavate_at``.
+
+Obstacles
+---------
+Rigid bodies resting on the grains (kinds and sizes in
+:mod:`drivers.sim.obstacles`). During an avalanche the net grain flux through each
+cell is accumulated; an obstacle is carried by the mean flux under its footprint
+divided by the flowing-layer depth (``flow_depth_cm``: surface grains move by the
+transported volume per unit width over the thickness that carries it), scaled by
+``mass_rel ** -mass_exponent`` (heavier ones drag more on the bed and move less).
+Afterwards it slides downhill while the plane fitted to the grains under its
+footprint is steeper than its friction angle, contacts are resolved (never two
+obstacles overlapping, never through a wall), and it rests on the grains beneath
+its footprint, sunk by ``sink_cm * mass_rel``. An obstacle caught in the leg's sweep is
+pushed out ahead of it. Obstacles hide the grains under them from the camera; they
+do not dam the grain flow (a limit of the model).
+
+Limits
+------
+A height field: no overhangs, no grain inertia beyond the start/stop hysteresis,
+no compaction, no rotation of obstacles, no obstacle pushed by a heap of grains
+piling against it, avalanches happen instantly (no time scale: the world is
+settled whenever it is looked at). At tilts above the loose repose angle the
+hand-smoothed surface is held only by compaction; the model keeps it marginally
+stable, its angles no less than ``tilt + min_margin_deg``. See docs/SIMULATION.md.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from drivers.sim.obstacles import KINDS, Obstacle, ObstaclePose, resolve_contacts, shape_of
+from drivers.sim.render import DepthRenderer, RenderConfig
+from drivers.sim.world import DepthCameraModel
+
+logger = logging.getLogger(__name__)
+
+Box = tuple[int, int, int, int]  # rows i0:i1, columns j0:j1 (half-open)
+_ZERO = np.float32(0.0)
+_HALF = np.float32(0.5)
+_COLOURS = 2  # interleaved classes of v-edges per sweep
+_BAND_GAP = 1000  # quiet rows that separate two active bands
+
+
+@dataclass(frozen=True)
+class GranularConfig:
+    """Every physical parameter of the simulated slope (lengths in cm, angles in degrees)."""
+
+    tilt_deg: float = 18.0
+    tank_cm: float = 60.0  # square tank side
+    cell_cm: float = 0.25  # height-field resolution
+    bed_depth_cm: float = 15.0  # grains under the prepared surface
+    bulk_density_g_cm3: float = 0.72  # 6 mm plastic BBs, random packing
+    repose_deg: float = 19.0  # stop angle (mean)
+    hysteresis_deg: float = 1.0  # start angle minus stop angle
+    repose_std_deg: float = 0.5  # per-cell spread of the angles
+    repose_corr_cm: float = 1.0  # correlation length of that spread
+    min_margin_deg: float = 0.5  # angles never below tilt + this
+    roughness_mm: float = 1.0  # RMS roughness of the hand-smoothed surface
+    roughness_corr_cm: float = 3.0
+    leg_reach_cm: float = 6.0  # tip radius of the swept circle (the C's diameter)
+    leg_width_cm: float = 2.0
+    leg_axis_height_cm: float = 1.0  # above the prepared surface
+    throw_fraction: float = 0.5  # of the swept grains, thrown; the rest pushed into a heap
+    throw_cm: float = 3.0  # landing point beyond the end of the sweep
+    throw_spread_cm: float = 1.5
+    throw_jitter: float = 0.3  # relative per-dig randomness of the throw distance
+    flow_depth_cm: float = 0.6  # flowing layer that carries obstacles
+    carry_threshold_cm2: float = 0.4  # grain transport an obstacle resists before moving
+    mass_exponent: float = 0.7  # obstacle mobility = mass_rel ** -mass_exponent
+    obstacle_friction_deg: float = 26.0  # PLA on BBs
+    sink_cm: float = 0.1  # hemisphere's sinking into the bed, scaled by its mass
+    gantry_origin_cm: tuple[float, float] = (0.0, 0.0)  # slope (u, v) of gantry (0, 0) mm
+    gantry_leg_nodes: tuple[int, ...] = (0,)  # CAN node ids of legs on the carriage
+    fixed_leg_nodes: tuple[int, ...] = ()  # legs at fixed slope positions (quadruped)
+    fixed_leg_u_cm: tuple[float, ...] = ()
+    fixed_leg_v_cm: tuple[float, ...] = ()
+    multigrid_levels: int = 5
+    presmooth_sweeps: int = 20
+    postsmooth_sweeps: int = 40  # then another V-cycle if the fine grid still moves
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.tilt_deg <= 35.0:
+            raise ValueError("tilt_deg must be within 0-35")
+        if not 10.0 <= self.tank_cm <= 200.0:
+            raise ValueError("tank_cm must be within 10-200")
+        if not 0.05 <= self.cell_cm <= 0.25:
+            raise ValueError("cell_cm must be within 0.05-0.25 (2.5 mm or finer)")
+        n = self.tank_cm / self.cell_cm
+        if abs(n - round(n)) > 1e-6:
+            raise ValueError("cell_cm must divide tank_cm")
+        if round(n) % (1 << (self.multigrid_levels - 1)) != 0:
+            raise ValueError("multigrid_levels: tank_cm / cell_cm must divide by 2**(levels-1)")
+        if not 1 <= self.multigrid_levels <= 6:
+            raise ValueError("multigrid_levels must be within 1-6")
+        if not 1 <= self.presmooth_sweeps <= 1000:
+            raise ValueError("presmooth_sweeps must be within 1-1000")
+        if not 1 <= self.postsmooth_sweeps <= 100000:
+            raise ValueError("postsmooth_sweeps must be within 1-100000")
+        if self.bed_depth_cm <= 0.0:
+            raise ValueError("bed_depth_cm must be > 0")
+        if self.bulk_density_g_cm3 <= 0.0:
+            raise ValueError("bulk_density_g_cm3 must be > 0")
+        if not 5.0 <= self.repose_deg <= 45.0:
+            raise ValueError("repose_deg must be within 5-45")
+        if not 0.0 <= self.hysteresis_deg <= 10.0:
+            raise ValueError("hysteresis_deg must be within 0-10")
+        if not 0.0 <= self.repose_std_deg <= 5.0:
+            raise ValueError("repose_std_deg must be within 0-5")
+        if self.repose_corr_cm < 0.0:
+            raise ValueError("repose_corr_cm must be >= 0")
+        if not 0.05 <= self.min_margin_deg <= 10.0:
+            raise ValueError("min_margin_deg must be within 0.05-10")
+        if self.tilt_deg + self.min_margin_deg + self.hysteresis_deg >= 60.0:
+            raise ValueError("tilt_deg + min_margin_deg + hysteresis_deg must stay below 60")
+        if not 0.0 <= self.roughness_mm <= 10.0:
+            raise ValueError("roughness_mm must be within 0-10")
+        if self.roughness_corr_cm <= 0.0:
+            raise ValueError("roughness_corr_cm must be > 0")
+        if not 0.5 <= self.leg_reach_cm <= 15.0:
+            raise ValueError("leg_reach_cm must be within 0.5-15")
+        if not 0.25 <= self.leg_width_cm <= 10.0:
+            raise ValueError("leg_width_cm must be within 0.25-10")
+        if not 0.0 <= self.leg_axis_height_cm < self.leg_reach_cm:
+            raise ValueError("leg_axis_height_cm must be >= 0 and below leg_reach_cm")
+        if not 0.0 <= self.throw_fraction <= 1.0:
+            raise ValueError("throw_fraction must be within 0-1")
+        if self.throw_cm < 0.0:
+            raise ValueError("throw_cm must be >= 0")
+        if self.throw_spread_cm <= 0.0:
+            raise ValueError("throw_spread_cm must be > 0")
+        if not 0.0 <= self.throw_jitter <= 1.0:
+            raise ValueError("throw_jitter must be within 0-1")
+        if self.flow_depth_cm <= 0.0:
+            raise ValueError("flow_depth_cm must be > 0")
+        if self.carry_threshold_cm2 < 0.0:
+            raise ValueError("carry_threshold_cm2 must be >= 0")
+        if not 0.0 <= self.mass_exponent <= 3.0:
+            raise ValueError("mass_exponent must be within 0-3")
+        if not 0.0 < self.obstacle_friction_deg < 80.0:
+            raise ValueError("obstacle_friction_deg must be within 0-80")
+        if not 0.0 <= self.sink_cm <= 2.0:
+            raise ValueError("sink_cm must be within 0-2")
+        if not len(self.fixed_leg_nodes) == len(self.fixed_leg_u_cm) == len(self.fixed_leg_v_cm):
+            raise ValueError("fixed_leg_nodes, fixed_leg_u_cm and fixed_leg_v_cm must pair up")
+        nodes = list(self.gantry_leg_nodes) + list(self.fixed_leg_nodes)
+        if len(set(nodes)) != len(nodes):
+            raise ValueError("gantry_leg_nodes and fixed_leg_nodes must not repeat a node id")
+        if any(not 0 <= n_ <= 63 for n_ in nodes):
+            raise ValueError("gantry_leg_nodes and fixed_leg_nodes must be CAN node ids 0-63")
+        for u, v in zip(self.fixed_leg_u_cm, self.fixed_leg_v_cm, strict=True):
+            if not (0.0 <= u <= self.tank_cm and 0.0 <= v <= self.tank_cm):
+                raise ValueError("fixed_leg_u_cm/fixed_leg_v_cm must lie inside the tank")
+
+    @property
+    def cells(self) -> int:
+        return round(self.tank_cm / self.cell_cm)
+
+    def stop_angle_deg(self) -> float:
+        """Mean stop angle in effect at this tilt (never below ``tilt + min_margin``)."""
+        return max(self.repose_deg, self.tilt_deg + self.min_margin_deg)
+
+
+@dataclass(frozen=True)
+class DigReport:
+    """What one excavation did."""
+
+    u_cm: float
+    v_cm: float
+    direction: int
+    removed_cm3: float  # grains the leg swept out
+    moved_cm3: float  # grain volume that changed place in the avalanche (half the |dh| sum)
+    sweeps: tuple[int, ...]  # relaxation sweeps per multigrid visit
+
+
+# --- relaxation engine ---------------------------------------------------------------
+
+
+class _Level:
+    """One grid of the multigrid: edge thresholds (cm of height per edge) and fluxes."""
+
+    def __init__(self, phi_stop: np.ndarray, hyst: float, tilt: float, dx: float) -> None:
+        self.n = phi_stop.shape[0]
+        self.dx = dx
+        ps = phi_stop + hyst
+        pd = phi_stop
+        t2 = math.tan(tilt) ** 2
+        lat = dx / math.cos(tilt)
+        # source cell -> downhill neighbour, -> uphill neighbour, -> sideways neighbour
+        f32 = np.float32
+        self.dn_s = (dx * np.tan(ps - tilt)).astype(f32)
+        self.dn_d = (dx * np.tan(pd - tilt)).astype(f32)
+        self.up_s = (-dx * np.tan(ps + tilt)).astype(f32)  # negated: compared with d < up_s
+        self.up_d = (dx * np.tan(pd + tilt)).astype(f32)
+        self.lat_s = (lat * np.sqrt(np.maximum(np.tan(ps) ** 2 - t2, 0.0))).astype(f32)
+        self.lat_d = (lat * np.sqrt(np.maximum(np.tan(pd) ** 2 - t2, 0.0))).astype(f32)
+        self.lat_sn = -self.lat_s
+        # net flux (cm of this level's cell height) through v-edges and u-edges
+        self.qv = np.zeros((self.n - 1, self.n), f32)
+        self.qu = np.zeros((self.n, self.n - 1), f32)
+
+    def relax(self, h: np.ndarray, box: Box, max_sweeps: int) -> tuple[int, Box]:
+        """Red-black pair exchanges inside ``box`` until nothing moves or ``max_sweeps``.
+
+        After each sweep the work is confined to the bands of rows that moved (each
+        with its own column range), so separate fronts of one avalanche are not
+        relaxed as one large rectangle. Returns the sweeps done and the box still
+        worth relaxing (empty when settled).
+        """
+        boxes = [box] if box[1] > box[0] and box[3] > box[2] else []
+        sweeps = 0
+        while sweeps < max_sweeps and boxes:
+            found: list[Box] = []
+            for b in boxes:
+                found.extend(self._sweep(h, b, sweeps % 2 == 0))
+            sweeps += 1
+            boxes = _merge(found)
+        if not boxes:
+            return sweeps, (0, 0, 0, 0)
+        return sweeps, (
+            min(b[0] for b in boxes),
+            max(b[1] for b in boxes),
+            min(b[2] for b in boxes),
+            max(b[3] for b in boxes),
+        )
+
+    def _sweep(self, h: np.ndarray, box: Box, forward: bool) -> list[Box]:
+        """One red-black sweep over ``box``; the dilated boxes of the row bands that moved."""
+        n = self.n
+        i0, i1, j0, j1 = box
+        sub = h[i0:i1, j0:j1]
+        prev = sub.copy()
+        cs = slice(j0, j1)
+        # v-edges in _COLOURS interleaved classes, visited in one direction per sweep so
+        # that a grain packet (downhill) or a failure front (uphill) crosses several
+        # cells in one sweep
+        order = range(_COLOURS) if forward else range(_COLOURS - 1, -1, -1)
+        for p in order:
+            m = (i1 - i0 - p - 1 + _COLOURS - 1) // _COLOURS
+            if m <= 0:
+                continue
+            top = i0 + p + _COLOURS * (m - 1)
+            ra = slice(i0 + p, top + 1, _COLOURS)
+            rb = slice(i0 + p + 1, top + 2, _COLOURS)
+            a = h[ra, cs]
+            b = h[rb, cs]
+            d = a - b
+            f = np.where(d > self.dn_s[ra, cs], d - self.dn_d[ra, cs], _ZERO)
+            f += np.where(d < self.up_s[rb, cs], d + self.up_d[rb, cs], _ZERO)
+            f *= _HALF
+            a -= f
+            b += f
+            self.qv[ra, cs] += f
+        rs = slice(i0, i1)
+        for p in (0, 1) if forward else (1, 0):
+            m = (j1 - j0 - p) // 2
+            if m <= 0:
+                continue
+            ca = slice(j0 + p, j0 + p + 2 * m, 2)
+            cb = slice(j0 + p + 1, j0 + p + 2 * m + 1, 2)
+            a = h[rs, ca]
+            b = h[rs, cb]
+            d = a - b
+            f = np.where(d > self.lat_s[rs, ca], d - self.lat_d[rs, ca], _ZERO)
+            f += np.where(d < self.lat_sn[rs, cb], d + self.lat_d[rs, cb], _ZERO)
+            f *= _HALF
+            a -= f
+            b += f
+            self.qu[rs, ca] += f
+        ch = sub != prev
+        rows = np.flatnonzero(ch.any(axis=1))
+        if rows.size == 0:
+            return []
+        # split the moved rows into bands separated by gaps of quiet rows
+        gaps = np.flatnonzero(np.diff(rows) > _BAND_GAP)
+        starts = np.concatenate(([0], gaps + 1))
+        ends = np.concatenate((gaps, [rows.size - 1]))
+        out = []
+        for a_, b_ in zip(starts, ends, strict=True):
+            r0, r1 = int(rows[a_]), int(rows[b_])
+            cols = np.flatnonzero(ch[r0 : r1 + 1].any(axis=0))
+            out.append(
+                (
+                    max(i0 + r0 - 2, 0),
+                    min(i0 + r1 + 3, n),
+                    max(j0 + int(cols[0]) - 2, 0),
+                    min(j0 + int(cols[-1]) + 3, n),
+                )
+            )
+        return out
+
+    def transport(self) -> tuple[np.ndarray, np.ndarray]:
+        """Net transported volume per unit width at cell centres (cm^2): (along u, along v)."""
+        tv = np.zeros((self.n, self.n), np.float32)
+        tv[:-1] += self.qv
+        tv[1:] += self.qv
+        tu = np.zeros((self.n, self.n), np.float32)
+        tu[:, :-1] += self.qu
+        tu[:, 1:] += self.qu
+        k = 0.5 * self.dx
+        return tu * k, tv * k
+
+    def clear_flux(self) -> None:
+        self.qv.fill(0.0)
+        self.qu.fill(0.0)
+
+
+def _merge(boxes: list[Box]) -> list[Box]:
+    """Union boxes that overlap (so no cell is swept twice in one sweep)."""
+    if len(boxes) < 2:
+        return boxes
+    boxes = sorted(boxes)
+    out = [boxes[0]]
+    for b in boxes[1:]:
+        a = out[-1]
+        if b[0] < a[1] and b[2] < a[3] and a[2] < b[3]:
+            out[-1] = (a[0], max(a[1], b[1]), min(a[2], b[2]), max(a[3], b[3]))
+        else:
+            out.append(b)
+    # a merge can create new overlaps with earlier boxes; repeat until stable
+    return out if len(out) == len(boxes) else _merge(out)
+
+
+def _restrict(a: np.ndarray) -> np.ndarray:
+    n, m = a.shape[0] // 2, a.shape[1] // 2
+    return a.reshape(n, 2, m, 2).mean(axis=(1, 3))
+
+
+def _restrict_angles(a: np.ndarray) -> np.ndarray:
+    """Coarse-cell angles: halfway between the mean and the weakest of each 2x2 block."""
+    n, m = a.shape[0] // 2, a.shape[1] // 2
+    b = a.reshape(n, 2, m, 2)
+    return 0.5 * (b.mean(axis=(1, 3)) + b.min(axis=(1, 3)))
+
+
+class _Relaxer:
+    """Multigrid V-cycle over :class:`_Level` grids (finest first)."""
+
+    MAX_SWEEPS = 20000
+    MAX_CYCLES = 50
+
+    def __init__(self, phi_stop: np.ndarray, hyst: float, tilt: float, dx: float, cfg: GranularConfig):
+        self.levels: list[_Level] = []
+        p = phi_stop
+        for k in range(cfg.multigrid_levels):
+            if k:
+                p = _restrict_angles(p)
+            self.levels.append(_Level(p, hyst, tilt, dx * (1 << k)))
+        self.pre = cfg.presmooth_sweeps
+        self.post = cfg.postsmooth_sweeps
+
+    def relax(self, h: np.ndarray, box: Box) -> tuple[int, ...]:
+        """Relax ``h`` in place starting from ``box``; sweeps per level visit."""
+        sweeps: list[int] = []
+        for _ in range(self.MAX_CYCLES):
+            box, done = self._vcycle(0, h, box, sweeps)
+            if done:
+                break
+        return tuple(sweeps)
+
+    def _vcycle(self, k: int, h: np.ndarray, box: Box, sweeps: list[int]) -> tuple[Box, bool]:
+        """One V-cycle from level ``k`` down; returns the final box and whether it converged."""
+        lev = self.levels[k]
+        cap = self.MAX_SWEEPS if k else self.post
+        if k == len(self.levels) - 1:
+            n_sw, box = lev.relax(h, box, self.MAX_SWEEPS)
+            sweeps.append(n_sw)
+            return box, True
+        n_sw, pbox = lev.relax(h, box, self.pre)
+        sweeps.append(n_sw)
+        if n_sw < self.pre:  # settled without help from coarser grids
+            return pbox, True
+        hc = _restrict(h)
+        before = hc.copy()
+        nc = lev.n // 2
+        cbox = (
+            max(box[0] // 2 - 2, 0),
+            min(box[1] // 2 + 3, nc),
+            max(box[2] // 2 - 2, 0),
+            min(box[3] // 2 + 3, nc),
+        )
+        self._vcycle(k + 1, hc, cbox, sweeps)
+        delta = hc - before
+        ch = delta != 0.0
+        rows = np.flatnonzero(ch.any(axis=1))
+        if rows.size:
+            cols = np.flatnonzero(ch.any(axis=0))
+            r0, r1 = max(int(rows[0]) - 1, 0), min(int(rows[-1]) + 2, nc)
+            c0, c1 = max(int(cols[0]) - 1, 0), min(int(cols[-1]) + 2, nc)
+            d = np.ascontiguousarray(delta[r0:r1, c0:c1])
+            # cell-centred bilinear 2x interpolation with clamped borders keeps the sum
+            up = cv2.resize(d, (2 * d.shape[1], 2 * d.shape[0]), interpolation=cv2.INTER_LINEAR)
+            up[0, 0] += 4.0 * d.sum(dtype=np.float64) - up.sum(dtype=np.float64)
+            h[2 * r0 : 2 * r1, 2 * c0 : 2 * c1] += up
+            box = (min(box[0], 2 * r0), max(box[1], 2 * r1), min(box[2], 2 * c0), max(box[3], 2 * c1))
+        n_sw, box = lev.relax(h, box, cap)
+        sweeps.append(n_sw)
+        return box, n_sw < cap
+
+    def transport(self) -> tuple[np.ndarray, np.ndarray]:
+        """Net transport (cm^2 per unit width) on the finest grid, summed over levels."""
+        tu, tv = self.levels[0].transport()
+        for k, lev in enumerate(self.levels[1:], start=1):
+            cu, cv = lev.transport()
+            rep = 1 << k
+            tu += np.repeat(np.repeat(cu, rep, axis=0), rep, axis=1)
+            tv += np.repeat(np.repeat(cv, rep, axis=0), rep, axis=1)
+        return tu, tv
+
+    def clear_flux(self) -> None:
+        for lev in self.levels:
+            lev.clear_flux()
+
+
+# --- the world -----------------------------------------------------------------------
+
+_PAD_CM = 10.0  # scene margin around the tank (the gantry arm reaches past it)
+_ARM_CM = 9.0  # top of the gantry arm above the prepared surface
+_LEG_THICK_CM = 0.6
+_HUB_CM = 1.5  # half-length along v of the parked leg and its hub
+
+
+@dataclass
+class _Leg:
+    node: int
+    on_gantry: bool
+    u: float
+    v: float
+    rev: float = 0.0
+
+
+class GranularWorld:
+    """The granular slope as a :class:`drivers.sim.world.World`.
+
+    Not thread-safe by itself: wrap it in :class:`drivers.sim.world.LockedWorld` when
+    several emulators drive it.
+    """
+
+    def __init__(
+        self,
+        config: GranularConfig | None = None,
+        camera: DepthCameraModel | None = None,
+        seed: int = 0,
+        render: RenderConfig | None = None,
+    ) -> None:
+        self.config = config or GranularConfig()
+        self.camera = camera or DepthCameraModel()
+        cfg = self.config
+        self._n = cfg.cells
+        self._dx = cfg.cell_cm
+        self._tilt = math.radians(cfg.tilt_deg)
+        c = (np.arange(self._n) + 0.5) * self._dx
+        self._centres = c  # cell centres along u and v (cm)
+        self._pad = round(_PAD_CM / self._dx)
+        ns = self._n + 2 * self._pad
+        # outside the tank: a frame flush with the prepared surface
+        self._scene_base = np.zeros((ns, ns), dtype=np.float32)
+        self._renderer = DepthRenderer(
+            self.camera,
+            render or RenderConfig(),
+            (ns, ns),
+            (-self._pad * self._dx, -self._pad * self._dx),
+            self._dx,
+            seed=seed,
+        )
+        self.gantry_mm = (0.0, 0.0)
+        self._legs: dict[int, _Leg] = {}
+        for node in cfg.gantry_leg_nodes:
+            self._legs[node] = _Leg(node, True, *cfg.gantry_origin_cm)
+        for node, u, v in zip(cfg.fixed_leg_nodes, cfg.fixed_leg_u_cm, cfg.fixed_leg_v_cm, strict=True):
+            self._legs[node] = _Leg(node, False, u, v)
+        self._scene: np.ndarray | None = None
+        self.digs = 0
+        self.reset(seed)
+
+    # --- trials ----------------------------------------------------------------------
+
+    def reset(self, seed: int | None = None, obstacles: Sequence[tuple[str, float, float]] = ()) -> None:
+        """Smooth the slope by hand (new roughness, new per-cell angles) and place obstacles.
+
+        ``obstacles`` are ``(kind, u_cm, v_cm)``; star and cuboid get a random yaw.
+        """
+        cfg = self.config
+        if seed is None:
+            seed = int(self._rng.integers(0, 2**31)) if hasattr(self, "_rng") else 0
+        self.seed = int(seed)
+        self._rng = np.random.default_rng(self.seed)
+        self._render_rng = np.random.default_rng([self.seed, 1])
+        n = self._n
+        stop = math.radians(cfg.stop_angle_deg())
+        phi = stop + math.radians(cfg.repose_std_deg) * self._field(cfg.repose_corr_cm)
+        phi = np.maximum(phi, self._tilt + math.radians(min(cfg.min_margin_deg, 0.1)))
+        hyst = math.radians(cfg.hysteresis_deg)
+        self._phi_stop = phi
+        self._phi_start = phi + hyst
+        self._relaxer = _Relaxer(phi, hyst, self._tilt, self._dx, cfg)
+        self._h = ((cfg.roughness_mm / 10.0) * self._field(cfg.roughness_corr_cm)).astype(np.float32)
+        self._relaxer.relax(self._h, (0, n, 0, n))
+        self._relaxer.clear_flux()
+        self._obstacles: list[Obstacle] = []
+        for kind, u, v in obstacles:
+            self.add_obstacle(kind, u, v)
+        self._scene = None
+        self.digs = 0
+        logger.debug("slope reset: seed %d, %d obstacles", self.seed, len(self._obstacles))
+
+    def _field(self, corr_cm: float) -> np.ndarray:
+        """Zero-mean, unit-variance Gaussian random field with correlation ``corr_cm``."""
+        a = self._rng.standard_normal((self._n, self._n))
+        sigma = corr_cm / self._dx
+        if sigma > 0.3:
+            a = cv2.GaussianBlur(a, (0, 0), sigma, borderType=cv2.BORDER_REFLECT)
+        s = a.std()
+        return (a - a.mean()) / (s if s > 0 else 1.0)
+
+    def add_obstacle(self, kind: str, u_cm: float, v_cm: float, yaw: float | None = None) -> int:
+        """Place an obstacle resting on the grains; returns its id."""
+        if kind not in KINDS:
+            raise ValueError(f"obstacle kind must be one of {', '.join(KINDS)}, not {kind!r}")
+        shape = shape_of(kind)
+        if yaw is None:
+            yaw = 0.0 if kind.startswith("hemisphere") else float(self._rng.uniform(0, 2 * math.pi))
+        ob = Obstacle(len(self._obstacles), shape, float(u_cm), float(v_cm), yaw)
+        self._obstacles.append(ob)
+        self._settle_obstacles()
+        for o in self._obstacles:
+            self._rest(o)
+        self._scene = None
+        return ob.id
+
+    # --- queries ---------------------------------------------------------------------
+
+    def obstacle_poses(self) -> list[ObstaclePose]:
+        """Ground truth of every obstacle (for tests and the recorder, never the policy)."""
+        return [o.pose() for o in self._obstacles]
+
+    def height_map(self) -> np.ndarray:
+        """The grain surface (cm along the normal, relative to the prepared plane), ``[v, u]``."""
+        return self._h.copy()
+
+    def total_mass(self) -> float:
+        """Grams of grains in the tank."""
+        cfg = self.config
+        vol = (float(self._h.sum(dtype=np.float64)) * self._dx**2) + cfg.bed_depth_cm * cfg.tank_cm**2
+        return vol * cfg.bulk_density_g_cm3
+
+    def surface_height_at(self, u_cm: float, v_cm: float) -> float:
+        """Grain surface height (cm) at ``(u, v)``, bilinear between cell centres."""
+        x = min(max(u_cm / self._dx - 0.5, 0.0), self._n - 1.0)
+        y = min(max(v_cm / self._dx - 0.5, 0.0), self._n - 1.0)
+        j, i = min(int(x), self._n - 2), min(int(y), self._n - 2)
+        fx, fy = x - j, y - i
+        h = self._h
+        top = h[i, j] * (1 - fx) + h[i, j + 1] * fx
+        bot = h[i + 1, j] * (1 - fx) + h[i + 1, j + 1] * fx
+        return float(top * (1 - fy) + bot * fy)
+
+    def angles_deg(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per-cell (stop, start) angles of this trial, degrees, ``[v, u]``."""
+        return np.degrees(self._phi_stop), np.degrees(self._phi_start)
+
+    def leg_position(self, node_id: int) -> tuple[float, float]:
+        """Slope position (u, v cm) of leg ``node_id``'s axis centre."""
+        leg = self._leg(node_id)
+        return leg.u, leg.v
+
+    # --- World protocol --------------------------------------------------------------
+
+    def set_gantry(self, x_mm: float, y_mm: float) -> None:
+        self.gantry_mm = (float(x_mm), float(y_mm))
+        ou, ov = self.config.gantry_origin_cm
+        for leg in self._legs.values():
+            if leg.on_gantry:
+                leg.u, leg.v = ou + x_mm / 10.0, ov + y_mm / 10.0
+        self._scene = None
+
+    def turn_leg(self, node_id: int, delta_rev: float) -> None:
+        leg = self._legs.get(node_id)
+        if leg is None:
+            return  # a leg the world does not know about digs nothing
+        before = leg.rev
+        leg.rev += delta_rev
+        # the tip passes the bottom at half-integer revolutions
+        crossings = math.floor(leg.rev - 0.5) - math.floor(before - 0.5)
+        self._scene = None
+        if crossings == 0:
+            return
+        direction = 1 if crossings > 0 else -1
+        for _ in range(abs(crossings)):
+            self.excavate_at(leg.u, leg.v, direction)
+
+    def render_depth(self) -> np.ndarray:
+        return self._renderer.render(self.scene(), self._render_rng)
+
+    # --- excavation ------------------------------------------------------------------
+
+    def excavate_at(self, u_cm: float, v_cm: float, direction: int = 1) -> DigReport:
+        """One whole revolution of a leg at ``(u, v)``: dig, throw, avalanche, settle."""
+        if direction not in (1, -1):
+            raise ValueError("direction must be +1 (throw downhill) or -1 (throw uphill)")
+        cfg = self.config
+        n, dx = self._n, self._dx
+        h = self._h
+        before = h.copy()
+        reach, axis = cfg.leg_reach_cm, cfg.leg_axis_height_cm
+        half_w = cfg.leg_width_cm / 2.0
+        c = self._centres
+        j0, j1 = np.searchsorted(c, [u_cm - half_w, u_cm + half_w], side="left")
+        i0, i1 = np.searchsorted(c, [v_cm - reach, v_cm + reach], side="left")
+        removed = 0.0
+        if j1 > j0 and i1 > i0:
+            dv = c[i0:i1] - v_cm
+            bottom = axis - np.sqrt(np.maximum(reach * reach - dv * dv, 0.0))
+            win = h[i0:i1, j0:j1]
+            cut = np.maximum(win - bottom[:, None], 0.0)
+            win -= cut
+            removed = float(cut.sum())
+            self._deposit(cut.sum(axis=0), j0, j1, u_cm, v_cm, direction)
+        self._push_obstacles(u_cm, v_cm, direction)
+        # relax around the disturbance (the box grows with the avalanche)
+        margin = round(2.0 / dx)
+        throw = cfg.throw_cm + 3.0 * cfg.throw_spread_cm + reach
+        lo_v = v_cm - (reach if direction > 0 else throw)
+        hi_v = v_cm + (throw if direction > 0 else reach)
+        box = (
+            max(int(lo_v / dx) - margin, 0),
+            min(int(hi_v / dx) + margin + 1, n),
+            max(int((u_cm - half_w - cfg.throw_spread_cm * 2) / dx) - margin, 0),
+            min(int((u_cm + half_w + cfg.throw_spread_cm * 2) / dx) + margin + 1, n),
+        )
+        self._relaxer.clear_flux()
+        sweeps = self._relaxer.relax(h, box)
+        self._carry_obstacles()
+        self._scene = None
+        self.digs += 1
+        moved = 0.5 * float(np.abs(h - before).sum()) * dx * dx
+        return DigReport(u_cm, v_cm, direction, removed * dx * dx, moved, sweeps)
+
+    def _deposit(self, col_cells: np.ndarray, j0: int, j1: int, u: float, v: float, sgn: int) -> None:
+        """Lay the swept grains (cell-heights per column) down ahead of the sweep."""
+        cfg = self.config
+        total = float(col_cells.sum())
+        if total <= 0.0:
+            return
+        n, dx, c = self._n, self._dx, self._centres
+        reach = cfg.leg_reach_cm
+        jitter = 1.0 + cfg.throw_jitter * float(self._rng.standard_normal())
+        land = v + sgn * (reach + cfg.throw_cm * max(jitter, 0.0))
+        sig = cfg.throw_spread_cm
+        lo = max(int((min(land, v) - 4 * sig - reach) / dx), 0)
+        hi = min(int((max(land, v) + 4 * sig + reach) / dx) + 1, n)
+        rows = c[lo:hi]
+        thrown = np.exp(-0.5 * ((rows - land) / sig) ** 2)
+        # the heap pushed ahead: from the end of the sweep to one leg width beyond it
+        chord = math.sqrt(max(reach**2 - cfg.leg_axis_height_cm**2, 0.0))
+        rel = sgn * (rows - v) - chord
+        heap = ((rel >= 0.0) & (rel <= cfg.leg_width_cm)).astype(float)
+        if heap.sum() == 0.0:
+            heap[np.argmin(np.abs(rel))] = 1.0
+        if thrown.sum() == 0.0:
+            thrown = heap.copy()
+        prof = cfg.throw_fraction * thrown / thrown.sum() + (1 - cfg.throw_fraction) * heap / heap.sum()
+        # across the slope: the leg's columns, widened by the throw's spread
+        cols = np.arange(n)
+        uc = c - u
+        spread = np.exp(-0.5 * (np.maximum(np.abs(uc) - cfg.leg_width_cm / 2, 0.0) / (0.5 * sig)) ** 2)
+        keep = spread > 1e-3
+        cols = cols[keep]
+        across = spread[keep] / spread[keep].sum()
+        self._h[lo:hi, cols[0] : cols[-1] + 1] += total * prof[:, None] * across[None, :]
+
+    # --- obstacles -------------------------------------------------------------------
+
+    def _push_obstacles(self, u: float, v: float, sgn: int) -> None:
+        """Obstacles in the sweep ahead of the axis are flung out with the grains."""
+        cfg = self.config
+        reach, half_w = cfg.leg_reach_cm, cfg.leg_width_cm / 2
+        chord = math.sqrt(max(reach**2 - cfg.leg_axis_height_cm**2, 0.0))
+        for o in self._obstacles:
+            r = o.shape.radius_cm
+            ahead = sgn * (o.v - v)
+            if abs(o.u - u) < half_w + 0.8 * r and 0.0 <= ahead < chord + 0.8 * r:
+                o.v = v + sgn * (chord + r)
+
+    def _keep_off_legs(self) -> None:
+        """Obstacles rest against a parked leg and its hub, never inside them."""
+        half_w = self.config.leg_width_cm / 2
+        for leg in self._legs.values():
+            for o in self._obstacles:
+                r = o.shape.radius_cm
+                # the hub and the parked C occupy a box around the axis
+                du = o.u - leg.u
+                dv = o.v - leg.v
+                cu = min(max(du, -half_w), half_w)
+                cv = min(max(dv, -_HUB_CM), _HUB_CM)
+                gu, gv = du - cu, dv - cv
+                dist = math.hypot(gu, gv)
+                if dist >= r:
+                    continue
+                if dist > 1e-9:
+                    o.u = leg.u + cu + gu / dist * r
+                    o.v = leg.v + cv + gv / dist * r
+                else:  # centre inside the box: out through the nearest side
+                    exits = (
+                        (half_w - du, r + half_w - du, 0.0),
+                        (du + half_w, -(r + half_w + du), 0.0),
+                        (_HUB_CM - dv, 0.0, r + _HUB_CM - dv),
+                        (dv + _HUB_CM, 0.0, -(r + _HUB_CM + dv)),
+                    )
+                    _, mu, mv = min(exits)
+                    o.u += mu
+                    o.v += mv
+
+    def _carry_obstacles(self) -> None:
+        if not self._obstacles:
+            return
+        cfg = self.config
+        tu, tv = self._relaxer.transport()
+        for o in self._obstacles:
+            mask, sl = self._footprint(o)
+            if mask is None:
+                continue
+            mu = float(tu[sl][mask].mean())
+            mv = float(tv[sl][mask].mean())
+            mag = math.hypot(mu, mv)
+            if mag <= cfg.carry_threshold_cm2:
+                continue
+            # transport beyond the threshold carries the obstacle along the flow
+            move = (mag - cfg.carry_threshold_cm2) / cfg.flow_depth_cm
+            move *= o.shape.mass_rel ** (-cfg.mass_exponent)
+            o.u += mu / mag * move
+            o.v += mv / mag * move
+        self._settle_obstacles()
+        for o in self._obstacles:
+            self._slide(o)
+        self._settle_obstacles()
+        for o in self._obstacles:
+            self._rest(o)
+
+    def _settle_obstacles(self) -> None:
+        for _ in range(3):
+            self._keep_off_legs()
+            resolve_contacts(self._obstacles, 0.0, self.config.tank_cm)
+
+    def _footprint(self, o: Obstacle) -> tuple[np.ndarray | None, tuple[slice, slice]]:
+        """Boolean footprint of ``o`` on the grid and the window it lives in."""
+        dx, n, c = self._dx, self._n, self._centres
+        r = o.shape.radius_cm
+        j0, j1 = max(int((o.u - r) / dx), 0), min(int((o.u + r) / dx) + 1, n)
+        i0, i1 = max(int((o.v - r) / dx), 0), min(int((o.v + r) / dx) + 1, n)
+        sl = (slice(i0, i1), slice(j0, j1))
+        if i1 <= i0 or j1 <= j0:
+            return None, sl
+        du, dv = np.meshgrid(c[j0:j1] - o.u, c[i0:i1] - o.v)
+        mask = np.isfinite(o.shape.height_patch(du, dv, o.yaw))
+        if not mask.any():
+            return None, sl
+        return mask, sl
+
+    def _slope_under(self, o: Obstacle) -> tuple[float, float, float]:
+        """Gravity-frame gradient (downhill-positive du, dv components) under ``o`` and magnitude."""
+        mask, sl = self._footprint(o)
+        if mask is None or mask.sum() < 6:
+            return 0.0, math.tan(self._tilt), math.tan(self._tilt)
+        win = self._h[sl]
+        iv, iu = np.nonzero(mask)
+        z = win[iv, iu]
+        a = np.column_stack([iu * self._dx, iv * self._dx, np.ones_like(z)])
+        (gu, gv, _), *_ = np.linalg.lstsq(a, z, rcond=None)
+        t = math.tan(self._tilt)
+        su = -gu * math.cos(self._tilt)
+        sv = t - gv
+        return su, sv, math.hypot(su, sv)
+
+    def _slide(self, o: Obstacle) -> None:
+        mu = math.tan(math.radians(self.config.obstacle_friction_deg))
+        step = 0.5
+        for _ in range(40):
+            su, sv, s = self._slope_under(o)
+            if s <= mu:
+                return
+            o.u += step * su / s
+            o.v += step * sv / s
+            t = self.config.tank_cm
+            r = o.shape.radius_cm
+            o.u, o.v = min(max(o.u, r), t - r), min(max(o.v, r), t - r)
+
+    def _rest(self, o: Obstacle) -> None:
+        mask, sl = self._footprint(o)
+        base = float(self._h[sl][mask].mean()) if mask is not None else self.surface_height_at(o.u, o.v)
+        o.z = base - self.config.sink_cm * o.shape.mass_rel
+
+    # --- scene -----------------------------------------------------------------------
+
+    def scene(self) -> np.ndarray:
+        """Height map of everything the camera sees (cm, float32), tank plus margins."""
+        if self._scene is not None:
+            return self._scene
+        s = self._scene_base.copy()
+        p, n, dx = self._pad, self._n, self._dx
+        s[p : p + n, p : p + n] = self._h
+        gx = (np.arange(s.shape[0]) - p + 0.5) * dx  # scene cell centres (cm)
+        for o in self._obstacles:
+            r = o.shape.radius_cm
+            j0, j1 = int((o.u - r) / dx) + p, int((o.u + r) / dx) + p + 2
+            i0, i1 = int((o.v - r) / dx) + p, int((o.v + r) / dx) + p + 2
+            du, dv = np.meshgrid(gx[j0:j1] - o.u, gx[i0:i1] - o.v)
+            top = o.z + o.shape.height_patch(du, dv, o.yaw)
+            win = s[i0:i1, j0:j1]
+            np.fmax(win, top.astype(np.float32), out=win)
+        for leg in self._legs.values():
+            self._draw_leg(s, gx, leg)
+        self._scene = s
+        return s
+
+    def _draw_leg(self, s: np.ndarray, gx: np.ndarray, leg: _Leg) -> None:
+        cfg = self.config
+        p, dx = self._pad, self._dx
+        ns = s.shape[0]
+        axis = cfg.leg_axis_height_cm
+        reach = cfg.leg_reach_cm
+        half_w = cfg.leg_width_cm / 2
+
+        def box(u0: float, u1: float, v0: float, v1: float, top: float) -> None:
+            j0, j1 = max(int(u0 / dx) + p, 0), min(int(u1 / dx) + p, ns)
+            i0, i1 = max(int(v0 / dx) + p, 0), min(int(v1 / dx) + p, ns)
+            if j1 > j0 and i1 > i0:
+                win = s[i0:i1, j0:j1]
+                np.maximum(win, np.float32(top), out=win)
+
+        # the C: a half circle from the axis (hip) to the tip, in the v-z plane
+        ang = 2.0 * math.pi * leg.rev
+        e = np.array([-math.sin(ang), math.cos(ang)])  # hip -> tip direction (v, z)
+        q = np.array([-e[1], e[0]])  # bulge side
+        sarc = np.linspace(0.0, math.pi, 17)
+        pv = leg.v + 0.5 * reach * ((1 - np.cos(sarc)) * e[0] + np.sin(sarc) * q[0])
+        pz = axis + 0.5 * reach * ((1 - np.cos(sarc)) * e[1] + np.sin(sarc) * q[1])
+        for vv, zz in zip(pv, pz, strict=True):
+            box(
+                leg.u - half_w,
+                leg.u + half_w,
+                vv - _LEG_THICK_CM / 2,
+                vv + _LEG_THICK_CM / 2,
+                zz + _LEG_THICK_CM / 2,
+            )
+        # motor and shaft beside the leg, toward the arm
+        box(leg.u - half_w - 4.0, leg.u - half_w, leg.v - 1.5, leg.v + 1.5, axis + 2.0)
+        if leg.on_gantry:
+            # the gantry's downhill-running arm, left of the leg, out past the tank's edge
+            box(leg.u - half_w - 9.0, leg.u - half_w - 4.0, leg.v - 3.0, gx[-1] + 1.0, _ARM_CM)
+
+    # --- helpers -----------------------------------------------------------------------
+
+    def _leg(self, node_id: int) -> _Leg:
+        try:
+            return self._legs[node_id]
+        except KeyError:
+            raise ValueError(f"no leg with node id {node_id}") from None
+
+    @property
+    def renderer(self) -> DepthRenderer:
+        return self._renderer
+
+    @property
+    def rng(self) -> np.random.Generator:
+        return self._rng
