@@ -12,7 +12,10 @@ from pathlib import Path
 
 from grainctl.errors import GrainctlError
 
-BENCHES = ("devices", "sim")
+BENCHES = ("devices", "sim", "perception", "model")
+# Modules that add their own subcommands with ``register(subparsers)``; each imports
+# its heavy dependencies (torch, the rig) only inside its handlers.
+PLUGINS = ("grainctl.model.cli", "grainctl.collect")
 
 
 def _add_config(p: argparse.ArgumentParser) -> None:
@@ -62,6 +65,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="compact single-line JSON")
     p.add_argument("--quick", action="store_true", help="fewer repetitions (smoke run)")
     p.set_defaults(func=_cmd_bench)
+
+    for name in PLUGINS:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as err:
+            if err.name != name:
+                raise
+            continue
+        module.register(sub)
     return parser
 
 

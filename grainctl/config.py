@@ -23,6 +23,7 @@ from drivers.realsense import CameraConfig
 from drivers.sim.granular import GranularConfig
 from drivers.sim.rig import SimConfig
 from grainctl.errors import ConfigError
+from grainctl.perception.config import PerceptionConfig
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "config.toml"
 DATA_DIR_ENV = "GRAINCTL_DATA_DIR"
@@ -42,6 +43,7 @@ _Legs = _checked(OdriveConfig)
 _Camera = _checked(CameraConfig)
 _World = _checked(GranularConfig)
 _Sim = _checked(SimConfig)
+_Perception = _checked(PerceptionConfig)
 
 
 class RigSettings(BaseModel):
@@ -72,6 +74,7 @@ class Settings(BaseModel):
     camera: _Camera = _Camera()  # type: ignore[valid-type]
     sim: _Sim = _Sim()  # type: ignore[valid-type]
     world: _World = _World()  # type: ignore[valid-type]
+    perception: _Perception = _Perception()  # type: ignore[valid-type]
 
     def data_dir(self, base: Path | None = None) -> Path:
         """The data directory: ``$GRAINCTL_DATA_DIR`` if set, else ``rig.data_dir``
