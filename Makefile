@@ -10,6 +10,7 @@ serve: setup
 lint: setup
 	.venv/bin/ruff check .
 	.venv/bin/ruff format --check .
+	.venv/bin/mypy
 
 test: lint
 	.venv/bin/python -m pytest -q

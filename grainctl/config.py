@@ -12,7 +12,7 @@ import dataclasses
 import os
 import tomllib
 from pathlib import Path
-from typing import Any, Literal, TypeVar
+from typing import TYPE_CHECKING, Any, Literal, TypeAlias, TypeVar
 
 import pydantic
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -38,12 +38,20 @@ def _checked(cls: type[_T]) -> type[_T]:
     return pydantic.dataclasses.dataclass(cls, config=_STRICT, frozen=True)  # type: ignore[return-value]
 
 
-_Gantry = _checked(GrblConfig)
-_Legs = _checked(OdriveConfig)
-_Camera = _checked(CameraConfig)
-_World = _checked(GranularConfig)
-_Sim = _checked(SimConfig)
-_Perception = _checked(PerceptionConfig)
+if TYPE_CHECKING:  # the type checker sees the drivers' dataclasses themselves
+    _Gantry: TypeAlias = GrblConfig
+    _Legs: TypeAlias = OdriveConfig
+    _Camera: TypeAlias = CameraConfig
+    _World: TypeAlias = GranularConfig
+    _Sim: TypeAlias = SimConfig
+    _Perception: TypeAlias = PerceptionConfig
+else:
+    _Gantry = _checked(GrblConfig)
+    _Legs = _checked(OdriveConfig)
+    _Camera = _checked(CameraConfig)
+    _World = _checked(GranularConfig)
+    _Sim = _checked(SimConfig)
+    _Perception = _checked(PerceptionConfig)
 
 
 class RigSettings(BaseModel):
@@ -52,13 +60,13 @@ class RigSettings(BaseModel):
     backend: Literal["sim", "hardware"] = "sim"
     # "gantry": one leg on the 2-axis gantry; "quadruped": the front legs, no gantry.
     mode: Literal["gantry", "quadruped"] = "gantry"
-    data_dir: str = Field("data", min_length=1)
+    data_dir: str = Field(default="data", min_length=1)
 
 
 class ApiSettings(BaseModel):
     model_config = _STRICT
     host: str = "127.0.0.1"  # loopback unless told otherwise
-    port: int = Field(8000, ge=1, le=65535)
+    port: int = Field(default=8000, ge=1, le=65535)
     # Bearer token for mutating endpoints; $GRAINCTL_API_TOKEN overrides it, and
     # when both are empty a token is generated at start and printed once.
     token: str = ""
@@ -69,12 +77,12 @@ class Settings(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
     rig: RigSettings = RigSettings()
     api: ApiSettings = ApiSettings()
-    gantry: _Gantry = _Gantry()  # type: ignore[valid-type]
-    legs: _Legs = _Legs()  # type: ignore[valid-type]
-    camera: _Camera = _Camera()  # type: ignore[valid-type]
-    sim: _Sim = _Sim()  # type: ignore[valid-type]
-    world: _World = _World()  # type: ignore[valid-type]
-    perception: _Perception = _Perception()  # type: ignore[valid-type]
+    gantry: _Gantry = _Gantry()
+    legs: _Legs = _Legs()
+    camera: _Camera = _Camera()
+    sim: _Sim = _Sim()
+    world: _World = _World()
+    perception: _Perception = _Perception()
 
     def data_dir(self, base: Path | None = None) -> Path:
         """The data directory: ``$GRAINCTL_DATA_DIR`` if set, else ``rig.data_dir``
