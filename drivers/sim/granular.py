@@ -8,101 +8,112 @@ tank's normal, relative to the prepared (smoothed) surface plane. Frame: ``u``
 across the slope (0-60 cm, left to right as the camera sees it), ``v`` downhill
 (0-60 cm), origin at the uphill-left corner.
 
-Stability is judged in the gravity frame. For two neighbouring cells the surface
-between them makes an angle with the horizontal; going downhill that angle is
-``tilt + atan(drop / dx)``, going uphill ``atan(rise / dx) - tilt``, across the slope
-the steepest descent combines the sideways drop with the tilt. Each cell carries
-its own angles (a critical-slope cellular model, Bak, Tang & Wiesenfeld 1987;
-Kadanoff et al. 1989), drawn per trial around the material's angle of repose as a
-spatially correlated random field (``repose_std_deg``, ``repose_corr_cm``): this is
-what makes outcomes vary from trial to trial as real ones do. Converted to height
-differences per edge these criteria are exact and linear in ``h``, so relaxation is a
-threshold rule on the tank-frame heights:
+Stability is judged in the gravity frame. Between two neighbouring cells the surface
+makes an angle with the horizontal: going downhill ``tilt + atan(drop / dx)``, going
+uphill ``atan(rise / dx) - tilt``; across the slope the steepest descent combines
+the sideways slope with the tilt (gradient magnitude ``hypot(cos(tilt) * drop / dx,
+tan(tilt))``, the local downhill slope taken as the tank's tilt). Each cell carries
+its own angles (a critical-slope cellular model: Bak, Tang & Wiesenfeld 1987;
+Kadanoff, Nagel, Wu & Zhou 1989), drawn per trial
+around the material's angle of repose as a spatially correlated random field
+(``repose_std_deg`` over ``repose_corr_cm``): this makes outcomes vary from trial to
+trial as real ones do. Converted to height differences per edge these criteria are
+linear in ``h`` (the downhill and uphill ones exactly), so relaxation is a threshold
+rule on tank-frame heights:
 
-- an edge *starts* to flow when its drop exceeds the cell's start angle
+- an edge *starts* to flow when it is steeper than the cell's start angle
   (``repose_deg + hysteresis_deg``) and then relaxes to the stop angle
-  (``repose_deg``): the pair of cells exchanges half the excess over the stop angle.
-  The start/stop hysteresis is the one Daerr & Douady (1999) measured on inclined
+  (``repose_deg``): the two cells exchange half the excess over the stop angle.
+  This start/stop hysteresis is what Daerr & Douady (1999) measured on inclined
   granular layers; with it a disturbed region flows down to the stop angle and
-  steepens its upslope edge, so the failure retreats upslope (their "type B",
-  retrogressive avalanches) for as far as the margin between stop angle and tilt
-  allows.
+  steepens the edge above it, so the failure retreats upslope (their
+  retrogressive, "type B" avalanches) for as far as the margin between the stop
+  angle and the tilt allows, and repeated digs at one spot extend it further.
 - Exchanges are antisymmetric, so the grain volume is conserved to float rounding
-  (tank walls are closed boundaries).
+  (the tank walls are closed boundaries).
 
-Relaxation runs until no edge exceeds its start angle. Red-black sweeps over pairs
-of cells are vectorised with numpy and confined to the bounding box of what moved
-in the previous sweep; long-range transport (a failure retreating 20 cm upslope
-moves its grains through ~80 cells) is accelerated by a geometric multigrid
-V-cycle: after a few sweeps on the 2.5 mm grid the heights are averaged onto 5 mm,
-1 cm and 2 cm grids (their angles are the weakest of each block, so a coarse
-level never holds what a fine level would release), relaxed there, and the coarse
-changes are interpolated back (mass exactly preserved) before the fine grid
-finishes. numpy, not torch: the work is many small array operations on views
-(strided red-black halves of a window of a few thousand cells), where numpy's
-per-call overhead is several times lower than torch's on CPU.
+Relaxation runs until no edge is steeper than its start angle. Red-black sweeps
+over pairs of cells are vectorised with numpy (float32) and confined to the bounding
+box of what moved in the previous sweep. Long-range transport (a failure retreating
+20 cm upslope passes its grains through ~80 cells) is carried by a geometric
+multigrid V-cycle: after ``presmooth_sweeps`` on the 2.5 mm grid the heights are
+averaged onto 5 mm, 1, 2 and 4 cm grids, relaxed there, and the coarse changes are
+interpolated back (bilinear, sum exactly preserved) before the fine grid finishes;
+V-cycles repeat until the fine grid settles. A coarse cell takes the weakest angles
+of the cells it covers: large-scale flow is set by the weak zones. This is part of
+the model, not only of the numerics: with the same parameters, relaxing on the
+2.5 mm grid alone moves obstacles less (90th percentile of the displacement per
+excavation about 20 % lower, 75th about half) and is some twenty times slower; the
+parameters were calibrated with the multigrid (docs/SIMULATION.md).
+numpy, not torch: the work is many small array operations on strided views (the
+red-black halves of a window of a few thousand cells), where numpy's per-call
+overhead is several times lower than torch's on CPU.
 
 The leg
 -------
-A C-shaped leg (``leg_width_cm`` wide along its axis, tip radius ``leg_reach_cm``)
-turns about an axis parallel to ``u`` at ``leg_axis_height_cm`` above the prepared
-surface, so its tip sweeps a circle in the v-z plane. Positive rotation
-(``turn_leg`` with ``delta_rev > 0``, ``excavate_at(direction=+1)``) moves the tip
-downhill (+v) when it is at the bottom: material is thrown downhill; negative
-rotation throws it uphill. The leg is parked pointing up (angle 0) and digs when its
-tip passes the bottom (half a revolution); everything under the swept circle is
-removed: ``throw_fraction`` of it lands ``throw_cm`` beyond the end of the sweep in
-the rotation direction (jittered per dig), the rest is pushed into a heap just past
-the sweep. The avalanche that follows is the world's reaction. ``turn_leg`` fed one
-revolution in small deltas digs exactly once, at the same instant of the
-revolution, so it produces the same physics as ``excavate_at``.
+A C-shaped leg (``leg_width_cm`` wide along its axis; hip at one end of the C, so
+its tip sweeps a circle of radius ``leg_reach_cm``, the C's 6 cm diameter) turns
+about an axis parallel to ``u`` at ``leg_axis_height_cm`` above the prepared
+surface. Positive rotation (``turn_leg`` with ``delta_rev > 0``,
+``excavate_at(direction=+1)``) moves the tip downhill (+v) at the bottom of its
+circle: grains are thrown downhill; negative rotation throws them uphill. The leg is
+parked pointing up (angle 0) and digs when its tip passes the bottom (half a
+revolution): everything under the swept circle is removed, ``throw_fraction`` of it
+lands ``throw_cm`` beyond the end of the sweep in the rotation direction (jittered
+per dig), the rest is pushed into a heap just past the sweep. The avalanche that
+follows is the world's reaction. Fed one revolution in small deltas, ``turn_leg``
+digs exactly once, at the same point of the revolution, so it produces the same
+physics as ``excavate_at``.
 
 Obstacles
 ---------
 Rigid bodies resting on the grains (kinds and sizes in
-:mod:`drivers.sim.obstacles`). During an avalanche the net grain flux through each
-cell is accumulated; an obstacle is carried by the mean flux under its footprint
-divided by the flowing-layer depth (``flow_depth_cm``: surface grains move by the
-transported volume per unit width over the thickness that carries it), scaled by
-``mass_rel ** -mass_exponent`` (heavier ones drag more on the bed and move less).
-Afterwards it slides downhill while the plane fitted to the grains under its
-footprint is steeper than its friction angle, contacts are resolved (never two
-obstacles overlapping, never through a wall), and it rests on the grains beneath
-its footprint, sunk by ``sink_cm * mass_rel``. An obstacle caught in the leg's sweep is
-pushed out ahead of it. Obstacles hide the grains under them from the camera; they
-do not dam the grain flow (a limit of the model).
+:mod:`drivers.sim.obstacles`). During an avalanche the net grain flux through every
+cell is accumulated on every grid; an obstacle resists the flow under its footprint
+up to ``carry_threshold_cm2`` of transported volume per unit width (static friction
+on the bed), and beyond it moves with the surface grains, by the excess divided by
+the flowing-layer depth ``flow_depth_cm``, scaled by ``mass_rel ** -mass_exponent``
+(heavier ones move less). It then slides downhill while the plane fitted to the
+grains under it is steeper than its friction angle, stays clear of the other
+obstacles, the walls and the parked leg and its hub (it comes to rest against
+them, as in the release), and rests on the grains beneath its footprint, sunk by
+``sink_cm * mass_rel``. An obstacle in the sweep ahead of the axis is flung out with
+the grains. Obstacles hide the grains under them from the camera and are lifted by
+grains deposited under them; they do not dam the grain flow.
 
 Limits
 ------
-A height field: no overhangs, no grain inertia beyond the start/stop hysteresis,
-no compaction, no rotation of obstacles, no obstacle pushed by a heap of grains
-piling against it, avalanches happen instantly (no time scale: the world is
-settled whenever it is looked at). At tilts above the loose repose angle the
-hand-smoothed surface is held only by compaction; the model keeps it marginally
-stable, its angles no less than ``tilt + min_margin_deg``. See docs/SIMULATION.md.
+A height field: no overhangs, no grain inertia beyond the start/stop hysteresis, no
+compaction, no obstacle rotation, no grains piling against an obstacle; avalanches
+are instantaneous (the world is settled whenever it is looked at). The gantry may
+move while the leg is pointing down; it ploughs nothing. At tilts above the loose
+repose angle a hand-smoothed surface is held by compaction only; the model keeps it
+marginally stable, its stop angle no lower than ``tilt + min_margin_deg``.
+See docs/SIMULATION.md for the calibration against the real release.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Sequence
+import time
+from collections.abc import Generator, Sequence
 from dataclasses import dataclass
+from typing import TypeVar
 
 import cv2
 import numpy as np
 
 from drivers.sim.obstacles import KINDS, Obstacle, ObstaclePose, resolve_contacts, shape_of
-from drivers.sim.render import DepthRenderer, RenderConfig
+from drivers.sim.render import DepthRenderer, RenderConfig, SceneBox
 from drivers.sim.world import DepthCameraModel
 
 logger = logging.getLogger(__name__)
 
 Box = tuple[int, int, int, int]  # rows i0:i1, columns j0:j1 (half-open)
+_T = TypeVar("_T")
 _ZERO = np.float32(0.0)
 _HALF = np.float32(0.5)
-_COLOURS = 2  # interleaved classes of v-edges per sweep
-_BAND_GAP = 1000  # quiet rows that separate two active bands
 
 
 @dataclass(frozen=True)
@@ -118,7 +129,7 @@ class GranularConfig:
     hysteresis_deg: float = 1.0  # start angle minus stop angle
     repose_std_deg: float = 0.5  # per-cell spread of the angles
     repose_corr_cm: float = 1.0  # correlation length of that spread
-    min_margin_deg: float = 0.5  # angles never below tilt + this
+    min_margin_deg: float = 0.2  # stop angle never below tilt + this
     roughness_mm: float = 1.0  # RMS roughness of the hand-smoothed surface
     roughness_corr_cm: float = 3.0
     leg_reach_cm: float = 6.0  # tip radius of the swept circle (the C's diameter)
@@ -129,7 +140,7 @@ class GranularConfig:
     throw_spread_cm: float = 1.5
     throw_jitter: float = 0.3  # relative per-dig randomness of the throw distance
     flow_depth_cm: float = 0.6  # flowing layer that carries obstacles
-    carry_threshold_cm2: float = 0.4  # grain transport an obstacle resists before moving
+    carry_threshold_cm2: float = 0.8  # grain transport an obstacle resists before moving
     mass_exponent: float = 0.7  # obstacle mobility = mass_rel ** -mass_exponent
     obstacle_friction_deg: float = 26.0  # PLA on BBs
     sink_cm: float = 0.1  # hemisphere's sinking into the bed, scaled by its mass
@@ -262,54 +273,48 @@ class _Level:
         self.qv = np.zeros((self.n - 1, self.n), f32)
         self.qu = np.zeros((self.n, self.n - 1), f32)
 
-    def relax(self, h: np.ndarray, box: Box, max_sweeps: int) -> tuple[int, Box]:
+    def relax(
+        self, h: np.ndarray, box: Box, max_sweeps: int
+    ) -> Generator[None, None, tuple[int, Box]]:
         """Red-black pair exchanges inside ``box`` until nothing moves or ``max_sweeps``.
 
-        After each sweep the work is confined to the bands of rows that moved (each
-        with its own column range), so separate fronts of one avalanche are not
-        relaxed as one large rectangle. Returns the sweeps done and the box still
-        worth relaxing (empty when settled).
+        A generator that yields after every sweep (so the work can be spread over
+        several calls). After each sweep the work shrinks to the bounding box (plus two
+        cells) of what moved. Returns the sweeps done and the box still worth relaxing
+        (empty when settled).
         """
-        boxes = [box] if box[1] > box[0] and box[3] > box[2] else []
         sweeps = 0
-        while sweeps < max_sweeps and boxes:
-            found: list[Box] = []
-            for b in boxes:
-                found.extend(self._sweep(h, b, sweeps % 2 == 0))
+        while sweeps < max_sweeps and box[1] > box[0] and box[3] > box[2]:
+            box = self._sweep(h, box, sweeps % 2 == 0)
             sweeps += 1
-            boxes = _merge(found)
-        if not boxes:
-            return sweeps, (0, 0, 0, 0)
-        return sweeps, (
-            min(b[0] for b in boxes),
-            max(b[1] for b in boxes),
-            min(b[2] for b in boxes),
-            max(b[3] for b in boxes),
-        )
+            yield
+        return sweeps, box
 
-    def _sweep(self, h: np.ndarray, box: Box, forward: bool) -> list[Box]:
-        """One red-black sweep over ``box``; the dilated boxes of the row bands that moved."""
+    def _sweep(self, h: np.ndarray, box: Box, forward: bool) -> Box:
+        """One sweep: even then odd pairs along v, then along u (reversed when not forward).
+
+        Alternating the order lets a grain packet run downhill, or a failure front run
+        upslope, two cells per sweep either way.
+        """
         n = self.n
         i0, i1, j0, j1 = box
         sub = h[i0:i1, j0:j1]
         prev = sub.copy()
         cs = slice(j0, j1)
-        # v-edges in _COLOURS interleaved classes, visited in one direction per sweep so
-        # that a grain packet (downhill) or a failure front (uphill) crosses several
-        # cells in one sweep
-        order = range(_COLOURS) if forward else range(_COLOURS - 1, -1, -1)
-        for p in order:
-            m = (i1 - i0 - p - 1 + _COLOURS - 1) // _COLOURS
+        for p in (0, 1) if forward else (1, 0):
+            m = (i1 - i0 - p) // 2
             if m <= 0:
                 continue
-            top = i0 + p + _COLOURS * (m - 1)
-            ra = slice(i0 + p, top + 1, _COLOURS)
-            rb = slice(i0 + p + 1, top + 2, _COLOURS)
+            ra = slice(i0 + p, i0 + p + 2 * m, 2)
+            rb = slice(i0 + p + 1, i0 + p + 2 * m + 1, 2)
             a = h[ra, cs]
             b = h[rb, cs]
             d = a - b
-            f = np.where(d > self.dn_s[ra, cs], d - self.dn_d[ra, cs], _ZERO)
-            f += np.where(d < self.up_s[rb, cs], d + self.up_d[rb, cs], _ZERO)
+            f = np.where(
+                d > self.dn_s[ra, cs],
+                d - self.dn_d[ra, cs],
+                np.where(d < self.up_s[rb, cs], d + self.up_d[rb, cs], _ZERO),
+            )
             f *= _HALF
             a -= f
             b += f
@@ -324,8 +329,11 @@ class _Level:
             a = h[rs, ca]
             b = h[rs, cb]
             d = a - b
-            f = np.where(d > self.lat_s[rs, ca], d - self.lat_d[rs, ca], _ZERO)
-            f += np.where(d < self.lat_sn[rs, cb], d + self.lat_d[rs, cb], _ZERO)
+            f = np.where(
+                d > self.lat_s[rs, ca],
+                d - self.lat_d[rs, ca],
+                np.where(d < self.lat_sn[rs, cb], d + self.lat_d[rs, cb], _ZERO),
+            )
             f *= _HALF
             a -= f
             b += f
@@ -333,24 +341,14 @@ class _Level:
         ch = sub != prev
         rows = np.flatnonzero(ch.any(axis=1))
         if rows.size == 0:
-            return []
-        # split the moved rows into bands separated by gaps of quiet rows
-        gaps = np.flatnonzero(np.diff(rows) > _BAND_GAP)
-        starts = np.concatenate(([0], gaps + 1))
-        ends = np.concatenate((gaps, [rows.size - 1]))
-        out = []
-        for a_, b_ in zip(starts, ends, strict=True):
-            r0, r1 = int(rows[a_]), int(rows[b_])
-            cols = np.flatnonzero(ch[r0 : r1 + 1].any(axis=0))
-            out.append(
-                (
-                    max(i0 + r0 - 2, 0),
-                    min(i0 + r1 + 3, n),
-                    max(j0 + int(cols[0]) - 2, 0),
-                    min(j0 + int(cols[-1]) + 3, n),
-                )
-            )
-        return out
+            return (0, 0, 0, 0)
+        cols = np.flatnonzero(ch.any(axis=0))
+        return (
+            max(i0 + int(rows[0]) - 2, 0),
+            min(i0 + int(rows[-1]) + 3, n),
+            max(j0 + int(cols[0]) - 2, 0),
+            min(j0 + int(cols[-1]) + 3, n),
+        )
 
     def transport(self) -> tuple[np.ndarray, np.ndarray]:
         """Net transported volume per unit width at cell centres (cm^2): (along u, along v)."""
@@ -368,20 +366,13 @@ class _Level:
         self.qu.fill(0.0)
 
 
-def _merge(boxes: list[Box]) -> list[Box]:
-    """Union boxes that overlap (so no cell is swept twice in one sweep)."""
-    if len(boxes) < 2:
-        return boxes
-    boxes = sorted(boxes)
-    out = [boxes[0]]
-    for b in boxes[1:]:
-        a = out[-1]
-        if b[0] < a[1] and b[2] < a[3] and a[2] < b[3]:
-            out[-1] = (a[0], max(a[1], b[1]), min(a[2], b[2]), max(a[3], b[3]))
-        else:
-            out.append(b)
-    # a merge can create new overlaps with earlier boxes; repeat until stable
-    return out if len(out) == len(boxes) else _merge(out)
+def _run(gen: Generator[None, None, _T]) -> _T:
+    """Drive a generator to its end and return its value."""
+    while True:
+        try:
+            next(gen)
+        except StopIteration as stop:
+            return stop.value  # type: ignore[no-any-return]
 
 
 def _restrict(a: np.ndarray) -> np.ndarray:
@@ -390,10 +381,9 @@ def _restrict(a: np.ndarray) -> np.ndarray:
 
 
 def _restrict_angles(a: np.ndarray) -> np.ndarray:
-    """Coarse-cell angles: halfway between the mean and the weakest of each 2x2 block."""
+    """Coarse-cell angles: the weakest of each 2x2 block."""
     n, m = a.shape[0] // 2, a.shape[1] // 2
-    b = a.reshape(n, 2, m, 2)
-    return 0.5 * (b.mean(axis=(1, 3)) + b.min(axis=(1, 3)))
+    return a.reshape(n, 2, m, 2).min(axis=(1, 3))
 
 
 class _Relaxer:
@@ -402,7 +392,9 @@ class _Relaxer:
     MAX_SWEEPS = 20000
     MAX_CYCLES = 50
 
-    def __init__(self, phi_stop: np.ndarray, hyst: float, tilt: float, dx: float, cfg: GranularConfig):
+    def __init__(
+        self, phi_stop: np.ndarray, hyst: float, tilt: float, dx: float, cfg: GranularConfig
+    ):
         self.levels: list[_Level] = []
         p = phi_stop
         for k in range(cfg.multigrid_levels):
@@ -412,24 +404,29 @@ class _Relaxer:
         self.pre = cfg.presmooth_sweeps
         self.post = cfg.postsmooth_sweeps
 
-    def relax(self, h: np.ndarray, box: Box) -> tuple[int, ...]:
-        """Relax ``h`` in place starting from ``box``; sweeps per level visit."""
+    def relax(self, h: np.ndarray, box: Box) -> Generator[None, None, tuple[int, ...]]:
+        """Relax ``h`` in place starting from ``box``, yielding between sweeps.
+
+        Returns the sweeps done per level visit.
+        """
         sweeps: list[int] = []
         for _ in range(self.MAX_CYCLES):
-            box, done = self._vcycle(0, h, box, sweeps)
+            box, done = yield from self._vcycle(0, h, box, sweeps)
             if done:
                 break
         return tuple(sweeps)
 
-    def _vcycle(self, k: int, h: np.ndarray, box: Box, sweeps: list[int]) -> tuple[Box, bool]:
+    def _vcycle(
+        self, k: int, h: np.ndarray, box: Box, sweeps: list[int]
+    ) -> Generator[None, None, tuple[Box, bool]]:
         """One V-cycle from level ``k`` down; returns the final box and whether it converged."""
         lev = self.levels[k]
         cap = self.MAX_SWEEPS if k else self.post
         if k == len(self.levels) - 1:
-            n_sw, box = lev.relax(h, box, self.MAX_SWEEPS)
+            n_sw, box = yield from lev.relax(h, box, self.MAX_SWEEPS)
             sweeps.append(n_sw)
             return box, True
-        n_sw, pbox = lev.relax(h, box, self.pre)
+        n_sw, pbox = yield from lev.relax(h, box, self.pre)
         sweeps.append(n_sw)
         if n_sw < self.pre:  # settled without help from coarser grids
             return pbox, True
@@ -442,7 +439,7 @@ class _Relaxer:
             max(box[2] // 2 - 2, 0),
             min(box[3] // 2 + 3, nc),
         )
-        self._vcycle(k + 1, hc, cbox, sweeps)
+        yield from self._vcycle(k + 1, hc, cbox, sweeps)
         delta = hc - before
         ch = delta != 0.0
         rows = np.flatnonzero(ch.any(axis=1))
@@ -455,8 +452,13 @@ class _Relaxer:
             up = cv2.resize(d, (2 * d.shape[1], 2 * d.shape[0]), interpolation=cv2.INTER_LINEAR)
             up[0, 0] += 4.0 * d.sum(dtype=np.float64) - up.sum(dtype=np.float64)
             h[2 * r0 : 2 * r1, 2 * c0 : 2 * c1] += up
-            box = (min(box[0], 2 * r0), max(box[1], 2 * r1), min(box[2], 2 * c0), max(box[3], 2 * c1))
-        n_sw, box = lev.relax(h, box, cap)
+            box = (
+                min(box[0], 2 * r0),
+                max(box[1], 2 * r1),
+                min(box[2], 2 * c0),
+                max(box[3], 2 * c1),
+            )
+        n_sw, box = yield from lev.relax(h, box, cap)
         sweeps.append(n_sw)
         return box, n_sw < cap
 
@@ -481,6 +483,7 @@ _PAD_CM = 10.0  # scene margin around the tank (the gantry arm reaches past it)
 _ARM_CM = 9.0  # top of the gantry arm above the prepared surface
 _LEG_THICK_CM = 0.6
 _HUB_CM = 1.5  # half-length along v of the parked leg and its hub
+_STEP_BUDGET_S = 0.003  # avalanche work per turn_leg / render_depth call while one runs
 
 
 @dataclass
@@ -496,7 +499,10 @@ class GranularWorld:
     """The granular slope as a :class:`drivers.sim.world.World`.
 
     Not thread-safe by itself: wrap it in :class:`drivers.sim.world.LockedWorld` when
-    several emulators drive it.
+    several emulators drive it. A dig reached through :meth:`turn_leg` runs its
+    avalanche a few milliseconds per :meth:`turn_leg` / :meth:`render_depth` call (so an
+    emulator thread never stalls behind a whole avalanche); every other query
+    finishes it first.
     """
 
     def __init__(
@@ -530,22 +536,33 @@ class GranularWorld:
         self._legs: dict[int, _Leg] = {}
         for node in cfg.gantry_leg_nodes:
             self._legs[node] = _Leg(node, True, *cfg.gantry_origin_cm)
-        for node, u, v in zip(cfg.fixed_leg_nodes, cfg.fixed_leg_u_cm, cfg.fixed_leg_v_cm, strict=True):
+        for node, u, v in zip(
+            cfg.fixed_leg_nodes, cfg.fixed_leg_u_cm, cfg.fixed_leg_v_cm, strict=True
+        ):
             self._legs[node] = _Leg(node, False, u, v)
         self._scene: np.ndarray | None = None
+        self._frozen: np.ndarray | None = None
+        self._job: Generator[None, None, DigReport] | None = None
         self.digs = 0
+        self._rng = np.random.default_rng(seed)
         self.reset(seed)
 
     # --- trials ----------------------------------------------------------------------
 
-    def reset(self, seed: int | None = None, obstacles: Sequence[tuple[str, float, float]] = ()) -> None:
+    def reset(
+        self, seed: int | None = None, obstacles: Sequence[tuple[str, float, float]] = ()
+    ) -> None:
         """Smooth the slope by hand (new roughness, new per-cell angles) and place obstacles.
 
         ``obstacles`` are ``(kind, u_cm, v_cm)``; star and cuboid get a random yaw.
         """
+        for kind, _, _ in obstacles:
+            shape_of(kind)  # refuse an unknown kind before touching the slope
         cfg = self.config
+        self._job = None  # a new trial: an avalanche still running is of the old one
+        self._frozen = None
         if seed is None:
-            seed = int(self._rng.integers(0, 2**31)) if hasattr(self, "_rng") else 0
+            seed = int(self._rng.integers(0, 2**31))
         self.seed = int(seed)
         self._rng = np.random.default_rng(self.seed)
         self._render_rng = np.random.default_rng([self.seed, 1])
@@ -557,8 +574,10 @@ class GranularWorld:
         self._phi_stop = phi
         self._phi_start = phi + hyst
         self._relaxer = _Relaxer(phi, hyst, self._tilt, self._dx, cfg)
-        self._h = ((cfg.roughness_mm / 10.0) * self._field(cfg.roughness_corr_cm)).astype(np.float32)
-        self._relaxer.relax(self._h, (0, n, 0, n))
+        self._h = ((cfg.roughness_mm / 10.0) * self._field(cfg.roughness_corr_cm)).astype(
+            np.float32
+        )
+        _run(self._relaxer.relax(self._h, (0, n, 0, n)))
         self._relaxer.clear_flux()
         self._obstacles: list[Obstacle] = []
         for kind, u, v in obstacles:
@@ -569,21 +588,23 @@ class GranularWorld:
 
     def _field(self, corr_cm: float) -> np.ndarray:
         """Zero-mean, unit-variance Gaussian random field with correlation ``corr_cm``."""
-        a = self._rng.standard_normal((self._n, self._n))
+        a: np.ndarray = self._rng.standard_normal((self._n, self._n))
         sigma = corr_cm / self._dx
         if sigma > 0.3:
-            a = cv2.GaussianBlur(a, (0, 0), sigma, borderType=cv2.BORDER_REFLECT)
+            a = np.asarray(cv2.GaussianBlur(a, (0, 0), sigma, borderType=cv2.BORDER_REFLECT))
         s = a.std()
         return (a - a.mean()) / (s if s > 0 else 1.0)
 
     def add_obstacle(self, kind: str, u_cm: float, v_cm: float, yaw: float | None = None) -> int:
         """Place an obstacle resting on the grains; returns its id."""
+        self._finish()
         if kind not in KINDS:
             raise ValueError(f"obstacle kind must be one of {', '.join(KINDS)}, not {kind!r}")
         shape = shape_of(kind)
         if yaw is None:
             yaw = 0.0 if kind.startswith("hemisphere") else float(self._rng.uniform(0, 2 * math.pi))
         ob = Obstacle(len(self._obstacles), shape, float(u_cm), float(v_cm), yaw)
+        ob.prev = (ob.u, ob.v)
         self._obstacles.append(ob)
         self._settle_obstacles()
         for o in self._obstacles:
@@ -595,20 +616,26 @@ class GranularWorld:
 
     def obstacle_poses(self) -> list[ObstaclePose]:
         """Ground truth of every obstacle (for tests and the recorder, never the policy)."""
+        self._finish()
         return [o.pose() for o in self._obstacles]
 
     def height_map(self) -> np.ndarray:
         """The grain surface (cm along the normal, relative to the prepared plane), ``[v, u]``."""
+        self._finish()
         return self._h.copy()
 
     def total_mass(self) -> float:
         """Grams of grains in the tank."""
+        self._finish()
         cfg = self.config
-        vol = (float(self._h.sum(dtype=np.float64)) * self._dx**2) + cfg.bed_depth_cm * cfg.tank_cm**2
+        vol = (
+            float(self._h.sum(dtype=np.float64)) * self._dx**2
+        ) + cfg.bed_depth_cm * cfg.tank_cm**2
         return vol * cfg.bulk_density_g_cm3
 
     def surface_height_at(self, u_cm: float, v_cm: float) -> float:
         """Grain surface height (cm) at ``(u, v)``, bilinear between cell centres."""
+        self._finish()
         x = min(max(u_cm / self._dx - 0.5, 0.0), self._n - 1.0)
         y = min(max(v_cm / self._dx - 0.5, 0.0), self._n - 1.0)
         j, i = min(int(x), self._n - 2), min(int(y), self._n - 2)
@@ -621,6 +648,11 @@ class GranularWorld:
     def angles_deg(self) -> tuple[np.ndarray, np.ndarray]:
         """Per-cell (stop, start) angles of this trial, degrees, ``[v, u]``."""
         return np.degrees(self._phi_stop), np.degrees(self._phi_start)
+
+    @property
+    def avalanche_pending(self) -> bool:
+        """A dig reached through ``turn_leg`` whose avalanche is still running."""
+        return self._job is not None
 
     def leg_position(self, node_id: int) -> tuple[float, float]:
         """Slope position (u, v cm) of leg ``node_id``'s axis centre."""
@@ -645,15 +677,53 @@ class GranularWorld:
         leg.rev += delta_rev
         # the tip passes the bottom at half-integer revolutions
         crossings = math.floor(leg.rev - 0.5) - math.floor(before - 0.5)
-        self._scene = None
-        if crossings == 0:
-            return
-        direction = 1 if crossings > 0 else -1
         for _ in range(abs(crossings)):
-            self.excavate_at(leg.u, leg.v, direction)
+            self._finish()
+            self._start_job(leg.u, leg.v, 1 if crossings > 0 else -1)
+        self._advance(_STEP_BUDGET_S)
 
     def render_depth(self) -> np.ndarray:
-        return self._renderer.render(self.scene(), self._render_rng)
+        self._advance(_STEP_BUDGET_S)
+        return self._renderer.render(self._visible_scene(), self._render_rng, self.scene_boxes())
+
+    def exact_depth_mm(self) -> np.ndarray:
+        """The frame without sensor effects, settled: float32 mm, ``(height, width)``."""
+        self._finish()
+        return self._renderer.exact_depth_mm(self.scene(), self.scene_boxes())
+
+    # --- avalanches in progress ------------------------------------------------------
+    #
+    # A dig reached through turn_leg becomes a job: the leg's sweep is applied at once,
+    # the avalanche runs a few milliseconds per call of turn_leg or render_depth (the
+    # emulator threads that call them must not stall), and every other query finishes
+    # it first. Until it is done the camera sees the slope as it was before the dig.
+
+    def _start_job(self, u: float, v: float, direction: int) -> None:
+        self._frozen = self._compose()
+        self._job = self._excavation(u, v, direction)
+        next(self._job)  # the dig itself, and the throw
+
+    def _advance(self, budget_s: float) -> None:
+        if self._job is None:
+            return
+        deadline = time.perf_counter() + budget_s
+        try:
+            while time.perf_counter() < deadline:
+                next(self._job)
+        except StopIteration:
+            self._job = None
+            self._frozen = None
+
+    def _finish(self) -> None:
+        if self._job is not None:
+            _run(self._job)
+            self._job = None
+            self._frozen = None
+
+    def _visible_scene(self) -> np.ndarray:
+        if self._job is not None and self._frozen is not None:
+            return self._frozen
+        return self._compose()
 
     # --- excavation ------------------------------------------------------------------
 
@@ -661,7 +731,15 @@ class GranularWorld:
         """One whole revolution of a leg at ``(u, v)``: dig, throw, avalanche, settle."""
         if direction not in (1, -1):
             raise ValueError("direction must be +1 (throw downhill) or -1 (throw uphill)")
+        self._finish()
+        return _run(self._excavation(u_cm, v_cm, direction))
+
+    def _excavation(
+        self, u_cm: float, v_cm: float, direction: int
+    ) -> Generator[None, None, DigReport]:
+        """The excavation as a job: the dig at once, then the avalanche, yielding between sweeps."""
         cfg = self.config
+        self.digs += 1
         n, dx = self._n, self._dx
         h = self._h
         before = h.copy()
@@ -692,14 +770,17 @@ class GranularWorld:
             min(int((u_cm + half_w + cfg.throw_spread_cm * 2) / dx) + margin + 1, n),
         )
         self._relaxer.clear_flux()
-        sweeps = self._relaxer.relax(h, box)
+        self._scene = None
+        yield
+        sweeps = yield from self._relaxer.relax(h, box)
         self._carry_obstacles()
         self._scene = None
-        self.digs += 1
         moved = 0.5 * float(np.abs(h - before).sum()) * dx * dx
         return DigReport(u_cm, v_cm, direction, removed * dx * dx, moved, sweeps)
 
-    def _deposit(self, col_cells: np.ndarray, j0: int, j1: int, u: float, v: float, sgn: int) -> None:
+    def _deposit(
+        self, col_cells: np.ndarray, j0: int, j1: int, u: float, v: float, sgn: int
+    ) -> None:
         """Lay the swept grains (cell-heights per column) down ahead of the sweep."""
         cfg = self.config
         total = float(col_cells.sum())
@@ -722,11 +803,16 @@ class GranularWorld:
             heap[np.argmin(np.abs(rel))] = 1.0
         if thrown.sum() == 0.0:
             thrown = heap.copy()
-        prof = cfg.throw_fraction * thrown / thrown.sum() + (1 - cfg.throw_fraction) * heap / heap.sum()
+        prof = (
+            cfg.throw_fraction * thrown / thrown.sum()
+            + (1 - cfg.throw_fraction) * heap / heap.sum()
+        )
         # across the slope: the leg's columns, widened by the throw's spread
         cols = np.arange(n)
         uc = c - u
-        spread = np.exp(-0.5 * (np.maximum(np.abs(uc) - cfg.leg_width_cm / 2, 0.0) / (0.5 * sig)) ** 2)
+        spread = np.exp(
+            -0.5 * (np.maximum(np.abs(uc) - cfg.leg_width_cm / 2, 0.0) / (0.5 * sig)) ** 2
+        )
         keep = spread > 1e-3
         cols = cols[keep]
         across = spread[keep] / spread[keep].sum()
@@ -763,14 +849,18 @@ class GranularWorld:
                 if dist > 1e-9:
                     o.u = leg.u + cu + gu / dist * r
                     o.v = leg.v + cv + gv / dist * r
-                else:  # centre inside the box: out through the nearest side
-                    exits = (
-                        (half_w - du, r + half_w - du, 0.0),
-                        (du + half_w, -(r + half_w + du), 0.0),
-                        (_HUB_CM - dv, 0.0, r + _HUB_CM - dv),
-                        (dv + _HUB_CM, 0.0, -(r + _HUB_CM + dv)),
+                else:
+                    # centre inside the box: back out on the side it came from, else the
+                    # nearest side
+                    pu, pv = o.prev[0] - leg.u, o.prev[1] - leg.v
+                    sides = (
+                        (pu - half_w, half_w - du, r + half_w - du, 0.0),
+                        (-half_w - pu, du + half_w, -(r + half_w + du), 0.0),
+                        (pv - _HUB_CM, _HUB_CM - dv, 0.0, r + _HUB_CM - dv),
+                        (-_HUB_CM - pv, dv + _HUB_CM, 0.0, -(r + _HUB_CM + dv)),
                     )
-                    _, mu, mv = min(exits)
+                    came = max(sides)
+                    _, _, mu, mv = came if came[0] > 0.0 else min(sides, key=lambda e: e[1])
                     o.u += mu
                     o.v += mv
 
@@ -778,6 +868,8 @@ class GranularWorld:
         if not self._obstacles:
             return
         cfg = self.config
+        for o in self._obstacles:
+            o.prev = (o.u, o.v)
         tu, tv = self._relaxer.transport()
         for o in self._obstacles:
             mask, sl = self._footprint(o)
@@ -821,7 +913,7 @@ class GranularWorld:
         return mask, sl
 
     def _slope_under(self, o: Obstacle) -> tuple[float, float, float]:
-        """Gravity-frame gradient (downhill-positive du, dv components) under ``o`` and magnitude."""
+        """Downhill gravity-frame slope under ``o``: (across, along, magnitude)."""
         mask, sl = self._footprint(o)
         if mask is None or mask.sum() < 6:
             return 0.0, math.tan(self._tilt), math.tan(self._tilt)
@@ -850,13 +942,21 @@ class GranularWorld:
 
     def _rest(self, o: Obstacle) -> None:
         mask, sl = self._footprint(o)
-        base = float(self._h[sl][mask].mean()) if mask is not None else self.surface_height_at(o.u, o.v)
+        base = (
+            float(self._h[sl][mask].mean())
+            if mask is not None
+            else self.surface_height_at(o.u, o.v)
+        )
         o.z = base - self.config.sink_cm * o.shape.mass_rel
 
     # --- scene -----------------------------------------------------------------------
 
     def scene(self) -> np.ndarray:
-        """Height map of everything the camera sees (cm, float32), tank plus margins."""
+        """Height map of the grains and obstacles (cm, float32), tank plus margins."""
+        self._finish()
+        return self._compose()
+
+    def _compose(self) -> np.ndarray:
         if self._scene is not None:
             return self._scene
         s = self._scene_base.copy()
@@ -871,46 +971,46 @@ class GranularWorld:
             top = o.z + o.shape.height_patch(du, dv, o.yaw)
             win = s[i0:i1, j0:j1]
             np.fmax(win, top.astype(np.float32), out=win)
-        for leg in self._legs.values():
-            self._draw_leg(s, gx, leg)
         self._scene = s
         return s
 
-    def _draw_leg(self, s: np.ndarray, gx: np.ndarray, leg: _Leg) -> None:
+    def scene_boxes(self) -> list[SceneBox]:
+        """Solid parts above the grains as boxes (u0, u1, v0, v1, top), all in cm."""
         cfg = self.config
-        p, dx = self._pad, self._dx
-        ns = s.shape[0]
-        axis = cfg.leg_axis_height_cm
-        reach = cfg.leg_reach_cm
+        axis, reach = cfg.leg_axis_height_cm, cfg.leg_reach_cm
         half_w = cfg.leg_width_cm / 2
-
-        def box(u0: float, u1: float, v0: float, v1: float, top: float) -> None:
-            j0, j1 = max(int(u0 / dx) + p, 0), min(int(u1 / dx) + p, ns)
-            i0, i1 = max(int(v0 / dx) + p, 0), min(int(v1 / dx) + p, ns)
-            if j1 > j0 and i1 > i0:
-                win = s[i0:i1, j0:j1]
-                np.maximum(win, np.float32(top), out=win)
-
-        # the C: a half circle from the axis (hip) to the tip, in the v-z plane
-        ang = 2.0 * math.pi * leg.rev
-        e = np.array([-math.sin(ang), math.cos(ang)])  # hip -> tip direction (v, z)
-        q = np.array([-e[1], e[0]])  # bulge side
-        sarc = np.linspace(0.0, math.pi, 17)
-        pv = leg.v + 0.5 * reach * ((1 - np.cos(sarc)) * e[0] + np.sin(sarc) * q[0])
-        pz = axis + 0.5 * reach * ((1 - np.cos(sarc)) * e[1] + np.sin(sarc) * q[1])
-        for vv, zz in zip(pv, pz, strict=True):
-            box(
-                leg.u - half_w,
-                leg.u + half_w,
-                vv - _LEG_THICK_CM / 2,
-                vv + _LEG_THICK_CM / 2,
-                zz + _LEG_THICK_CM / 2,
+        t = _LEG_THICK_CM / 2
+        out: list[SceneBox] = []
+        for leg in self._legs.values():
+            # the C: a half circle from the axis (hip) to the tip, in the v-z plane
+            ang = 2.0 * math.pi * leg.rev
+            ev, ez = -math.sin(ang), math.cos(ang)  # hip -> tip (v, z)
+            qv, qz = ez, -ev  # the side the C bulges to
+            sa = np.linspace(0.0, math.pi, 13)
+            a = 0.5 * reach * (1.0 - np.cos(sa))
+            b = 0.5 * reach * np.sin(sa)
+            pv = leg.v + a * ev + b * qv
+            pz = axis + a * ez + b * qz
+            for k in range(len(sa) - 1):  # one box per chord of the arc, overlapping
+                v0, v1 = sorted((float(pv[k]), float(pv[k + 1])))
+                top = max(float(pz[k]), float(pz[k + 1]))
+                out.append((leg.u - half_w, leg.u + half_w, v0 - t, v1 + t, top + t))
+            # motor and hub beside the leg, toward the arm
+            out.append(
+                (leg.u - half_w - 4.0, leg.u - half_w, leg.v - _HUB_CM, leg.v + _HUB_CM, axis + 2.0)
             )
-        # motor and shaft beside the leg, toward the arm
-        box(leg.u - half_w - 4.0, leg.u - half_w, leg.v - 1.5, leg.v + 1.5, axis + 2.0)
-        if leg.on_gantry:
-            # the gantry's downhill-running arm, left of the leg, out past the tank's edge
-            box(leg.u - half_w - 9.0, leg.u - half_w - 4.0, leg.v - 3.0, gx[-1] + 1.0, _ARM_CM)
+            if leg.on_gantry:
+                # the gantry's downhill-running arm, left of the leg, out past the tank's edge
+                out.append(
+                    (
+                        leg.u - half_w - 9.0,
+                        leg.u - half_w - 4.0,
+                        leg.v - 3.0,
+                        cfg.tank_cm + _PAD_CM,
+                        _ARM_CM,
+                    )
+                )
+        return out
 
     # --- helpers -----------------------------------------------------------------------
 

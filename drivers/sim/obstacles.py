@@ -13,7 +13,7 @@ kind                          shape (slope frame, cm)                    mass
 ``hemisphere_heavy``          the hemisphere, weighted                    4x
 ============================  =========================================  ==========
 
-Masses are relative to the hemisphere (about 15 g printed). Each shape is a height
+Masses are relative to the trained hemisphere. Each shape is a height
 profile over its footprint (its top surface seen from above, which is all the depth
 camera and the grain flow under it need) plus a contact radius: the radius of the
 smallest circle around the footprint, so that two obstacles whose circles do not
@@ -106,6 +106,7 @@ class Obstacle:
     v: float
     yaw: float
     z: float = 0.0
+    prev: tuple[float, float] = (0.0, 0.0)  # centre before the last carry (cm)
 
     def pose(self) -> ObstaclePose:
         return ObstaclePose(self.id, self.shape.kind, self.u, self.v, self.yaw, self.z)

@@ -1,17 +1,20 @@
 """Depth frames of the simulated slope as a RealSense D435 above it would take them.
 
-The scene is a height map over the slope frame (u across, v downhill, heights
-along the tank's normal, all in cm): grains, obstacles, the gantry arm and the leg,
-composed by the world. Each pixel's ray is precomputed once: where it meets the
-plane at height ``H`` is ``uv0 + H * duv`` and its depth is ``z0 + H * dz``, so casting
-a ray into the height map is a fixed-point iteration ``H <- scene(uv0 + H * duv)``
-started at ``H = 0`` (two or three steps: the camera looks nearly along the normal,
-so the parallax of a height step is small), evaluated only where the previous
-step moved the lookup by more than a fraction of a cell.
+The scene is a height map over the slope frame (u across, v downhill, heights along
+the tank's normal, all in cm) of the grains and obstacles, composed by the world,
+plus solid boxes above it (the gantry arm, the leg's hub, the segments of its C),
+drawn by their top faces with a z-buffer.
 
-The camera looks at ``look_at_cm`` on the prepared surface from ``distance_mm``
-along its optical axis, pitched by ``pitch_deg`` toward downhill (image rows run
-downhill, columns across the slope), then rolled and yawed. Defaults reproduce the
+Each pixel's ray is precomputed once: it meets the plane at height ``H`` at
+``uv0 + H * duv``, at depth ``z0 + H * dz``. Casting it into the height map is the
+fixed-point iteration ``H <- scene(uv0 + H * duv)`` started at ``H = 0``; the camera
+looks nearly along the normal and the grains and obstacles stand a few cm at most,
+so two or three steps suffice, and only rays whose lookup moved by a third of a cell
+take the next step.
+
+The camera looks at ``look_at_cm`` on the prepared surface from ``distance_mm`` along
+its optical axis, pitched by ``pitch_deg`` toward downhill (image rows run downhill,
+columns across the slope), then rolled and yawed. The defaults reproduce the
 released frames: the surface about 600 mm from the camera at the top of the
 release's crop and about 640 mm at its bottom.
 
@@ -19,19 +22,20 @@ Sensor effects of a D435 (Intel's depth-camera tuning guide; Grunnet-Jepsen et a
 "Projectors for Intel RealSense depth cameras"): RMS depth noise
 ``sigma = z^2 * subpixel / (fx * baseline)`` (about 1.6 mm at 620 mm, growing with the
 square of the distance); an invalid band at the left edge as wide as the disparity
-of the nearest range; occlusion shadows to the left of nearer objects (the right
-imager cannot see what the object hides); and random missing pixels. Depth is
-quantised to the camera's depth unit; 0 means no depth.
+of the farthest range; occlusion shadows to the left of nearer objects (the right
+imager cannot see what the object hides); random missing pixels. Depth is quantised
+to the camera's depth unit; 0 means no depth.
 
-Everything is vectorised numpy over precomputed per-pixel rays; a 640x480 frame
-costs a few milliseconds. Noise comes from a precomputed bank read at a random
-offset, so rendering draws only two integers from the generator.
+Everything is vectorised numpy over the precomputed rays; a 640x480 frame costs a
+few milliseconds. Noise and missing pixels come from banks drawn once and read at a
+random offset, so a frame draws only two integers from the generator.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -82,6 +86,8 @@ class RenderConfig:
 
 
 _NOISE_BANK = 1 << 20
+
+SceneBox = tuple[float, float, float, float, float]  # u0, u1, v0, v1 (cm), top (cm)
 
 
 class DepthRenderer:
@@ -134,7 +140,7 @@ class DepthRenderer:
         n = w * h
         self._gauss = rng.standard_normal(_NOISE_BANK + n, dtype=np.float32)
         # missing pixels: a bank of random pixel indices read at a random offset
-        self._n_drop = int(round(config.dropout_rate * n))
+        self._n_drop = round(config.dropout_rate * n)
         self._drop = rng.integers(0, n, _NOISE_BANK + self._n_drop).astype(np.int32)
         self._k_noise = np.float32(config.subpixel / (camera.fx * config.baseline_mm))
         self._unit_mm = camera.depth_unit_m * 1000.0
@@ -172,8 +178,8 @@ class DepthRenderer:
 
     # --- rendering -------------------------------------------------------------------
 
-    def exact_depth_mm(self, scene: np.ndarray) -> np.ndarray:
-        """Noise-free depth (mm, float32, shape ``(height, width)``) of a scene height map."""
+    def exact_depth_mm(self, scene: np.ndarray, boxes: Sequence[SceneBox] = ()) -> np.ndarray:
+        """Noise-free depth (mm, float32, shape ``(height, width)``) of a scene."""
         if scene.shape != self.scene_shape:
             raise ValueError(f"scene shape {scene.shape} != {self.scene_shape}")
         flat = np.ascontiguousarray(scene, dtype=np.float32).ravel()
@@ -188,18 +194,59 @@ class DepthRenderer:
             if sel.size == 0:
                 break
             hs = hgt[sel]
-            idx = self._index(self._u0[sel] + hs * self._dudh[sel], self._v0[sel] + hs * self._dvdh[sel])
+            idx = self._index(
+                self._u0[sel] + hs * self._dudh[sel], self._v0[sel] + hs * self._dvdh[sel]
+            )
             hgt[sel] = flat[idx]
         z = hgt
         z *= self._dz
         z += self._z0
-        return z.reshape(self.camera.height, self.camera.width)
+        z = z.reshape(self.camera.height, self.camera.width)
+        for box in boxes:
+            self._draw_box(z, box)
+        return z
 
-    def render(self, scene: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """One depth frame (uint16 counts of the camera's depth unit; 0 = no depth)."""
+    def _draw_box(self, z: np.ndarray, box: SceneBox) -> None:
+        """Z-buffer the top face of an axis-aligned box (u0, u1, v0, v1, top) into ``z``."""
+        u0, u1, v0, v1, top = box
+        if u1 <= u0 or v1 <= v0:
+            return
+        cam = self.camera
+        xs, ys = [], []
+        for u in (u0, u1):
+            for v in (v0, v1):
+                x, y = self.slope_to_pixel(u, v, top)
+                xs.append(x)
+                ys.append(y)
+        x0 = max(math.floor(min(xs)), 0)
+        x1 = min(math.ceil(max(xs)) + 1, cam.width)
+        y0 = max(math.floor(min(ys)), 0)
+        y1 = min(math.ceil(max(ys)) + 1, cam.height)
+        if x1 <= x0 or y1 <= y0:
+            return
+        w = cam.width
+        sel = (slice(y0, y1), slice(x0, x1))
+        t = np.float32(top)
+        uu = self._u0.reshape(-1, w)[sel] + t * self._dudh.reshape(-1, w)[sel]
+        vv = self._v0.reshape(-1, w)[sel] + t * self._dvdh.reshape(-1, w)[sel]
+        inside = (uu >= u0) & (uu < u1) & (vv >= v0) & (vv < v1)
+        if not inside.any():
+            return
+        face = self._z0.reshape(-1, w)[sel] + t * self._dz.reshape(-1, w)[sel]
+        win = z[sel]
+        np.minimum(win, np.where(inside, face, np.float32(np.inf)), out=win)
+
+    def render(
+        self, scene: np.ndarray, rng: np.random.Generator, boxes: Sequence[SceneBox] = ()
+    ) -> np.ndarray:
+        """One depth frame (uint16 counts of the camera's depth unit; 0 = no depth).
+
+        ``boxes`` are solid parts above the grains (the gantry arm, the leg), drawn by
+        their top faces in front of the height map.
+        """
         cfg = self.config
         cam = self.camera
-        z = self.exact_depth_mm(scene)
+        z = self.exact_depth_mm(scene, boxes)
         n = z.size
         flat = z.ravel()
         if cfg.noise:
@@ -222,7 +269,7 @@ class DepthRenderer:
         if cfg.shadows:
             _shadow(out, z, cam.fx * cfg.baseline_mm)
         if cfg.left_band:
-            band = int(math.ceil(cam.fx * cfg.baseline_mm / max(hi, 1.0)))
+            band = math.ceil(cam.fx * cfg.baseline_mm / max(hi, 1.0))
             out[:, : min(band, cam.width)] = 0
         return out
 
