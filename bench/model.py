@@ -1,0 +1,207 @@
+"""Dynamics-model benchmark on the CPU: one decision, its efficiency, bf16 accuracy, training.
+
+``grainctl bench model --json`` (or ``python -m bench.model --json``) prints one object:
+
+- ``paper_decision_ms_p50`` / ``small_decision_ms_p50``: one batched decision of 60
+  candidates (15 actions x 4 obstacles), model in bf16 (head in fp32), inference mode;
+- ``paper_gflop_per_decision``: counted matmul/conv/attention FLOPs of that batch;
+- ``matmul_peak_gflops``: the best bf16 matmul rate measured in this run, over square
+  GEMMs and the decision's own GEMM shapes, with the same threads;
+- ``decision_efficiency``: ``paper_gflop_per_decision / time / matmul_peak_gflops``;
+- ``bf16_vs_fp32_max_diff_cm``: largest difference of a predicted centre, bf16 vs fp32,
+  over the decision inputs, for both presets (real release frames when present;
+  the small preset uses ``models/grain-release-small.pt`` when present);
+- ``train_samples_per_s_paper`` / ``train_samples_per_s_small``: training throughput
+  (bf16 autocast where supported, AdamW, L1).
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from grainctl.data.release import read_rgb
+from grainctl.model import ViTConfig, build_model, preset
+from grainctl.model.inference import decide, decision_inputs, prepare_for_inference
+from grainctl.model.train import bf16_supported
+from grainctl.representations import ActionGrid, Preprocessing, action_images, to_model_size
+
+ROOT = Path(__file__).resolve().parents[1]
+RELEASE = ROOT.parent / "shared" / "data" / "grain-release"
+SMALL_CKPT = ROOT / "models" / "grain-release-small.pt"
+
+
+def vit_gflop(cfg: ViTConfig, batch: int) -> float:
+    """Multiply-adds x 2 of the patch embedding, blocks (incl. attention) and head."""
+    t = 1 + cfg.n_patches
+    c, m = cfg.width, cfg.mlp_dim
+    patch = 2 * cfg.n_patches * cfg.in_channels * cfg.patch_size**2 * c
+    block = 2 * t * c * 3 * c + 2 * 2 * t * t * c + 2 * t * c * c + 2 * 2 * t * c * m
+    head = 2 * (c * cfg.head_hidden + cfg.head_hidden * 2)
+    return batch * (patch + cfg.depth * block + head) / 1e9
+
+
+def _time(fn: Any, reps: int, warmup: int = 2) -> list[float]:
+    for _ in range(warmup):
+        fn()
+    out = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        out.append((time.perf_counter() - t) * 1000.0)
+    return out
+
+
+def matmul_peak_gflops(shapes: list[tuple[int, int, int]], reps: int) -> float:
+    """Best bf16 GEMM rate over ``(m, k, n)`` shapes."""
+    best = 0.0
+    with torch.inference_mode():
+        for m, k, n in shapes:
+            a = torch.randn(m, k, dtype=torch.bfloat16)
+            b = torch.randn(k, n, dtype=torch.bfloat16)
+            ms = _time(lambda a=a, b=b: torch.mm(a, b), reps, warmup=2)
+            best = max(best, 2 * m * k * n / (min(ms) / 1000.0) / 1e9)
+    return best
+
+
+Inputs = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]
+
+
+def _decision() -> Inputs:
+    """One decision: 4 obstacles (the others masked) x 15 actions, on a release frame
+    when the release is present, else on random images."""
+    g = torch.Generator().manual_seed(0)
+    grid = ActionGrid()
+    raw = sorted((RELEASE / "train_images(RawD)").glob("*_depth_3.png"))[:1]
+    if raw:
+        x = to_model_size(read_rgb(raw[0]))
+        dx = to_model_size(read_rgb(RELEASE / "train_images(D)" / raw[0].name))
+    else:
+        x = torch.randint(0, 256, (128, 128, 3), dtype=torch.uint8, generator=g).numpy()
+        dx = torch.randint(0, 256, (128, 128, 3), dtype=torch.uint8, generator=g).numpy()
+    centres = [(60.0, 40.0), (80.0, 50.0), (100.0, 40.0), (70.0, 60.0)]  # model px
+    obs = torch.from_numpy(decision_inputs(x, dx, centres, 8.0))  # (4, 6, H, W)
+    pre = Preprocessing()
+    sx, ox, sy, oy = pre.label_to_view
+    pos = torch.tensor([[(cx - ox) / sx, (cy - oy) / sy] for cx, cy in centres])  # (4, 2) cm
+    acts = torch.from_numpy(action_images(grid))  # (15, H, W)
+    axy = torch.from_numpy(grid.centers())  # (15, 2)
+    return obs, pos.float(), acts, axy
+
+
+def _bf16_diff(model: nn.Module, inputs: Inputs) -> float:
+    model.float().eval()
+    ref = decide(model, *inputs)
+    prepare_for_inference(model, torch.bfloat16)
+    low = decide(model, *inputs)
+    return float((low - ref).abs().max())
+
+
+def _batch(n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    obs, pos, acts, axy = _decision()
+    k = torch.arange(n) % obs.shape[0]
+    a = torch.arange(n) % acts.shape[0]
+    images = torch.cat([obs[k], acts[a][:, None]], dim=1)  # (n, 7, H, W) uint8
+    return images, pos[k], axy[a]
+
+
+def _train_rate(name: str, batch: int, steps: int) -> float:
+    torch.manual_seed(0)
+    model = build_model(preset(name)).train()
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    images, pos, axy = _batch(batch)
+    target = pos + 1.0
+    bf16 = bf16_supported(torch.device("cpu"))
+
+    def step() -> None:
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            pred = model(images.float() / 255.0, pos, axy)
+        loss = (pred.float() - target).abs().mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    ms = _time(step, steps, warmup=1)
+    return batch / (statistics.median(ms) / 1000.0)
+
+
+def _small_model() -> nn.Module:
+    if SMALL_CKPT.is_file():
+        from grainctl.model.checkpoint import load_model
+
+        return load_model(SMALL_CKPT)[0]
+    torch.manual_seed(0)
+    model = build_model(preset("small"))
+    nn.init.normal_(model.head.fc2.weight, std=0.05)  # type: ignore[union-attr,arg-type]
+    return model
+
+
+def run(quick: bool = False) -> dict[str, Any]:
+    reps = 3 if quick else 10
+    inputs = _decision()
+    n_cand = inputs[0].shape[0] * inputs[2].shape[0]
+    result: dict[str, Any] = {"threads": torch.get_num_threads(), "candidates": n_cand}
+
+    torch.manual_seed(0)
+    paper_cfg = preset("paper")
+    assert isinstance(paper_cfg, ViTConfig)
+    paper = build_model(paper_cfg)
+    # Random trunk; a head with spread so that bf16 differences show in the outputs.
+    nn.init.normal_(paper.head.fc2.weight, std=0.02)  # type: ignore[union-attr,arg-type]
+    diff_paper = _bf16_diff(paper, inputs)
+    paper_ms = _time(lambda: decide(paper, *inputs), reps)
+    gflop = vit_gflop(paper_cfg, n_cand)
+    t = 1 + paper_cfg.n_patches
+    shapes = [
+        (2048, 2048, 2048),
+        (4096, 4096, 4096) if not quick else (3072, 3072, 3072),
+        (n_cand * t, paper_cfg.width, paper_cfg.mlp_dim),
+        (n_cand * t, paper_cfg.mlp_dim, paper_cfg.width),
+        (n_cand * t, paper_cfg.width, 3 * paper_cfg.width),
+    ]
+    peak = matmul_peak_gflops(shapes, reps=max(2, reps // 2))
+    p50 = statistics.median(paper_ms)
+
+    small = _small_model()
+    diff_small = _bf16_diff(small, inputs)
+    small_ms = _time(lambda: decide(small, *inputs), reps * 3)
+
+    result.update(
+        {
+            "paper_decision_ms_p50": p50,
+            "small_decision_ms_p50": statistics.median(small_ms),
+            "paper_gflop_per_decision": gflop,
+            "paper_decision_gflops": gflop / (p50 / 1000.0),
+            "matmul_peak_gflops": peak,
+            "decision_efficiency": gflop / (p50 / 1000.0) / peak,
+            "bf16_vs_fp32_max_diff_cm": max(diff_paper, diff_small),
+            "bf16_vs_fp32_max_diff_cm_paper": diff_paper,
+            "bf16_vs_fp32_max_diff_cm_small": diff_small,
+            "small_checkpoint": str(SMALL_CKPT) if SMALL_CKPT.is_file() else None,
+            "train_samples_per_s_paper": _train_rate("paper", 8, 2 if quick else 4),
+            "train_samples_per_s_small": _train_rate("small", 32, 3 if quick else 8),
+        }
+    )
+    result["train_samples_per_s"] = {
+        "paper": result["train_samples_per_s_paper"],
+        "small": result["train_samples_per_s_small"],
+    }
+    return result
+
+
+def main() -> int:
+    quick = "--quick" in sys.argv[1:]
+    compact = "--json" in sys.argv[1:]
+    print(json.dumps(run(quick=quick), indent=None if compact else 2, sort_keys=True))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,128 @@
+"""Dynamics models: the paper's ViT, its vector-action ablation and a small CNN.
+
+``preset(name)`` gives a config, ``build_model(config)`` the module; every module maps
+``(images (B, 7, H, W) in [0, 1], pos_cm (B, 2), action_xy (B, 2))`` to the obstacle's
+next centre in cm ``(B, 2)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+from torch import nn
+
+from grainctl.model.cnn import CNNConfig, CNNDynamics
+from grainctl.model.vit import ViTConfig, ViTDynamics
+
+ModelConfig = ViTConfig | CNNConfig
+
+PRESETS: dict[str, ModelConfig] = {
+    # The paper's model: 7x128x128, absolute next position.
+    "paper": ViTConfig(),
+    # The same ViT predicting the displacement from the current position (an input).
+    "paper-displacement": ViTConfig(target="displacement", out_scale_cm=4.0),
+    # The paper's action ablation: 6 channels, the action (x, y) joined at the head.
+    "paper-vector": ViTConfig(in_channels=6, action_input="vector"),
+    "paper-vector-displacement": ViTConfig(
+        in_channels=6, action_input="vector", target="displacement", out_scale_cm=4.0
+    ),
+    # The CPU model, chosen on held-out release trials (see the project README).
+    "small": CNNConfig(),
+    "small-absolute": CNNConfig(target="absolute", pos_channel=False, out_scale_cm=40.0),
+    "small-vector": CNNConfig(in_channels=6, action_input="vector"),
+    # A small ViT for comparison with the small CNN.
+    "small-vit": ViTConfig(
+        width=192,
+        depth=4,
+        heads=3,
+        mlp_dim=768,
+        head_hidden=256,
+        target="displacement",
+        out_scale_cm=4.0,
+    ),
+}
+
+# Training defaults per architecture family: the paper's settings for the paper presets.
+TRAIN_DEFAULTS: dict[str, dict[str, Any]] = {
+    "paper": {"lr": 5e-6, "weight_decay": 1e-3, "schedule": "constant", "batch_size": 32},
+    "small": {"lr": 2e-3, "weight_decay": 1e-2, "schedule": "onecycle", "batch_size": 32},
+}
+
+
+def train_defaults(name: str) -> dict[str, Any]:
+    return dict(TRAIN_DEFAULTS["paper" if name.startswith("paper") else "small"])
+
+
+def preset(name: str) -> ModelConfig:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ValueError(f"preset must be one of {sorted(PRESETS)}, not {name!r}") from None
+
+
+def with_formulation(
+    cfg: ModelConfig, target: str | None = None, action_input: str | None = None
+) -> ModelConfig:
+    """The config with another target or action input, adjusting what depends on them."""
+    changes: dict[str, Any] = {}
+    if action_input is not None and action_input != cfg.action_input:
+        changes["action_input"] = action_input
+        changes["in_channels"] = 7 if action_input == "image" else 6
+    if target is not None and target != cfg.target:
+        changes["target"] = target
+        changes["out_scale_cm"] = 40.0 if target == "absolute" else 4.0
+        if isinstance(cfg, CNNConfig):
+            changes["pos_channel"] = target == "displacement"
+    return dataclasses.replace(cfg, **changes) if changes else cfg
+
+
+def build_model(cfg: ModelConfig) -> nn.Module:
+    if isinstance(cfg, ViTConfig):
+        return ViTDynamics(cfg)
+    if isinstance(cfg, CNNConfig):
+        return CNNDynamics(cfg)
+    raise TypeError(f"not a model config: {type(cfg).__name__}")
+
+
+def config_to_dict(cfg: ModelConfig) -> dict[str, Any]:
+    return {"arch": cfg.arch, **dataclasses.asdict(cfg)}
+
+
+def config_from_dict(data: dict[str, Any]) -> ModelConfig:
+    """Inverse of :func:`config_to_dict`; raises ValueError on an unknown arch or field."""
+    data = dict(data)
+    arch = data.pop("arch", None)
+    classes: dict[str, type[ViTConfig] | type[CNNConfig]] = {"vit": ViTConfig, "cnn": CNNConfig}
+    if arch not in classes:
+        raise ValueError(f"arch must be one of {sorted(classes)}, not {arch!r}")
+    cls = classes[arch]
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ValueError(f"unknown {arch} config fields: {unknown}")
+    for f in dataclasses.fields(cls):
+        if f.name in data and isinstance(data[f.name], list):
+            data[f.name] = tuple(data[f.name])
+    return cls(**data)
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters() if p.requires_grad)
+
+
+__all__ = [
+    "PRESETS",
+    "CNNConfig",
+    "CNNDynamics",
+    "ModelConfig",
+    "ViTConfig",
+    "ViTDynamics",
+    "build_model",
+    "config_from_dict",
+    "config_to_dict",
+    "count_parameters",
+    "preset",
+    "train_defaults",
+    "with_formulation",
+]

@@ -1,0 +1,281 @@
+"""A small convolutional dynamics model for the onboard CPU.
+
+Stride-2 convolution stages (conv -> batch norm -> GELU) take the 128x128 input down
+to 8x8. Coordinate channels tell the filters where they are; a position channel draws
+the current obstacle centre as a Gaussian blob, so that image features can be read
+relative to it. The action image joins either at the input (``action_stage = 0``, as in
+the paper) or, average-pooled and still spatially aligned, before stage
+``action_stage``: everything before it depends only on the observation and runs once
+per obstacle in a decision (:meth:`CNNDynamics.decide`). The readout is the global
+average of the last feature map, optionally with the features read at the obstacle
+and at the action (``readout = "roi"``); the regression head also sees the current
+position (displacement formulation) and the action vector (vector ablation).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from grainctl.model.common import (
+    RegressionHead,
+    check_common,
+    head_extras,
+    n_extra_inputs,
+    to_position,
+)
+
+
+@dataclass(frozen=True)
+class CNNConfig:
+    image_size: int = 128
+    in_channels: int = 7
+    # Average-pool the input by this factor first (1: full resolution).
+    pool: int = 1
+    channels: tuple[int, ...] = (32, 64, 96, 128)
+    # Convolutions per stage after the strided one.
+    convs_per_stage: int = 0
+    coord_channels: bool = True
+    # Draw the current position as a Gaussian channel (needs target = "displacement").
+    pos_channel: bool = True
+    # Gaussian radius in model pixels; position cm -> model pixel: px = cm * scale + offset
+    # per axis (release: the measured label -> depth-view map, see Preprocessing).
+    pos_sigma_px: float = 6.0
+    px_per_cm: tuple[float, float] = (2.845, 3.238)
+    px_offset: tuple[float, float] = (17.2, 0.2)
+    # Stage before which the action image joins (0: with the input, as in the paper).
+    action_stage: int = 0
+    # Also join the action's (x, y) at the head when the action comes as an image.
+    action_scalars: bool = False
+    # "mean": global average of the last feature map; "roi": that plus the features read
+    # (bilinearly) at the obstacle's and at the action's position.
+    readout: str = "mean"
+    head_hidden: int = 128
+    dropout: float = 0.2
+    action_input: str = "image"
+    target: str = "displacement"
+    pos_scale_cm: float = 40.0
+    out_scale_cm: float = 4.0
+
+    def __post_init__(self) -> None:
+        check_common(self, self.in_channels)
+        if not self.channels or any(c <= 0 for c in self.channels):
+            raise ValueError("channels must be a non-empty tuple of positive ints")
+        if self.pool <= 0 or self.image_size % self.pool:
+            raise ValueError("pool must be > 0 and divide image_size")
+        if (self.image_size // self.pool) % (2 ** len(self.channels)):
+            raise ValueError("image_size / pool must be divisible by 2 ** len(channels)")
+        if self.convs_per_stage < 0:
+            raise ValueError("convs_per_stage must be >= 0")
+        needs_pos = [n for n in ("pos_channel",) if getattr(self, n)]
+        if self.readout == "roi":
+            needs_pos.append("readout 'roi'")
+        if needs_pos and self.target != "displacement":
+            raise ValueError(f"{needs_pos[0]} needs target 'displacement' (the position as input)")
+        if self.readout not in ("mean", "roi"):
+            raise ValueError("readout must be 'mean' or 'roi'")
+        if not 0 <= self.action_stage < len(self.channels):
+            raise ValueError("action_stage must be in 0..len(channels)-1")
+        if self.pos_sigma_px <= 0:
+            raise ValueError("pos_sigma_px must be > 0")
+        if len(self.px_per_cm) != 2 or min(self.px_per_cm) <= 0:
+            raise ValueError("px_per_cm must be two values > 0")
+        if len(self.px_offset) != 2:
+            raise ValueError("px_offset must be two values")
+        if self.head_hidden <= 0:
+            raise ValueError("head_hidden must be > 0")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError("dropout must be in [0, 1)")
+
+    @property
+    def arch(self) -> str:
+        return "cnn"
+
+    @property
+    def late_action(self) -> bool:
+        """The action image joins after the first stage."""
+        return self.action_input == "image" and self.action_stage > 0
+
+    @property
+    def stem_channels(self) -> int:
+        image = 6 if self.late_action else self.in_channels
+        return image + 2 * self.coord_channels + int(self.pos_channel)
+
+
+def _conv(c_in: int, c_out: int, stride: int) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(c_in, c_out, 3, stride=stride, padding=1, bias=False),
+        nn.BatchNorm2d(c_out),
+        nn.GELU(),
+    )
+
+
+class CNNDynamics(nn.Module):
+    """``(images (B, 7, H, W), pos_cm (B, 2), action_xy (B, 2))`` -> next centre ``(B, 2)`` cm."""
+
+    grid: torch.Tensor
+
+    def __init__(self, cfg: CNNConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        stages: list[nn.Module] = []
+        c_in = cfg.stem_channels
+        for k, c in enumerate(cfg.channels):
+            if cfg.late_action and k == cfg.action_stage:
+                c_in += 1
+            layers = [_conv(c_in, c, 2)] + [_conv(c, c, 1) for _ in range(cfg.convs_per_stage)]
+            stages.append(nn.Sequential(*layers))
+            c_in = c
+        self.stages = nn.ModuleList(stages)
+        n_extra = n_extra_inputs(cfg) + (2 if self._action_scalars else 0)
+        n_feat = c_in * (3 if cfg.readout == "roi" else 1)
+        self.head = RegressionHead(n_feat + n_extra, cfg.head_hidden, cfg.dropout)
+        s = cfg.image_size // cfg.pool
+        ramp = (torch.arange(s, dtype=torch.float32) + 0.5) / s * 2.0 - 1.0  # (S,) in [-1, 1]
+        # (1, 2, S, S): x then y coordinate planes.
+        grid = torch.stack(torch.meshgrid(ramp, ramp, indexing="xy"), dim=0)[None]
+        self.register_buffer("grid", grid, persistent=False)
+        nn.init.zeros_(self.head.fc2.weight)
+        nn.init.zeros_(self.head.fc2.bias)
+
+    @property
+    def _action_scalars(self) -> bool:
+        return self.cfg.action_scalars and self.cfg.action_input == "image"
+
+    @property
+    def _dtype(self) -> torch.dtype:
+        return self.stages[0][0][0].weight.dtype  # type: ignore[index,no-any-return]
+
+    def _to_grid(self, px: torch.Tensor) -> torch.Tensor:
+        """``(B, 2)`` model pixels -> grid units ([-1, 1] across the image)."""
+        return (px.float() + 0.5) / self.cfg.image_size * 2.0 - 1.0
+
+    def _grid_pos(self, pos_cm: torch.Tensor) -> torch.Tensor:
+        """``(B, 2)`` cm -> ``(B, 2)`` position in grid units."""
+        scale = pos_cm.new_tensor(self.cfg.px_per_cm, dtype=torch.float32)
+        offset = pos_cm.new_tensor(self.cfg.px_offset, dtype=torch.float32)
+        return self._to_grid(pos_cm.float() * scale + offset)
+
+    def _pos_plane(self, pos_cm: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+        """``(B, 2)`` cm -> ``(B, 1, S, S)`` Gaussian at the position."""
+        centre = self._grid_pos(pos_cm)  # (B, 2)
+        d2 = (self.grid.float() - centre[:, :, None, None]).pow(2).sum(1, keepdim=True)
+        sigma = self.cfg.pos_sigma_px / self.cfg.image_size * 2.0
+        return torch.exp(-d2 / (2 * sigma * sigma)).to(dtype)  # (B, 1, S, S)
+
+    def _stem(self, images: torch.Tensor, pos_cm: torch.Tensor) -> torch.Tensor:
+        """``(B, >= C, H, W)`` -> stem input ``(B, stem_channels, H / pool, W / pool)``."""
+        n_img = 6 if self.cfg.late_action else self.cfg.in_channels
+        x = images[:, :n_img].to(self._dtype)  # (B, 6 or 7, H, W)
+        if self.cfg.pool > 1:
+            x = F.avg_pool2d(x, self.cfg.pool)  # (B, 6 or 7, S, S)
+        planes = [x]
+        if self.cfg.coord_channels:
+            planes.append(self.grid.to(x.dtype).expand(x.shape[0], -1, -1, -1))  # (B, 2, S, S)
+        if self.cfg.pos_channel:
+            planes.append(self._pos_plane(pos_cm, x.dtype))  # (B, 1, S, S)
+        return torch.cat(planes, dim=1) if len(planes) > 1 else x
+
+    def trunk(self, images: torch.Tensor, pos_cm: torch.Tensor) -> torch.Tensor:
+        """Observation-only part: ``(B, >= 6, H, W)`` -> ``(B, C_k, h_k, w_k)`` before the
+        action's stage (the stem input itself when the action joins at the input)."""
+        x = self._stem(images, pos_cm)
+        for stage in self.stages[: self.cfg.action_stage if self.cfg.late_action else 0]:
+            x = stage(x)
+        return x
+
+    def _rest_features(
+        self,
+        h: torch.Tensor,
+        action_img: torch.Tensor | None,
+        pos_cm: torch.Tensor,
+        action_xy: torch.Tensor,
+    ) -> torch.Tensor:
+        x = h
+        start = self.cfg.action_stage if self.cfg.late_action else 0
+        if self.cfg.late_action:
+            assert action_img is not None
+            size = (int(x.shape[-2]), int(x.shape[-1]))
+            a = F.adaptive_avg_pool2d(action_img[:, None].to(x.dtype), size)  # (B, 1, h, w)
+            x = torch.cat([x, a], dim=1)  # (B, C_k + 1, h, w)
+        for stage in self.stages[start:]:
+            x = stage(x)  # (B, C, h', w')
+        return self._readout(x, pos_cm, action_xy)  # (B, C) or (B, 3C)
+
+    def rest(
+        self,
+        h: torch.Tensor,
+        action_img: torch.Tensor | None,
+        pos_cm: torch.Tensor,
+        action_xy: torch.Tensor,
+    ) -> torch.Tensor:
+        """From :meth:`trunk`'s output ``(B, C_k, h, w)`` and the action image ``(B, H, W)``
+        (late fusion only) to the next centre ``(B, 2)`` cm."""
+        feats = self._rest_features(h, action_img, pos_cm, action_xy)
+        return self._head(feats, pos_cm, action_xy)
+
+    def features(
+        self, images: torch.Tensor, pos_cm: torch.Tensor, action_xy: torch.Tensor
+    ) -> torch.Tensor:
+        """``(B, 7, H, W)`` -> readout features ``(B, C)`` (``(B, 3C)`` with ``roi``)."""
+        action_img = images[:, 6] if self.cfg.late_action else None
+        return self._rest_features(self.trunk(images, pos_cm), action_img, pos_cm, action_xy)
+
+    def _readout(
+        self, x: torch.Tensor, pos_cm: torch.Tensor, action_xy: torch.Tensor
+    ) -> torch.Tensor:
+        pooled = x.mean(dim=(2, 3))  # (B, C)
+        if self.cfg.readout == "mean":
+            return pooled
+        points = torch.stack([self._grid_pos(pos_cm), self._to_grid(action_xy)], dim=1)  # (B, 2, 2)
+        read = F.grid_sample(x.float(), points[:, :, None, :], align_corners=False)  # (B, C, 2, 1)
+        return torch.cat([pooled, read.flatten(1).to(pooled.dtype)], dim=1)  # (B, 3C)
+
+    def _head(
+        self, feats: torch.Tensor, pos_cm: torch.Tensor, action_xy: torch.Tensor
+    ) -> torch.Tensor:
+        h = feats.to(self.head.fc1.weight.dtype)  # the head may run in float32 under bf16
+        extras = head_extras(self.cfg, pos_cm, action_xy, h.dtype)  # each (B, 2)
+        if self._action_scalars:
+            extras.append((action_xy / self.cfg.image_size).to(h.dtype))
+        out = self.head(torch.cat([h, *extras], dim=1) if extras else h)  # (B, 2)
+        return to_position(self.cfg, out, pos_cm)  # (B, 2) cm
+
+    def forward(
+        self, images: torch.Tensor, pos_cm: torch.Tensor, action_xy: torch.Tensor
+    ) -> torch.Tensor:
+        h = self.trunk(images, pos_cm)
+        action_img = images[:, 6] if self.cfg.late_action else None  # (B, H, W)
+        return self.rest(h, action_img, pos_cm, action_xy)
+
+    def decide(
+        self,
+        obs: torch.Tensor,
+        pos_cm: torch.Tensor,
+        action_imgs: torch.Tensor,
+        action_xy: torch.Tensor,
+    ) -> torch.Tensor:
+        """Every action for every obstacle: ``obs (K, 6, H, W)`` (Δx, x; others masked),
+        ``pos_cm (K, 2)``, ``action_imgs (A, H, W)``, ``action_xy (A, 2)`` -> ``(K, A, 2)`` cm.
+
+        With late fusion the trunk runs K times instead of K * A."""
+        k, a = obs.shape[0], action_imgs.shape[0]
+        pos = pos_cm.repeat_interleave(a, dim=0)  # (K * A, 2)
+        axy = action_xy.repeat(k, 1)  # (K * A, 2)
+        if self.cfg.late_action:
+            h = self.trunk(obs, pos_cm)  # (K, C, h, w)
+            h = h.repeat_interleave(a, dim=0)  # (K * A, C, h, w)
+            out = self.rest(h, action_imgs.repeat(k, 1, 1), pos, axy)
+        else:
+            images = torch.cat(
+                [
+                    obs.repeat_interleave(a, dim=0),
+                    action_imgs.to(obs.dtype).repeat(k, 1, 1)[:, None],
+                ],
+                dim=1,
+            )  # (K * A, 7, H, W)
+            out = self.forward(images, pos, axy)
+        return out.view(k, a, 2)

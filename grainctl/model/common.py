@@ -1,0 +1,94 @@
+"""What every dynamics model shares: the formulations and the regression head.
+
+Every model maps ``(images, pos_cm, action_xy)`` to the obstacle's next centre in cm:
+
+- ``images``: ``(B, 7, H, W)`` float in ``[0, 1]``: ``Δx_t`` RGB, ``x_t`` RGB, action image
+  (vector-action models use only the first 6 channels);
+- ``pos_cm``: ``(B, 2)`` obstacle centre at ``t`` (used when ``target = "displacement"``);
+- ``action_xy``: ``(B, 2)`` action centre in model pixels (used when
+  ``action_input = "vector"``).
+
+``target = "absolute"`` is the paper's formulation (the network outputs the position);
+``"displacement"`` adds the network's output to ``pos_cm``, which is then also an input.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import torch
+from torch import nn
+
+TARGETS = ("absolute", "displacement")
+ACTION_INPUTS = ("image", "vector")
+
+
+class DynamicsConfig(Protocol):
+    @property
+    def image_size(self) -> int: ...
+    @property
+    def action_input(self) -> str: ...
+    @property
+    def target(self) -> str: ...
+    @property
+    def pos_scale_cm(self) -> float: ...
+    @property
+    def out_scale_cm(self) -> float: ...
+    @property
+    def arch(self) -> str: ...
+
+
+def check_common(cfg: DynamicsConfig, in_channels: int) -> None:
+    """Validate the fields every config has (raises ValueError naming the field)."""
+    if cfg.target not in TARGETS:
+        raise ValueError(f"target must be one of {TARGETS}")
+    if cfg.action_input not in ACTION_INPUTS:
+        raise ValueError(f"action_input must be one of {ACTION_INPUTS}")
+    want = 7 if cfg.action_input == "image" else 6
+    if in_channels != want:
+        raise ValueError(f"in_channels must be {want} when action_input is {cfg.action_input!r}")
+    if cfg.image_size <= 0:
+        raise ValueError("image_size must be > 0")
+    if cfg.pos_scale_cm <= 0:
+        raise ValueError("pos_scale_cm must be > 0")
+    if cfg.out_scale_cm <= 0:
+        raise ValueError("out_scale_cm must be > 0")
+
+
+def n_extra_inputs(cfg: DynamicsConfig) -> int:
+    """Scalars joined to the image features at the head."""
+    return (2 if cfg.target == "displacement" else 0) + (2 if cfg.action_input == "vector" else 0)
+
+
+def head_extras(
+    cfg: DynamicsConfig, pos_cm: torch.Tensor, action_xy: torch.Tensor, dtype: torch.dtype
+) -> list[torch.Tensor]:
+    """The ``(B, 2)`` scalars joined at the head, normalized to about ``[0, 1]``."""
+    extras = []
+    if cfg.target == "displacement":
+        extras.append((pos_cm / cfg.pos_scale_cm).to(dtype))
+    if cfg.action_input == "vector":
+        extras.append((action_xy / cfg.image_size).to(dtype))
+    return extras
+
+
+def to_position(cfg: DynamicsConfig, out: torch.Tensor, pos_cm: torch.Tensor) -> torch.Tensor:
+    """Head output ``(B, 2)`` -> next centre in cm ``(B, 2)`` (float32)."""
+    pred = out.float() * cfg.out_scale_cm
+    if cfg.target == "displacement":
+        pred = pred + pos_cm.float()
+    return pred
+
+
+class RegressionHead(nn.Module):
+    """``(B, d_in)`` -> ``(B, 2)``: Linear -> GELU -> dropout -> Linear."""
+
+    def __init__(self, d_in: int, hidden: int, dropout: float) -> None:
+        super().__init__()
+        self.fc1 = nn.Linear(d_in, hidden)
+        self.act = nn.GELU()
+        self.drop = nn.Dropout(dropout)
+        self.fc2 = nn.Linear(hidden, 2)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.fc2(self.drop(self.act(self.fc1(x))))

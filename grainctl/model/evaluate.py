@@ -1,0 +1,175 @@
+"""Error of a dynamics model against truth and against the no-motion predictor."""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from torch import nn
+
+from grainctl.data.samples import DynamicsDataset
+from grainctl.representations import Preprocessing, action_images
+
+logger = logging.getLogger(__name__)
+
+
+@contextlib.contextmanager
+def _autocast(device: torch.device, enabled: bool) -> Iterator[None]:
+    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=enabled):
+        yield
+
+
+@torch.inference_mode()
+def predict(
+    model: nn.Module,
+    dataset: DynamicsDataset,
+    batch_size: int = 64,
+    device: str | torch.device = "cpu",
+    bf16: bool = False,
+) -> np.ndarray:
+    """``(N, 2)`` predicted next centres in cm, in dataset order (model in eval mode)."""
+    device = torch.device(device)
+    was_training = model.training
+    model.eval()
+    out = []
+    for i in range(0, len(dataset), batch_size):
+        images = dataset.images[i : i + batch_size].to(device).float().div_(255.0)  # (B, 7, H, W)
+        pos = dataset.pos_cm[i : i + batch_size].to(device)  # (B, 2)
+        axy = dataset.action_xy[i : i + batch_size].to(device)  # (B, 2)
+        with _autocast(device, bf16):
+            out.append(model(images, pos, axy).float().cpu())
+    model.train(was_training)
+    return torch.cat(out).numpy() if out else np.zeros((0, 2), np.float32)
+
+
+def _errors(pred: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    err = pred - truth  # (N, 2) cm
+    dist = np.linalg.norm(err, axis=1)
+    return {
+        "mae_cm": float(np.abs(err).mean()) if len(err) else float("nan"),
+        "mae_x_cm": float(np.abs(err[:, 0]).mean()) if len(err) else float("nan"),
+        "mae_y_cm": float(np.abs(err[:, 1]).mean()) if len(err) else float("nan"),
+        "euclid_cm": float(dist.mean()) if len(err) else float("nan"),
+        "euclid_median_cm": float(np.median(dist)) if len(err) else float("nan"),
+    }
+
+
+def metrics(
+    pred: np.ndarray,
+    dataset: DynamicsDataset,
+    median_displacement_cm: tuple[float, float] | None = None,
+) -> dict[str, Any]:
+    """Model error, the no-motion predictor's, optionally "stays put plus the training
+    set's median displacement", and a per-action breakdown."""
+    truth = dataset.target_cm.numpy()
+    pos = dataset.pos_cm.numpy()
+    model = _errors(pred, truth)
+    still = _errors(pos, truth)
+    out: dict[str, Any] = {"n_pairs": len(truth), "n_trials": len(set(dataset.trials)), **model}
+    out.update({f"no_motion_{k}": v for k, v in still.items()})
+    out["ratio_to_no_motion"] = (
+        model["mae_cm"] / still["mae_cm"] if still["mae_cm"] > 0 else float("nan")
+    )
+    if median_displacement_cm is not None:
+        shifted = _errors(pos + np.asarray(median_displacement_cm, np.float32), truth)
+        out["median_motion_mae_cm"] = shifted["mae_cm"]
+        out["median_motion_euclid_cm"] = shifted["euclid_cm"]
+    per_action: dict[str, dict[str, float | int]] = {}
+    actions = dataset.actions.numpy()
+    for a in sorted(set(actions.tolist())):
+        sel = actions == a
+        m, s = _errors(pred[sel], truth[sel]), _errors(pos[sel], truth[sel])
+        per_action[str(a)] = {
+            "n": int(sel.sum()),
+            "mae_cm": m["mae_cm"],
+            "euclid_cm": m["euclid_cm"],
+            "no_motion_mae_cm": s["mae_cm"],
+            "no_motion_euclid_cm": s["euclid_cm"],
+        }
+    out["per_action"] = per_action
+    return out
+
+
+def evaluate(
+    model: nn.Module,
+    dataset: DynamicsDataset,
+    median_displacement_cm: tuple[float, float] | None = None,
+    device: str | torch.device = "cpu",
+    batch_size: int = 64,
+    bf16: bool = False,
+) -> dict[str, Any]:
+    pred = predict(model, dataset, batch_size=batch_size, device=device, bf16=bf16)
+    return metrics(pred, dataset, median_displacement_cm)
+
+
+# BGR colours of the 5 grid columns (one per action in a row), as in the paper's figure.
+_COLOURS = ((255, 80, 0), (0, 200, 0), (0, 0, 255), (255, 0, 255), (0, 255, 255))
+
+
+@torch.inference_mode()
+def plot_predictions(
+    model: nn.Module,
+    dataset: DynamicsDataset,
+    preprocessing: Preprocessing,
+    path: Path | str,
+    device: str | torch.device = "cpu",
+    scale: int = 3,
+) -> Path:
+    """Predictions against truth over the depth view, one panel per row of the grid.
+
+    Each panel shows one evaluated frame (the one with the largest true displacement
+    among those whose action lies in that row): the 5 action squares in their colours,
+    the model's prediction for each action on that frame (filled circles), the truth for
+    the action actually taken (empty circle, same colour) and the start (white cross).
+    """
+    grid = preprocessing.grid
+    n_cols = len(grid.xs)
+    model.eval()
+    panels = []
+    disp = np.linalg.norm(dataset.displacement_cm(), axis=1)
+    actions = dataset.actions.numpy()
+    radius = max(2, round(2.5 * preprocessing.label_to_view[0] * scale))  # 5 cm obstacle
+    for row in range(len(grid.ys)):
+        in_row = np.nonzero(actions // n_cols == row)[0]
+        if len(in_row) == 0:
+            continue
+        i = int(in_row[np.argmax(disp[in_row])])
+        rgb = dataset.images[i, 3:6].permute(1, 2, 0).numpy()  # (H, W, 3) x_t RGB
+        size = rgb.shape[0] * scale
+        bgr = np.ascontiguousarray(rgb[:, :, ::-1])
+        img = cv2.resize(bgr, (size, size), interpolation=cv2.INTER_NEAREST)
+        idx = [row * n_cols + c for c in range(n_cols)]
+        images = dataset.images[i : i + 1].float().div(255.0).repeat(n_cols, 1, 1, 1)
+        act_imgs = torch.from_numpy(action_images(grid)[idx]).float().div(255.0)  # (5, H, W)
+        images[:, 6] = act_imgs
+        axy = torch.from_numpy(grid.centers()[idx])  # (5, 2)
+        pos = dataset.pos_cm[i : i + 1].repeat(n_cols, 1)  # (5, 2)
+        pred = model(images.to(device), pos.to(device), axy.to(device)).float().cpu().numpy()
+        half = grid.side / 2 * scale
+        for c, a in enumerate(idx):
+            cx, cy = grid.center(a)
+            p0 = (round(cx * scale - half), round(cy * scale - half))
+            p1 = (round(cx * scale + half), round(cy * scale + half))
+            cv2.rectangle(img, p0, p1, _COLOURS[c], 1)
+            px, py = preprocessing.cm_to_model_px(pred[c]) * scale
+            cv2.circle(img, (round(px), round(py)), 4, _COLOURS[c], -1)
+        tx, ty = preprocessing.cm_to_model_px(dataset.target_cm[i].numpy()) * scale
+        cv2.circle(img, (round(tx), round(ty)), radius, _COLOURS[int(actions[i]) % n_cols], 2)
+        sx, sy = preprocessing.cm_to_model_px(dataset.pos_cm[i].numpy()) * scale
+        cv2.drawMarker(img, (round(sx), round(sy)), (255, 255, 255), cv2.MARKER_CROSS, 12, 2)
+        label = f"{dataset.trials[i]} step {dataset.steps[i]} action {int(actions[i])}"
+        cv2.putText(img, label, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1)
+        panels.append(img)
+    if not panels:
+        raise ValueError("nothing to plot: the dataset is empty")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), np.hstack(panels)):
+        raise OSError(f"{path}: cannot write image")
+    return path

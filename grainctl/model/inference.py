@@ -1,0 +1,96 @@
+"""Fast batched inference: a whole decision (every action for every obstacle) at once.
+
+On CPU the trunk runs in bfloat16 (AMX/AVX512-BF16 matmuls; autocast over float32
+weights would convert every weight on every call) and the small regression head in
+float32, under ``torch.inference_mode``; attention uses fused SDPA and the ViT's
+linear layers fuse bias, GELU and the residual add. Models that split an
+observation-only trunk from the action (the CNN with late action fusion) run the
+trunk once per obstacle.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from grainctl.model.cnn import CNNDynamics
+from grainctl.representations import mask_obstacles, stack_uint8
+
+logger = logging.getLogger(__name__)
+
+
+def prepare_for_inference(model: nn.Module, dtype: torch.dtype = torch.bfloat16) -> nn.Module:
+    """Eval mode, trunk in ``dtype``, regression head in float32 (in place; returns it)."""
+    model.eval()
+    model.to(dtype)
+    model.head.float()  # type: ignore[union-attr]
+    if isinstance(model, CNNDynamics) and dtype != torch.float32:
+        model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+    return model
+
+
+def _dtype(model: nn.Module) -> torch.dtype:
+    return next(model.parameters()).dtype
+
+
+def _as_input(x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """uint8 0-255 or float 0-1 -> ``dtype`` in [0, 1]."""
+    return x.to(dtype) / 255.0 if x.dtype == torch.uint8 else x.to(dtype)
+
+
+@torch.inference_mode()
+def predict_batch(
+    model: nn.Module, images: torch.Tensor, pos_cm: torch.Tensor, action_xy: torch.Tensor
+) -> torch.Tensor:
+    """``images (B, 7, H, W)`` uint8 or float in [0, 1], ``pos_cm (B, 2)``, ``action_xy (B, 2)``
+    -> next centres ``(B, 2)`` float32 cm."""
+    x = _as_input(images, _dtype(model))  # (B, 7, H, W)
+    return model(x, pos_cm.float(), action_xy.float()).float()
+
+
+@torch.inference_mode()
+def decide(
+    model: nn.Module,
+    obs: torch.Tensor,
+    pos_cm: torch.Tensor,
+    action_imgs: torch.Tensor,
+    action_xy: torch.Tensor,
+) -> torch.Tensor:
+    """One decision: ``obs (K, 6, H, W)`` (Δx, x with the other obstacles masked),
+    ``pos_cm (K, 2)``, ``action_imgs (A, H, W)``, ``action_xy (A, 2)`` (uint8 images or
+    floats in [0, 1]) -> predicted next centres ``(K, A, 2)`` float32 cm."""
+    dtype = _dtype(model)
+    o = _as_input(obs, dtype)  # (K, 6, H, W)
+    a = _as_input(action_imgs, dtype)  # (A, H, W)
+    if isinstance(model, CNNDynamics):
+        return model.decide(o, pos_cm.float(), a, action_xy.float()).float()
+    k, n_act = o.shape[0], a.shape[0]
+    images = torch.cat(
+        [o.repeat_interleave(n_act, dim=0), a.repeat(k, 1, 1)[:, None]], dim=1
+    )  # (K * A, 7, H, W)
+    pos = pos_cm.float().repeat_interleave(n_act, dim=0)  # (K * A, 2)
+    axy = action_xy.float().repeat(k, 1)  # (K * A, 2)
+    return model(images, pos, axy).float().view(k, n_act, 2)
+
+
+def decision_inputs(
+    x_rgb: np.ndarray,
+    dx_rgb: np.ndarray,
+    obstacles_px: Sequence[tuple[float, float]],
+    radius_px: float,
+) -> np.ndarray:
+    """Observations of one decision, one per obstacle with the others masked (Alg. 2).
+
+    ``x_rgb``, ``dx_rgb``: ``(H, W, 3)`` uint8 at the model size; ``obstacles_px``: K centres
+    in model pixels -> ``(K, 6, H, W)`` uint8 (Δx RGB, x RGB).
+    """
+    out = np.empty((len(obstacles_px), 6, *x_rgb.shape[:2]), dtype=np.uint8)
+    for k in range(len(obstacles_px)):
+        others = [c for j, c in enumerate(obstacles_px) if j != k]
+        xm, dxm = mask_obstacles(x_rgb, dx_rgb, others, radius_px) if others else (x_rgb, dx_rgb)
+        out[k] = stack_uint8(dxm, xm, None)
+    return out

@@ -1,0 +1,476 @@
+"""Training: L1 on the next centre in cm, AdamW, validation every epoch, best and last
+checkpoints, resume, seeded; CUDA when present, bf16 autocast where supported, and
+DDP when started by ``torchrun`` (``WORLD_SIZE`` > 1) without code changes."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import os
+import random
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader, DistributedSampler, RandomSampler
+
+from grainctl.data import load_dataset
+from grainctl.data.samples import DynamicsDataset, split_by_trial
+from grainctl.errors import GrainctlError
+from grainctl.model import (
+    CNNConfig,
+    build_model,
+    count_parameters,
+    preset,
+    train_defaults,
+    with_formulation,
+)
+from grainctl.model.checkpoint import Checkpoint, CheckpointError, load_checkpoint, save_checkpoint
+from grainctl.model.evaluate import evaluate
+from grainctl.representations import Preprocessing
+
+logger = logging.getLogger(__name__)
+
+SCHEDULES = ("constant", "onecycle")
+PRECISIONS = ("auto", "bf16", "fp32")
+DEVICES = ("auto", "cpu", "cuda")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    preset: str = "small"
+    # "" keeps the preset's formulation.
+    target: str = ""
+    action_input: str = ""
+    data: tuple[str, ...] = ()
+    out: str = "models/model.pt"
+    epochs: int = 60
+    batch_size: int = 32
+    lr: float = 2e-3
+    weight_decay: float = 1e-2
+    schedule: str = "onecycle"
+    warmup_frac: float = 0.1
+    seed: int = 0
+    split_seed: int = 0
+    # Train on every trial (no validation or test split); "best" is then the last epoch.
+    all_trials: bool = False
+    precision: str = "auto"
+    device: str = "auto"
+    threads: int = 0
+    # Stop at the end of the epoch that passes this many minutes (0: no limit).
+    time_limit_min: float = 0.0
+    resume: bool = False
+    # Start from this checkpoint's weights (e.g. pretrained on simulated data); "" = fresh.
+    init_from: str = ""
+    progress: bool = True
+    cm_per_unit: float = 40.0
+
+    def __post_init__(self) -> None:
+        preset(self.preset)
+        if self.target not in ("", "absolute", "displacement"):
+            raise ValueError("target must be '', 'absolute' or 'displacement'")
+        if self.action_input not in ("", "image", "vector"):
+            raise ValueError("action_input must be '', 'image' or 'vector'")
+        if self.epochs <= 0:
+            raise ValueError("epochs must be > 0")
+        if self.batch_size <= 0:
+            raise ValueError("batch_size must be > 0")
+        if self.lr <= 0:
+            raise ValueError("lr must be > 0")
+        if self.weight_decay < 0:
+            raise ValueError("weight_decay must be >= 0")
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"schedule must be one of {SCHEDULES}")
+        if not 0.0 <= self.warmup_frac < 1.0:
+            raise ValueError("warmup_frac must be in [0, 1)")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}")
+        if self.device not in DEVICES:
+            raise ValueError(f"device must be one of {DEVICES}")
+        if self.threads < 0:
+            raise ValueError("threads must be >= 0")
+        if self.time_limit_min < 0:
+            raise ValueError("time_limit_min must be >= 0")
+        if self.cm_per_unit <= 0:
+            raise ValueError("cm_per_unit must be > 0")
+
+    @classmethod
+    def for_preset(cls, name: str, **overrides: Any) -> TrainConfig:
+        """The preset's training defaults (the paper's for the paper presets), overridden."""
+        base = train_defaults(name)
+        base.update({k: v for k, v in overrides.items() if v is not None})
+        return cls(preset=name, **base)
+
+
+class TrainError(GrainctlError):
+    """Training cannot start or continue (bad data, mismatched resume state)."""
+
+
+def last_path(out: Path) -> Path:
+    """The resumable checkpoint beside the best one: ``x.pt`` -> ``x.last.pt``."""
+    return out.with_name(out.stem + ".last" + out.suffix)
+
+
+def bf16_supported(device: torch.device) -> bool:
+    if device.type == "cuda":
+        return bool(torch.cuda.is_bf16_supported())
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
+class _Dist:
+    """Rank and world of this process; initialises the process group under torchrun."""
+
+    def __init__(self, want: str) -> None:
+        self.world = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        self.local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+        cuda = torch.cuda.is_available() and want in ("auto", "cuda")
+        if want == "cuda" and not torch.cuda.is_available():
+            raise TrainError("device cuda requested but CUDA is not available")
+        if cuda:
+            self.device = torch.device("cuda", self.local_rank if self.world > 1 else 0)
+            torch.cuda.set_device(self.device)
+        else:
+            self.device = torch.device("cpu")
+        self.started = False
+        if self.world > 1 and not dist.is_initialized():
+            dist.init_process_group(backend="nccl" if cuda else "gloo")
+            self.started = True
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    def barrier(self) -> None:
+        if self.world > 1:
+            dist.barrier()
+
+    def close(self) -> None:
+        if self.started and dist.is_initialized():
+            dist.destroy_process_group()
+
+
+class Progress:
+    """A one-line progress bar with running losses on a terminal, a line per epoch otherwise."""
+
+    def __init__(self, enabled: bool, stream: TextIO = sys.stderr) -> None:
+        self.enabled = enabled
+        self.stream = stream
+        self.tty = enabled and stream.isatty()
+
+    def batch(self, epoch: int, epochs: int, done: int, total: int, loss: float) -> None:
+        if not self.tty:
+            return
+        width = 24
+        fill = round(width * done / max(total, 1))
+        bar = "#" * fill + "." * (width - fill)
+        self.stream.write(f"\repoch {epoch}/{epochs} [{bar}] {done}/{total} loss {loss:.3f} cm ")
+        self.stream.flush()
+
+    def epoch(self, text: str) -> None:
+        if not self.enabled:
+            return
+        self.stream.write(("\r" if self.tty else "") + text + "\n")
+        self.stream.flush()
+
+
+def _lr_factor(schedule: str, step: int, total: int, warmup_frac: float) -> float:
+    if schedule == "constant":
+        return 1.0
+    warm = max(1, round(warmup_frac * total))
+    if step < warm:
+        return (step + 1) / warm
+    t = (step - warm) / max(1, total - warm)
+    return 0.02 + 0.98 * 0.5 * (1.0 + math.cos(math.pi * min(1.0, t)))
+
+
+def _median_displacement(ds: DynamicsDataset) -> tuple[float, float]:
+    if len(ds) == 0:
+        return (0.0, 0.0)
+    med = np.median(ds.displacement_cm(), axis=0)
+    return (float(med[0]), float(med[1]))
+
+
+def _init_output_bias(model: nn.Module, ds: DynamicsDataset) -> None:
+    """Start from the training set's median: next position (absolute) or displacement."""
+    cfg = getattr(model, "cfg")  # noqa: B009
+    if len(ds) == 0:
+        return
+    if cfg.target == "displacement":
+        med = np.median(ds.displacement_cm(), axis=0)
+    else:
+        med = np.median(ds.target_cm.numpy(), axis=0)
+    with torch.no_grad():
+        model.head.fc2.bias.copy_(torch.from_numpy(med / cfg.out_scale_cm).float())  # type: ignore[union-attr,operator]
+
+
+def _split(ds: DynamicsDataset, cfg: TrainConfig) -> tuple[list[str], list[str], list[str]]:
+    if cfg.all_trials:
+        return ds.trial_names(), [], []
+    return split_by_trial(ds.trial_names(), cfg.split_seed)
+
+
+def train(
+    cfg: TrainConfig,
+    dataset: DynamicsDataset | None = None,
+    provenance: dict[str, Any] | None = None,
+    preprocessing: Preprocessing | None = None,
+) -> dict[str, Any]:
+    """Run one training; returns the best checkpoint's metrics (rank 0; others get {})."""
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    ctx = _Dist(cfg.device)
+    try:
+        return _train(cfg, ctx, dataset, provenance, preprocessing)
+    finally:
+        ctx.close()
+
+
+def _train(
+    cfg: TrainConfig,
+    ctx: _Dist,
+    dataset: DynamicsDataset | None,
+    provenance: dict[str, Any] | None,
+    preprocessing: Preprocessing | None,
+) -> dict[str, Any]:
+    t_start = time.monotonic()
+    out = Path(cfg.out)
+    if dataset is None:
+        if not cfg.data:
+            raise TrainError("no data: give at least one dataset folder")
+        loaded = load_dataset(cfg.data, cm_per_unit=cfg.cm_per_unit)
+        dataset, provenance, preprocessing = loaded.dataset, loaded.provenance, loaded.preprocessing
+    preprocessing = preprocessing or Preprocessing(cm_per_unit=cfg.cm_per_unit)
+    provenance = dict(provenance or {"source": "<in memory>", "n_samples": len(dataset)})
+    if len(dataset) == 0:
+        raise TrainError("the dataset has no samples")
+
+    train_trials, val_trials, test_trials = _split(dataset, cfg)
+    train_ds = dataset.subset(train_trials)
+    val_ds = dataset.subset(val_trials)
+    test_ds = dataset.subset(test_trials)
+    median_disp = _median_displacement(train_ds)
+
+    mcfg = with_formulation(preset(cfg.preset), cfg.target or None, cfg.action_input or None)
+    if isinstance(mcfg, CNNConfig):
+        sx, ox, sy, oy = preprocessing.label_to_view
+        mcfg = dataclasses.replace(mcfg, px_per_cm=(sx, sy), px_offset=(ox, oy))
+    random.seed(cfg.seed)
+    np.random.seed(cfg.seed % 2**32)
+    torch.manual_seed(cfg.seed)
+    model = build_model(mcfg)
+    if cfg.init_from:
+        try:
+            init = load_checkpoint(cfg.init_from)
+        except CheckpointError as err:
+            raise TrainError(f"cannot initialise from it: {err}") from None
+        try:
+            model.load_state_dict(init.state_dict)
+        except RuntimeError:
+            raise TrainError(
+                f"{cfg.init_from}: its weights do not fit preset {cfg.preset!r}"
+            ) from None
+        provenance["init_from"] = {"path": cfg.init_from, "provenance": init.provenance}
+    else:
+        _init_output_bias(model, train_ds)
+    model.to(ctx.device)
+    bf16 = cfg.precision == "bf16" or (cfg.precision == "auto" and bf16_supported(ctx.device))
+    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+
+    if ctx.world > 1:
+        sampler: Any = DistributedSampler(
+            train_ds, num_replicas=ctx.world, rank=ctx.rank, shuffle=True, seed=cfg.seed
+        )
+    else:
+        sampler = RandomSampler(train_ds, generator=torch.Generator().manual_seed(cfg.seed))
+    loader = DataLoader(train_ds, batch_size=cfg.batch_size, sampler=sampler, drop_last=False)
+    steps_per_epoch = len(loader)
+    total_steps = steps_per_epoch * cfg.epochs
+
+    history: list[dict[str, float]] = []
+    start_epoch = 0
+    best: dict[str, Any] = {"val_mae_cm": math.inf, "epoch": -1}
+    best_state: dict[str, torch.Tensor] | None = None
+    if cfg.resume:
+        start_epoch, history, best, best_state = _resume(cfg, out, model, optimizer, provenance)
+
+    net: nn.Module = model
+    if ctx.world > 1:
+        net = DistributedDataParallel(
+            model, device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None
+        )
+    progress = Progress(cfg.progress and ctx.main)
+    if ctx.main:
+        logger.info(
+            "training %s (%s, %s, %d parameters) on %s%s, %d train / %d val / %d test samples",
+            cfg.preset,
+            mcfg.target,
+            mcfg.action_input,
+            count_parameters(model),
+            ctx.device,
+            " bf16" if bf16 else "",
+            len(train_ds),
+            len(val_ds),
+            len(test_ds),
+        )
+    train_cfg = dataclasses.asdict(cfg)
+    split = {"train": train_trials, "val": val_trials, "test": test_trials}
+    seen = 0
+    t_train = 0.0
+    epoch = start_epoch
+    for epoch in range(start_epoch, cfg.epochs):
+        if isinstance(sampler, DistributedSampler):
+            sampler.set_epoch(epoch)
+        net.train()
+        t0 = time.monotonic()
+        run_loss, n_loss = 0.0, 0
+        for i, (images, pos, axy, target) in enumerate(loader):
+            step = epoch * steps_per_epoch + i
+            for group in optimizer.param_groups:
+                group["lr"] = cfg.lr * _lr_factor(cfg.schedule, step, total_steps, cfg.warmup_frac)
+            images = images.to(ctx.device, non_blocking=True).float().div_(255.0)  # (B, 7, H, W)
+            pos, axy = pos.to(ctx.device), axy.to(ctx.device)  # (B, 2) each
+            target = target.to(ctx.device)  # (B, 2)
+            with torch.autocast(ctx.device.type, dtype=torch.bfloat16, enabled=bf16):
+                pred = net(images, pos, axy)  # (B, 2) cm
+            loss = (pred.float() - target).abs().mean()
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            run_loss += loss.item() * len(target)
+            n_loss += len(target)
+            seen += len(target) * ctx.world
+            progress.batch(epoch + 1, cfg.epochs, i + 1, steps_per_epoch, run_loss / n_loss)
+        t_train += time.monotonic() - t0
+        record: dict[str, float] = {"epoch": epoch, "train_loss_cm": run_loss / max(n_loss, 1)}
+        if ctx.main:
+            if len(val_ds):
+                vm = evaluate(model, val_ds, median_disp, device=ctx.device, bf16=bf16)
+                record["val_mae_cm"] = vm["mae_cm"]
+                record["val_no_motion_mae_cm"] = vm["no_motion_mae_cm"]
+                improved = vm["mae_cm"] < best["val_mae_cm"]
+            else:
+                improved = True
+            history.append(record)
+            if improved:
+                best = {"val_mae_cm": record.get("val_mae_cm", math.nan), "epoch": epoch}
+                best_state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+            progress.epoch(
+                f"epoch {epoch + 1}/{cfg.epochs} train {record['train_loss_cm']:.3f} cm"
+                + (
+                    f" val {record['val_mae_cm']:.3f} cm (no motion "
+                    f"{record['val_no_motion_mae_cm']:.3f})"
+                    if "val_mae_cm" in record
+                    else ""
+                )
+                + (" *" if improved else "")
+            )
+            resume_state = {
+                "epoch": epoch + 1,
+                "optimizer": optimizer.state_dict(),
+                "history": history,
+                "best": best,
+                "best_state": best_state,
+                "fingerprint": provenance.get("fingerprint", ""),
+            }
+            save_checkpoint(
+                last_path(out),
+                Checkpoint(
+                    config=mcfg,
+                    state_dict=model.state_dict(),
+                    preprocessing=preprocessing,
+                    preset=cfg.preset,
+                    provenance=provenance,
+                    train=train_cfg,
+                    metrics={"history": history, "split": split},
+                    resume=resume_state,
+                ),
+            )
+        stop = cfg.time_limit_min > 0 and time.monotonic() - t_start > 60 * cfg.time_limit_min
+        flag = torch.tensor([1 if stop else 0])
+        if ctx.world > 1:
+            dist.broadcast(flag, 0)
+        if flag.item():
+            if ctx.main:
+                logger.info(
+                    "time limit of %.1f min reached after epoch %d", cfg.time_limit_min, epoch + 1
+                )
+            break
+    ctx.barrier()
+    if not ctx.main:
+        return {}
+    assert best_state is not None
+    model.load_state_dict(best_state)
+    result: dict[str, Any] = {
+        "preset": cfg.preset,
+        "parameters": count_parameters(model),
+        "best_epoch": best["epoch"],
+        "epochs_run": len(history),
+        "train_median_displacement_cm": list(median_disp),
+        "train_samples_per_s": seen / t_train if t_train > 0 else 0.0,
+        "wall_s": time.monotonic() - t_start,
+        "device": str(ctx.device),
+        "bf16": bf16,
+        "world_size": ctx.world,
+        "split": split,
+        "history": history,
+    }
+    for name, ds in (("val", val_ds), ("test", test_ds), ("train", train_ds)):
+        if len(ds):
+            m = evaluate(model, ds, median_disp, device=ctx.device)
+            result[name] = {k: v for k, v in m.items() if k != "per_action"}
+            if name == "test":
+                result[name]["per_action"] = m["per_action"]
+    save_checkpoint(
+        out,
+        Checkpoint(
+            config=mcfg,
+            state_dict=model.state_dict(),
+            preprocessing=preprocessing,
+            preset=cfg.preset,
+            provenance=provenance,
+            train=train_cfg,
+            metrics=result,
+        ),
+    )
+    logger.info("best checkpoint (epoch %d) written to %s", best["epoch"] + 1, out)
+    return result
+
+
+def _resume(
+    cfg: TrainConfig,
+    out: Path,
+    model: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    provenance: dict[str, Any],
+) -> tuple[int, list[dict[str, float]], dict[str, Any], dict[str, torch.Tensor] | None]:
+    path = last_path(out)
+    try:
+        ckpt = load_checkpoint(path)
+    except CheckpointError as err:
+        raise TrainError(f"cannot resume: {err}") from None
+    state = ckpt.resume
+    if not state:
+        raise TrainError(f"cannot resume: {path} has no resume state")
+    if state.get("fingerprint", "") != provenance.get("fingerprint", ""):
+        raise TrainError(f"cannot resume: {path} was trained on other data")
+    if ckpt.preset != cfg.preset:
+        raise TrainError(f"cannot resume: {path} is preset {ckpt.preset!r}, not {cfg.preset!r}")
+    try:
+        model.load_state_dict(ckpt.state_dict)
+        optimizer.load_state_dict(state["optimizer"])
+    except (RuntimeError, ValueError, KeyError) as err:
+        raise TrainError(f"cannot resume from {path}: {err}") from None
+    logger.info("resuming from %s at epoch %d", path, state["epoch"] + 1)
+    return int(state["epoch"]), list(state["history"]), dict(state["best"]), state.get("best_state")

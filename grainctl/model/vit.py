@@ -1,0 +1,204 @@
+"""The paper's Vision Transformer dynamics model and its vector-action ablation.
+
+``paper``: 7x128x128 input, 16x16 patches by a stride-16 Conv2d (64 patches) plus a CLS
+token, a learned 65x768 position embedding, 6 pre-norm blocks (6 heads, width 768,
+MLP 3072 with GELU, dropout 0.1), and a regression head on the CLS token
+768 -> 3072 -> 2; about 46.3M parameters. ``paper-vector`` drops the action image
+(6 channels) and joins the action's ``(x, y)`` at the head instead.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+_POINTWISE = getattr(torch.ops.mkldnn, "_linear_pointwise", None)
+
+
+def _fusable(x: torch.Tensor, module: nn.Module) -> bool:
+    """CPU bf16 inference: oneDNN linear with fused GELU / residual-add epilogues."""
+    return (
+        _POINTWISE is not None
+        and not module.training
+        and x.device.type == "cpu"
+        and x.dtype == torch.bfloat16
+        and not torch.is_grad_enabled()
+    )
+
+
+def _linear(x: torch.Tensor, layer: nn.Linear, gelu: bool = False) -> torch.Tensor:
+    """``(N, in)`` -> ``(N, out)``: oneDNN linear, optionally with exact GELU fused."""
+    assert _POINTWISE is not None
+    if gelu:
+        return _POINTWISE(x, layer.weight, layer.bias, "gelu", [], "none")
+    return _POINTWISE(x, layer.weight, layer.bias, "none", [], "")
+
+
+def _linear_add(x: torch.Tensor, residual: torch.Tensor, layer: nn.Linear) -> torch.Tensor:
+    """``(N, in)``, ``(N, out)`` -> ``residual + layer(x)`` with the add fused."""
+    assert _POINTWISE is not None
+    return _POINTWISE.binary(x, residual, layer.weight, layer.bias, "add")
+
+
+from grainctl.model.common import (  # noqa: E402
+    RegressionHead,
+    check_common,
+    head_extras,
+    n_extra_inputs,
+    to_position,
+)
+
+
+@dataclass(frozen=True)
+class ViTConfig:
+    image_size: int = 128
+    patch_size: int = 16
+    in_channels: int = 7
+    width: int = 768
+    depth: int = 6
+    heads: int = 6
+    mlp_dim: int = 3072
+    head_hidden: int = 3072
+    dropout: float = 0.1
+    attn_dropout: float = 0.1
+    head_dropout: float = 0.0
+    # "image": the action is channel 7; "vector": (x, y) in pixels joined at the head.
+    action_input: str = "image"
+    # "absolute": predict the next centre (paper); "displacement": predict the change.
+    target: str = "absolute"
+    pos_scale_cm: float = 40.0
+    # The head's output unit in cm (absolute: 40 makes it the release's normalized unit).
+    out_scale_cm: float = 40.0
+
+    def __post_init__(self) -> None:
+        check_common(self, self.in_channels)
+        if self.patch_size <= 0 or self.image_size % self.patch_size:
+            raise ValueError("patch_size must be > 0 and divide image_size")
+        if self.width <= 0 or self.heads <= 0 or self.width % self.heads:
+            raise ValueError("width must be a positive multiple of heads")
+        if self.depth <= 0:
+            raise ValueError("depth must be > 0")
+        if self.mlp_dim <= 0:
+            raise ValueError("mlp_dim must be > 0")
+        if self.head_hidden <= 0:
+            raise ValueError("head_hidden must be > 0")
+        for name in ("dropout", "attn_dropout", "head_dropout"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise ValueError(f"{name} must be in [0, 1)")
+
+    @property
+    def arch(self) -> str:
+        return "vit"
+
+    @property
+    def n_patches(self) -> int:
+        return (self.image_size // self.patch_size) ** 2
+
+
+class Attention(nn.Module):
+    """Multi-head self-attention through fused scaled-dot-product attention."""
+
+    def __init__(self, width: int, heads: int, attn_dropout: float, dropout: float) -> None:
+        super().__init__()
+        self.heads = heads
+        self.attn_dropout = attn_dropout
+        self.qkv = nn.Linear(width, 3 * width)
+        self.proj = nn.Linear(width, width)
+        self.drop = nn.Dropout(dropout)
+
+    def mix(self, x: torch.Tensor, fused: bool = False) -> torch.Tensor:
+        """``(B, T, C)`` -> attention output before the projection, ``(B * T, C)``."""
+        b, t, c = x.shape  # (B, T, C), T = 1 + n_patches
+        # (B * T, 3C) fused, else (B, T, 3C)
+        qkv = _linear(x.reshape(b * t, c), self.qkv) if fused else self.qkv(x)
+        qkv = qkv.view(b, t, 3, self.heads, c // self.heads)
+        q, k, v = qkv.permute(2, 0, 3, 1, 4).unbind(0)  # each (B, heads, T, C/heads)
+        y = F.scaled_dot_product_attention(
+            q, k, v, dropout_p=self.attn_dropout if self.training else 0.0
+        )  # (B, heads, T, C/heads)
+        return y.transpose(1, 2).reshape(b * t, c)  # (B * T, C)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, t, c = x.shape  # (B, T, C)
+        return self.drop(self.proj(self.mix(x))).view(b, t, c)  # (B, T, C)
+
+
+class Block(nn.Module):
+    """Pre-norm transformer block: x + attn(ln(x)), then x + mlp(ln(x))."""
+
+    def __init__(self, cfg: ViTConfig) -> None:
+        super().__init__()
+        self.ln1 = nn.LayerNorm(cfg.width)
+        self.attn = Attention(cfg.width, cfg.heads, cfg.attn_dropout, cfg.dropout)
+        self.ln2 = nn.LayerNorm(cfg.width)
+        self.fc1 = nn.Linear(cfg.width, cfg.mlp_dim)
+        self.act = nn.GELU()
+        self.fc2 = nn.Linear(cfg.mlp_dim, cfg.width)
+        self.drop = nn.Dropout(cfg.dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if _fusable(x, self):
+            return self._forward_fused(x)
+        x = x + self.attn(self.ln1(x))  # (B, T, C)
+        return x + self.drop(self.fc2(self.act(self.fc1(self.ln2(x)))))  # (B, T, C)
+
+    def _forward_fused(self, x: torch.Tensor) -> torch.Tensor:
+        """The same block for bf16 CPU inference, bias/GELU/residual fused into the GEMMs."""
+        b, t, c = x.shape  # (B, T, C)
+        y = self.attn.mix(self.ln1(x), fused=True)  # (B * T, C)
+        x2 = _linear_add(y, x.reshape(b * t, c), self.attn.proj)  # (B * T, C)
+        u = _linear(self.ln2(x2), self.fc1, gelu=True)  # (B * T, mlp)
+        return _linear_add(u, x2, self.fc2).view(b, t, c)  # (B, T, C)
+
+
+class ViTDynamics(nn.Module):
+    """``(images (B, 7, H, W), pos_cm (B, 2), action_xy (B, 2))`` -> next centre ``(B, 2)`` cm."""
+
+    def __init__(self, cfg: ViTConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.patch = nn.Conv2d(
+            cfg.in_channels, cfg.width, kernel_size=cfg.patch_size, stride=cfg.patch_size
+        )
+        self.cls = nn.Parameter(torch.zeros(1, 1, cfg.width))
+        self.pos_embed = nn.Parameter(torch.zeros(1, 1 + cfg.n_patches, cfg.width))
+        self.drop = nn.Dropout(cfg.dropout)
+        self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.depth))
+        self.ln = nn.LayerNorm(cfg.width)
+        self.head = RegressionHead(
+            cfg.width + n_extra_inputs(cfg), cfg.head_hidden, cfg.head_dropout
+        )
+        self._init_weights()
+
+    def _init_weights(self) -> None:
+        nn.init.trunc_normal_(self.pos_embed, std=0.02)
+        nn.init.trunc_normal_(self.cls, std=0.02)
+        for m in self.modules():
+            if isinstance(m, nn.Linear):
+                nn.init.trunc_normal_(m.weight, std=0.02)
+                nn.init.zeros_(m.bias)
+        nn.init.zeros_(self.head.fc2.weight)
+
+    def features(self, images: torch.Tensor) -> torch.Tensor:
+        """``(B, C_in, H, W)`` -> CLS features ``(B, width)``."""
+        x = images[:, : self.cfg.in_channels]  # (B, 7 or 6, H, W)
+        x = self.patch(x.to(self.patch.weight.dtype))  # (B, C, H/P, W/P)
+        x = x.flatten(2).transpose(1, 2)  # (B, N, C)
+        cls = self.cls.expand(x.shape[0], -1, -1)  # (B, 1, C)
+        x = torch.cat([cls, x], dim=1) + self.pos_embed  # (B, 1 + N, C)
+        x = self.drop(x)
+        for block in self.blocks:
+            x = block(x)  # (B, 1 + N, C)
+        return self.ln(x[:, 0])  # (B, C)
+
+    def forward(
+        self, images: torch.Tensor, pos_cm: torch.Tensor, action_xy: torch.Tensor
+    ) -> torch.Tensor:
+        h = self.features(images)  # (B, C)
+        h = h.to(self.head.fc1.weight.dtype)  # the head may run in float32 under bf16
+        extras = head_extras(self.cfg, pos_cm, action_xy, h.dtype)  # each (B, 2)
+        out = self.head(torch.cat([h, *extras], dim=1) if extras else h)  # (B, 2)
+        return to_position(self.cfg, out, pos_cm)  # (B, 2) cm

@@ -1,0 +1,188 @@
+"""Model presets: sizes, shapes of every formulation, configs, the fast inference path."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from grainctl.model import (
+    PRESETS,
+    CNNConfig,
+    ViTConfig,
+    build_model,
+    config_from_dict,
+    config_to_dict,
+    count_parameters,
+    preset,
+    with_formulation,
+)
+from grainctl.model.cli import main as model_cli
+from grainctl.model.inference import (
+    decide,
+    decision_inputs,
+    predict_batch,
+    prepare_for_inference,
+)
+from grainctl.representations import ActionGrid, action_images
+
+
+def _inputs(b: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(0)
+    images = torch.rand((b, 7, 128, 128), generator=g)
+    pos = torch.rand((b, 2), generator=g) * 10 + 15
+    axy = torch.rand((b, 2), generator=g) * 30 + 64
+    return images, pos, axy
+
+
+def test_paper_preset_is_the_papers_46_3m_parameter_vit() -> None:
+    cfg = preset("paper")
+    assert isinstance(cfg, ViTConfig)
+    assert (cfg.in_channels, cfg.image_size, cfg.patch_size, cfg.n_patches) == (7, 128, 16, 64)
+    assert (cfg.width, cfg.depth, cfg.heads, cfg.mlp_dim, cfg.head_hidden) == (
+        768,
+        6,
+        6,
+        3072,
+        3072,
+    )
+    assert cfg.dropout == 0.1 and cfg.target == "absolute"
+    model = build_model(cfg)
+    assert abs(count_parameters(model) - 46.3e6) / 46.3e6 < 0.01
+    assert tuple(model.pos_embed.shape) == (1, 65, 768)
+    assert model.patch.stride == (16, 16)
+    vector = build_model(preset("paper-vector"))
+    assert vector.patch.in_channels == 6
+    assert abs(count_parameters(vector) - 46.3e6) / 46.3e6 < 0.01
+
+
+def test_model_info_prints_parameters(capsys: pytest.CaptureFixture[str]) -> None:
+    assert model_cli(["model-info", "--preset", "paper", "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert abs(info["parameters"] - 46.3e6) / 46.3e6 < 0.01
+    assert info["config"]["arch"] == "vit"
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+@pytest.mark.parametrize("target", ["absolute", "displacement"])
+def test_every_preset_and_formulation_maps_inputs_to_positions(name: str, target: str) -> None:
+    cfg = with_formulation(preset(name), target=target)
+    if isinstance(cfg, ViTConfig) and cfg.width > 256:
+        cfg = dataclasses.replace(cfg, width=96, heads=2, mlp_dim=128, head_hidden=64, depth=1)
+    model = build_model(cfg).eval()
+    images, pos, axy = _inputs(3)
+    with torch.no_grad():
+        out = model(images, pos, axy)
+    assert out.shape == (3, 2) and out.dtype == torch.float32
+    if cfg.target == "displacement" and isinstance(cfg, CNNConfig):
+        # The CNN's last layer starts at zero: it starts as the no-motion predictor.
+        torch.testing.assert_close(out, pos)
+    # The vector-action models ignore the action channel and use the vector instead.
+    images2 = images.clone()
+    images2[:, 6] = 1.0 - images2[:, 6]
+    axy2 = axy + 5
+    with torch.no_grad():
+        for p in model.head.fc2.parameters():
+            torch.nn.init.normal_(p, std=0.1)
+        a = model(images, pos, axy)
+        b = model(images2, pos, axy)
+        c = model(images, pos, axy2)
+        fa, fb = (
+            (model.features(im, pos, axy) if isinstance(cfg, CNNConfig) else model.features(im))
+            for im in (images, images2)
+        )
+    change = ((fa - fb).norm() / fa.norm()).item()
+    if cfg.action_input == "vector":
+        assert change == 0.0
+        torch.testing.assert_close(a, b)
+        assert (a - c).abs().max() > 1e-5
+    else:
+        assert change > 1e-3
+        if cfg.target == "absolute":
+            torch.testing.assert_close(a, c)
+
+
+def test_formulation_switch_adjusts_channels_and_position_inputs() -> None:
+    cfg = with_formulation(preset("small"), target="absolute", action_input="vector")
+    assert isinstance(cfg, CNNConfig)
+    assert (cfg.in_channels, cfg.target, cfg.pos_channel) == (6, "absolute", False)
+    with pytest.raises(ValueError, match="in_channels"):
+        ViTConfig(in_channels=6)
+    with pytest.raises(ValueError, match="target"):
+        CNNConfig(target="velocity")
+    with pytest.raises(ValueError, match="pos_channel"):
+        CNNConfig(target="absolute", pos_channel=True)
+    with pytest.raises(ValueError, match="patch_size"):
+        ViTConfig(patch_size=15)
+
+
+def test_config_dict_round_trip_and_unknown_fields() -> None:
+    for name in PRESETS:
+        cfg = preset(name)
+        assert config_from_dict(json.loads(json.dumps(config_to_dict(cfg)))) == cfg
+    with pytest.raises(ValueError, match="unknown"):
+        config_from_dict({"arch": "cnn", "colour": 3})
+    with pytest.raises(ValueError, match="arch"):
+        config_from_dict({"arch": "mlp"})
+
+
+def test_bf16_inference_path_agrees_with_float32() -> None:
+    torch.manual_seed(0)
+    cfg = dataclasses.replace(preset("paper"), depth=2)
+    model = build_model(cfg).eval()
+    torch.nn.init.normal_(model.head.fc2.weight, std=0.002)
+    images, pos, axy = _inputs(4)
+    with torch.inference_mode():
+        ref = model(images, pos, axy)
+    prepare_for_inference(model)
+    assert (
+        model.patch.weight.dtype == torch.bfloat16 and model.head.fc1.weight.dtype == torch.float32
+    )
+    out = predict_batch(model, (images * 255).round().to(torch.uint8), pos, axy)
+    assert out.dtype == torch.float32
+    assert (out - ref).abs().max().item() < 0.1
+    small = build_model(preset("small")).eval()
+    torch.nn.init.normal_(small.head.fc2.weight, std=0.05)
+    with torch.inference_mode():
+        ref = small(images, pos, axy)
+    prepare_for_inference(small)
+    assert (predict_batch(small, images, pos, axy) - ref).abs().max().item() < 0.1
+
+
+def test_decision_inputs_mask_the_other_obstacles() -> None:
+    x = torch.randint(0, 255, (128, 128, 3), dtype=torch.uint8).numpy()
+    dx = torch.randint(0, 255, (128, 128, 3), dtype=torch.uint8).numpy()
+    obs = decision_inputs(x, dx, [(30.0, 30.0), (90.0, 40.0)], 6.0)
+    assert obs.shape == (2, 6, 128, 128) and obs.dtype == np.uint8
+    # Obstacle 0's query masks obstacle 1 (zero in Δx there), and vice versa.
+    assert (obs[0, 0:3, 40, 90] == 0).all() and (obs[1, 0:3, 30, 30] == 0).all()
+    assert (obs[0, 0:3, 30, 30] == dx[30, 30]).all()
+
+
+@pytest.mark.parametrize(
+    "cfg",
+    [
+        preset("small"),
+        CNNConfig(),
+        CNNConfig(action_stage=3, readout="roi"),
+        dataclasses.replace(preset("paper"), depth=1, width=96, heads=2, mlp_dim=128),
+    ],
+    ids=["small", "cnn-early", "cnn-late", "vit"],
+)
+def test_decide_equals_one_forward_per_candidate(cfg: CNNConfig | ViTConfig) -> None:
+    torch.manual_seed(0)
+    model = build_model(cfg).eval()
+    torch.nn.init.normal_(model.head.fc2.weight, std=0.1)
+    grid = ActionGrid()
+    obs = torch.randint(0, 255, (3, 6, 128, 128), dtype=torch.uint8)
+    acts = torch.from_numpy(action_images(grid))  # (15, H, W)
+    axy = torch.from_numpy(grid.centers())
+    pos = torch.tensor([[20.0, 12.0], [24.0, 15.0], [18.0, 20.0]])
+    out = decide(model, obs, pos, acts, axy)
+    assert out.shape == (3, 15, 2)
+    images = torch.cat([obs.repeat_interleave(15, 0), acts.repeat(3, 1, 1)[:, None]], dim=1)
+    ref = predict_batch(model, images, pos.repeat_interleave(15, 0), axy.repeat(3, 1))
+    torch.testing.assert_close(out.reshape(-1, 2), ref, atol=1e-4, rtol=1e-5)

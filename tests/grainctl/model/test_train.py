@@ -1,0 +1,143 @@
+"""Training end to end on a tiny synthetic release folder: loss, resume, eval, DDP."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import pytest
+
+from grainctl.data import load_dataset
+from grainctl.data.synthetic import synthetic_release
+from grainctl.model.checkpoint import load_checkpoint
+from grainctl.model.cli import main as model_cli
+from grainctl.model.train import TrainConfig, TrainError, last_path, train
+
+ROOT = Path(__file__).resolve().parents[3]
+
+
+@pytest.fixture(scope="module")
+def synth(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return synthetic_release(tmp_path_factory.mktemp("syn") / "r", n_trials=7, steps=6, seed=3)
+
+
+@pytest.fixture(scope="module")
+def trained(synth: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp("run") / "m.pt"
+    cfg = TrainConfig.for_preset(
+        "small", data=(str(synth),), out=str(out), epochs=8, lr=3e-3, progress=False, threads=1
+    )
+    return out, train(cfg)
+
+
+def test_tiny_training_run_decreases_the_loss(trained: tuple[Path, dict]) -> None:
+    out, result = trained
+    hist = [h["train_loss_cm"] for h in result["history"]]
+    assert len(hist) == 8
+    assert min(hist[-3:]) < 0.8 * hist[0]
+    assert result["split"]["test"] and not set(result["split"]["test"]) & set(
+        result["split"]["train"]
+    )
+    ckpt = load_checkpoint(out)
+    assert ckpt.preset == "small" and ckpt.train["epochs"] == 8
+    assert ckpt.provenance["n_samples"] == 35 and ckpt.provenance["fingerprint"]
+    assert ckpt.metrics["best_epoch"] == result["best_epoch"]
+    assert ckpt.preprocessing.cm_per_unit == 40.0
+    assert last_path(out).is_file() and load_checkpoint(last_path(out)).resume["epoch"] == 8
+
+
+def test_resume_continues_where_the_last_checkpoint_stopped(synth: Path, tmp_path: Path) -> None:
+    out = tmp_path / "r.pt"
+    base = dict(data=(str(synth),), out=str(out), progress=False, threads=1, seed=5)
+    train(TrainConfig.for_preset("small", epochs=2, **base))
+    first = load_checkpoint(last_path(out)).resume["history"]
+    result = train(TrainConfig.for_preset("small", epochs=3, resume=True, **base))
+    assert result["epochs_run"] == 3
+    assert result["history"][:2] == first
+    other = synthetic_release(tmp_path / "other", n_trials=3, steps=4, seed=9)
+    bad = dict(base, data=(str(other),))
+    with pytest.raises(TrainError, match="other data"):
+        train(TrainConfig.for_preset("small", epochs=4, resume=True, **bad))
+    with pytest.raises(TrainError, match="cannot resume"):
+        train(
+            TrainConfig.for_preset(
+                "small", epochs=4, resume=True, **dict(base, out=str(tmp_path / "n.pt"))
+            )
+        )
+
+
+def test_eval_model_reports_model_and_no_motion_errors_and_plots(
+    trained: tuple[Path, dict], synth: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out, result = trained
+    plot = tmp_path / "p.png"
+    args = ["eval-model", "--checkpoint", str(out), "--data", str(synth), "--json"]
+    assert model_cli([*args, "--split", "test", "--plot", str(plot)]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    for key in ("n_pairs", "mae_cm", "euclid_cm", "no_motion_mae_cm", "no_motion_euclid_cm"):
+        assert isinstance(rep[key], int | float)
+    assert rep["n_pairs"] == result["test"]["n_pairs"]
+    assert rep["mae_cm"] == pytest.approx(result["test"]["mae_cm"], rel=1e-4)
+    assert sum(a["n"] for a in rep["per_action"].values()) == rep["n_pairs"]
+    img = cv2.imread(str(plot))
+    assert img is not None and img.shape[0] == 384 and img.shape[1] % 384 == 0
+    assert model_cli([*args]) == 0
+    assert json.loads(capsys.readouterr().out)["n_pairs"] == len(load_dataset(synth).dataset)
+    assert (
+        model_cli(["eval-model", "--checkpoint", str(tmp_path / "x.pt"), "--data", str(synth)]) == 2
+    )
+    assert "checkpoint not found" in capsys.readouterr().err
+
+
+def test_two_process_torchrun_on_cpu(synth: Path, tmp_path: Path) -> None:
+    out = tmp_path / "ddp.pt"
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
+    torchrun = Path(sys.executable).with_name("torchrun")
+    cmd = [
+        str(torchrun),
+        "--standalone",
+        "--nproc_per_node",
+        "2",
+        "-m",
+        "grainctl.model.cli",
+        "train",
+        "--preset",
+        "small",
+        "--data",
+        str(synth),
+        "--epochs",
+        "2",
+        "--out",
+        str(out),
+        "--threads",
+        "1",
+        "--no-progress",
+        "--json",
+    ]
+    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert result["world_size"] == 2 and result["epochs_run"] == 2
+    assert load_checkpoint(out).metrics["world_size"] == 2
+
+
+def test_fine_tuning_starts_from_a_checkpoint(
+    trained: tuple[Path, dict], synth: Path, tmp_path: Path
+) -> None:
+    src, _ = trained
+    base = dict(data=(str(synth),), progress=False, threads=1, epochs=1)
+    result = train(
+        TrainConfig.for_preset("small", out=str(tmp_path / "ft.pt"), init_from=str(src), **base)
+    )
+    assert load_checkpoint(tmp_path / "ft.pt").provenance["init_from"]["path"] == str(src)
+    assert result["epochs_run"] == 1
+    with pytest.raises(TrainError, match="do not fit"):
+        train(
+            TrainConfig.for_preset(
+                "small-vit", out=str(tmp_path / "x.pt"), init_from=str(src), **base
+            )
+        )
