@@ -59,8 +59,13 @@ def main() -> None:
         panels.append(img)
     picture = np.hstack(panels)
     cv2.putText(
-        picture, notes[0], (10, picture.shape[0] - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.7,
-        (255, 255, 255), 2,
+        picture,
+        notes[0],
+        (10, picture.shape[0] - 12),
+        cv2.FONT_HERSHEY_SIMPLEX,
+        0.7,
+        (255, 255, 255),
+        2,
     )
     out.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(out), picture)
