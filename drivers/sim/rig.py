@@ -71,7 +71,7 @@ class SimRig:
         self._legs_cfg = legs
         self._camera_cfg = camera
         model = DepthCameraModel(width=camera.width, height=camera.height, fps=camera.fps)
-        self.world = LockedWorld(world if world is not None else FlatWorld(model))
+        self.world = LockedWorld(world if world is not None else FlatWorld(model), deferred=True)
         self.grbl: GrblEmulator | None = None
         self.odrive: OdriveEmulator | None = None
         self.camera: RealSenseTwin | None = None
@@ -94,6 +94,7 @@ class SimRig:
     def start(self) -> None:
         """Start every emulator; on failure, whatever started is closed again."""
         try:
+            self.world.start()
             speedup = self.config.speedup
             if self._gantry_cfg is not None:
                 g = self._gantry_cfg
@@ -139,6 +140,7 @@ class SimRig:
                     emulator.close()
                 except Exception:  # one emulator failing to stop must not keep the others up
                     logger.exception("closing %s failed", type(emulator).__name__)
+        self.world.close()
 
     # --- driver configs pointing at the emulators ----------------------------------
 

@@ -14,6 +14,7 @@ Emulators run in their own threads; :class:`LockedWorld` serialises their calls.
 
 from __future__ import annotations
 
+import queue
 import threading
 from dataclasses import dataclass
 from typing import Protocol
@@ -69,21 +70,95 @@ class FlatWorld:
 
 
 class LockedWorld:
-    """Wraps a world so that calls from several emulator threads never interleave."""
+    """Wraps a world so that calls from several emulator threads never interleave.
 
-    def __init__(self, world: World) -> None:
+    With ``deferred=True`` the actuator reports (:meth:`set_gantry`, :meth:`turn_leg`)
+    only enqueue and return at once; a "sim-world" thread applies them in order. The
+    emulators' own timing (CAN heartbeats, encoder estimates, the watchdog) then never
+    waits on a dig or an avalanche. Whoever takes :attr:`lock` or renders sees every
+    report made before, because both apply the queue first. Call :meth:`start` and
+    :meth:`close` in that mode.
+    """
+
+    def __init__(self, world: World, *, deferred: bool = False) -> None:
         self.inner = world
         self.camera = world.camera
-        self.lock = threading.RLock()
+        self._rlock = threading.RLock()
+        self.lock = _ApplyingLock(self)
+        self._deferred = deferred
+        self._queue: queue.SimpleQueue[tuple[str, float, float]] = queue.SimpleQueue()
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+
+    def start(self) -> None:
+        if self._deferred and self._thread is None:
+            self._thread = threading.Thread(target=self._run, name="sim-world", daemon=True)
+            self._thread.start()
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
 
     def set_gantry(self, x_mm: float, y_mm: float) -> None:
-        with self.lock:
-            self.inner.set_gantry(x_mm, y_mm)
+        self._report(("gantry", x_mm, y_mm))
 
     def turn_leg(self, node_id: int, delta_rev: float) -> None:
-        with self.lock:
-            self.inner.turn_leg(node_id, delta_rev)
+        self._report(("leg", float(node_id), delta_rev))
 
     def render_depth(self) -> np.ndarray:
         with self.lock:
             return self.inner.render_depth()
+
+    def _report(self, item: tuple[str, float, float]) -> None:
+        if self._deferred:
+            self._queue.put(item)
+        else:
+            with self.lock:
+                self._apply(item)
+
+    def _apply(self, item: tuple[str, float, float]) -> None:
+        kind, a, b = item
+        if kind == "gantry":
+            self.inner.set_gantry(a, b)
+        else:
+            self.inner.turn_leg(int(a), b)
+
+    def _apply_pending(self) -> None:
+        # Called with the lock held.
+        while True:
+            try:
+                item = self._queue.get_nowait()
+            except queue.Empty:
+                return
+            self._apply(item)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                item = self._queue.get(timeout=0.05)
+            except queue.Empty:
+                continue
+            with self._rlock:
+                self._apply(item)
+                self._apply_pending()
+
+
+class _ApplyingLock:
+    """The world's lock; taking it first applies every queued actuator report."""
+
+    def __init__(self, world: LockedWorld) -> None:
+        self._world = world
+
+    def __enter__(self) -> _ApplyingLock:
+        self._world._rlock.acquire()
+        try:
+            self._world._apply_pending()
+        except BaseException:
+            self._world._rlock.release()
+            raise
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._world._rlock.release()

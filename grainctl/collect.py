@@ -1,0 +1,1182 @@
+"""``grainctl collect``: the paper's data-collection protocol on the rig, resumable.
+
+The plan (:mod:`grainctl.collect_plan`) says, for every trial, where the obstacle
+starts and where each excavation digs. For each trial of the plan not yet completed in
+the store:
+
+1. The tank is reset. On the simulated rig the world does it itself (a freshly smoothed
+   slope, the obstacle placed at the planned start, seeded by the plan); on hardware the
+   trial is recorded ``awaiting_reset`` while a technician smooths the slope and places
+   the obstacle, and ``confirm_reset`` (stdin for the CLI, the HTTP API for the daemon)
+   says when it is done. The gantry waits at ``reset_position_mm`` meanwhile.
+2. The trial is recorded ``running`` before any motion; then for each excavation ``t``:
+   a frame is observed (obstacle centres tracked in cm), the gantry moves to the planned
+   location, the leg turns one revolution, the gantry goes to the viewing position,
+   the collector waits for the slope to settle and for ``interval_s`` since the previous
+   excavation began (the paper's 12 s), and the next frame is observed. Step ``t`` is
+   committed (its frame, the action, obstacles before and after and, on the simulator,
+   the world's ground truth) before anything else moves. The last frame is recorded
+   as a final step without action.
+3. The trial is completed; a device fault ends it ``fault`` with the reason, e-stops the
+   rig and stops the collection; Ctrl-C (or SIGTERM) ends it ``aborted`` and exits.
+
+Where the frames are taken: by default with the leg over the location it is about to
+dig (``park_mm`` None), as in the release, whose depth images show the gantry's arm
+and leg there; perception masks the gantry out. When the gantry's footprint comes
+within ``aside_clearance_cm`` of a tracked obstacle there (or an obstacle is not
+seen), the frame is taken again with the gantry moved across the slope to the nearest
+position that hides nothing, and that frame is recorded. ``park_mm`` (e.g. ``(0, 0)``,
+home, arm and leg outside the tank) takes every frame with the gantry parked there
+instead: nothing is hidden, but every step travels to the park and back, which on the
+simulated rig is about nine times slower (the gantry driver streams a long move in
+segments paced by its 5 Hz status poll, whatever the speedup).
+
+Resuming: every trial stores the plan's identity (seed, counts, version and digest)
+and its entry; a restart with the same options skips entries whose trial completed
+and runs the others as new trials (steps of an interrupted trial stay in the store).
+
+Times: ``interval_s`` and ``settle_s`` are the rig's seconds; on the simulator they are
+simulated seconds, i.e. divided by the speedup in wall time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import dataclasses
+import json
+import logging
+import math
+import os
+import signal
+import statistics
+import sys
+import tempfile
+import time
+from collections.abc import Awaitable, Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, TYPE_CHECKING, Any, TypeVar
+
+from drivers.faults import DeviceFault
+from grainctl.errors import GrainctlError
+
+if TYPE_CHECKING:
+    from drivers.realsense import DepthFrame
+    from grainctl.collect_plan import Plan, PlanConfig, PlanEntry
+    from grainctl.config import Settings
+    from grainctl.perception import Calibration, Observation, PerceptionConfig
+    from grainctl.rig import Rig
+    from grainctl.store import StepRecord, TrialRecord, TrialStore
+
+logger = logging.getLogger(__name__)
+
+COLLECT_SIM_SPEEDUP = 50.0  # the collection's default on the simulated rig
+COLLECT_SIM_ENCODER_TIMEOUT_S = 0.5  # see sim_settings
+PAPER_INTERVAL_S = 12.0  # between consecutive excavations on the paper's rig
+HOME_MM = (0.0, 0.0)
+_T = TypeVar("_T")
+_AT_MM = 0.05  # the gantry counts as at a target this close to it
+
+ConfirmReset = Callable[[int, "PlanEntry"], Awaitable[bool | None]]
+StepHook = Callable[["TrialRecord", "StepRecord"], None]
+
+
+class CollectError(GrainctlError):
+    """The collection cannot start or had to stop; the message says why and what next."""
+
+
+@dataclass(frozen=True)
+class CollectOptions:
+    """How the collector runs the plan (times in the rig's seconds, positions in mm)."""
+
+    interval_s: float = PAPER_INTERVAL_S  # between the starts of consecutive excavations
+    settle_s: float = 2.0  # after an excavation (and the move to the view), before the frame
+    park_mm: tuple[float, float] | None = None  # None: frames with the leg over its next dig
+    reset_position_mm: tuple[float, float] = HOME_MM  # hardware: where the gantry waits
+    frame_latency_s: float = 0.1  # hardware: frames received this soon after still are old
+    # frames over the dig: when the gantry's footprint comes within this of an obstacle,
+    # or an obstacle is not seen, the frame is taken again with the gantry moved aside
+    aside: bool = True
+    aside_clearance_cm: float = 2.0
+    # wait for confirm_reset before each trial (None: on hardware only; on the simulator
+    # the world then resets itself once the reset is confirmed)
+    confirm_resets: bool | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("interval_s", "settle_s", "frame_latency_s", "aside_clearance_cm"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0 <= v <= 3600):
+                raise ValueError(f"{name} must be within 0-3600")
+        for name in ("park_mm", "reset_position_mm"):
+            p = getattr(self, name)
+            if p is not None and (len(p) != 2 or not all(math.isfinite(c) for c in p)):
+                raise ValueError(f"{name} must be (x, y) mm")
+
+
+# --- progress ------------------------------------------------------------------------
+
+
+def _hms(seconds: float) -> str:
+    s = max(0, round(seconds))
+    h, rem = divmod(s, 3600)
+    m, s = divmod(rem, 60)
+    return f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s"
+
+
+class Progress:
+    """A one-line progress bar on ``stream`` (stderr): refreshed in place on a terminal,
+    a plain line every ``every_s`` otherwise."""
+
+    def __init__(
+        self,
+        trials: int,
+        steps: int,
+        *,
+        stream: IO[str] | None = None,
+        tty: bool | None = None,
+        every_s: float = 10.0,
+        width: int = 24,
+    ) -> None:
+        self.stream = stream if stream is not None else sys.stderr
+        self.tty = self.stream.isatty() if tty is None else tty
+        self.total = trials * steps
+        self.trials = trials
+        self.steps = steps
+        self.every_s = every_s
+        self.width = width
+        self.done = 0  # excavations recorded, skipped trials included
+        self.done_here = 0  # recorded by this run
+        self.trial = 0  # 1-based number of the trial running
+        self.step = 0
+        self._t0: float | None = None
+        self._last = -math.inf
+        self._shown = False
+
+    def skip(self, trials: int) -> None:
+        """``trials`` of the plan were already completed."""
+        self.done += trials * self.steps
+
+    def trial_started(self, number: int) -> None:
+        self.trial, self.step = number, 0
+        if self._t0 is None:
+            self._t0 = time.monotonic()
+        self._show()
+
+    def step_done(self) -> None:
+        self.done += 1
+        self.done_here += 1
+        self.step += 1
+        self._show()
+
+    def rate(self) -> float | None:
+        """Excavations per second since this run's first trial began."""
+        if self._t0 is None or self.done_here == 0:
+            return None
+        return self.done_here / max(time.monotonic() - self._t0, 1e-9)
+
+    def line(self) -> str:
+        frac = self.done / self.total if self.total else 1.0
+        fill = round(frac * self.width)
+        bar = "#" * fill + "." * (self.width - fill)
+        rate = self.rate()
+        speed = f"{rate:.2f} steps/s" if rate else "-- steps/s"
+        eta = f"ETA {_hms((self.total - self.done) / rate)}" if rate else "ETA --"
+        return (
+            f"collect [{bar}] {self.done}/{self.total} steps | trial {self.trial}/{self.trials}"
+            f" step {self.step}/{self.steps} | {speed} | {eta}"
+        )
+
+    def _show(self, force: bool = False) -> None:
+        now = time.monotonic()
+        if self.tty:
+            if not force and now - self._last < 0.2:
+                return
+            self.stream.write("\r" + self.line() + "\x1b[K")
+            self._shown = True
+        else:
+            if not force and now - self._last < self.every_s:
+                return
+            self.stream.write(self.line() + "\n")
+        self._last = now
+        self.stream.flush()
+
+    def close(self) -> None:
+        self._show(force=True)
+        if self.tty and self._shown:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+# --- faults reported by the devices on their own ------------------------------------
+
+
+class FaultLatch:
+    """Pass as the rig's ``on_fault``: remembers the first fault and wakes the waits."""
+
+    def __init__(self) -> None:
+        self.fault: DeviceFault | None = None
+        self._event: asyncio.Event | None = None
+
+    def __call__(self, fault: DeviceFault) -> None:
+        if self.fault is None:
+            self.fault = fault
+        self.event.set()
+
+    @property
+    def event(self) -> asyncio.Event:
+        if self._event is None:
+            self._event = asyncio.Event()
+        return self._event
+
+    def check(self) -> None:
+        if self.fault is not None:
+            raise self.fault
+
+
+# --- result ----------------------------------------------------------------------------
+
+
+@dataclass
+class CollectResult:
+    plan: dict[str, Any]
+    counts: dict[str, int]  # trials of the plan per group
+    skipped: list[int] = field(default_factory=list)  # entries completed before this run
+    trial_ids: list[int] = field(default_factory=list)  # trials recorded by this run
+    completed: list[int] = field(default_factory=list)  # of those, completed
+    steps: int = 0  # excavations recorded by this run
+    wall_s: float = 0.0  # in trials (resets included)
+    phase_s: dict[str, float] = field(default_factory=dict)  # wall time by phase
+    undetected: int = 0  # recorded observations missing an expected obstacle
+    asides: int = 0  # frames taken again with the gantry moved aside
+    error_cm: list[float] = field(default_factory=list)  # simulator: perceived vs true
+    export: dict[str, Any] | None = None
+
+    @property
+    def steps_per_s(self) -> float | None:
+        return self.steps / self.wall_s if self.wall_s > 0 and self.steps else None
+
+    def summary(self) -> dict[str, Any]:
+        err = sorted(self.error_cm)
+        return {
+            "plan": self.plan,
+            "groups": self.counts,
+            "skipped_entries": len(self.skipped),
+            "trials_run": len(self.trial_ids),
+            "trials_completed": len(self.completed),
+            "steps": self.steps,
+            "wall_s": round(self.wall_s, 3),
+            "steps_per_s": None if self.steps_per_s is None else round(self.steps_per_s, 3),
+            "phase_s": {k: round(v, 3) for k, v in sorted(self.phase_s.items())},
+            "undetected": self.undetected,
+            "asides": self.asides,
+            "obstacle_error_cm_median": round(statistics.median(err), 4) if err else None,
+            "obstacle_error_cm_max": round(err[-1], 4) if err else None,
+            "export": self.export,
+        }
+
+
+# --- the collector ---------------------------------------------------------------------
+
+
+@dataclass
+class _View:
+    frame: DepthFrame
+    obs: Observation
+    truth: list[Any] | None  # simulator: the world's obstacle poses at the frame
+    at_mm: tuple[float, float]
+
+
+def footprint_clear(
+    config: PerceptionConfig,
+    at_mm: tuple[float, float],
+    obstacles_cm: Sequence[tuple[float, float]],
+    reach_cm: float,
+) -> bool:
+    """Whether the gantry's footprint (``config.gantry_mask_cm`` around the leg) with the
+    gantry at ``at_mm`` stays ``reach_cm`` away from every obstacle centre ``(u, v)``."""
+    ou, ov = config.gantry_origin_cm
+    lu, lv = ou + at_mm[0] / 10.0, ov + at_mm[1] / 10.0
+    b = config.gantry_mask_cm
+    for u, v in obstacles_cm:
+        for i in range(0, len(b), 4):
+            du = max(lu + b[i] - u, 0.0, u - (lu + b[i + 1]))
+            dv = max(lv + b[i + 2] - v, 0.0, v - (lv + b[i + 3]))
+            if math.hypot(du, dv) < reach_cm:
+                return False
+    return True
+
+
+def aside_mm(
+    config: PerceptionConfig,
+    at_mm: tuple[float, float],
+    obstacles_cm: Sequence[tuple[float, float]],
+    reach_cm: float,
+    x_limits_mm: tuple[float, float],
+    step_mm: int = 10,
+) -> tuple[float, float] | None:
+    """The nearest gantry position across the slope (same ``y``, within ``x_limits_mm``)
+    whose footprint is clear of every obstacle; None when there is none."""
+    lo, hi = x_limits_mm
+    x0, y0 = at_mm
+    span = int(hi - lo) + step_mm
+    for dx in sorted(range(-span, span + 1, step_mm), key=lambda d: (abs(d), d)):
+        x = x0 + dx
+        if dx and lo <= x <= hi and footprint_clear(config, (x, y0), obstacles_cm, reach_cm):
+            return (x, y0)
+    return None
+
+
+def plan_of(trial: TrialRecord) -> dict[str, Any] | None:
+    """The collect plan identity a trial stores, if it is a collect trial."""
+    col = trial.config.get("collect") if isinstance(trial.config, dict) else None
+    if not isinstance(col, dict) or not isinstance(col.get("plan"), dict):
+        return None
+    return col["plan"]
+
+
+def completed_entries(store: TrialStore, plan: Plan) -> dict[int, int]:
+    """Plan entry -> id of a completed trial of it, over the whole store."""
+    from grainctl.store import TrialStatus
+
+    digest = plan.digest
+    out: dict[int, int] = {}
+    offset = 0
+    while batch := store.list_trials(offset=offset, limit=500, status=TrialStatus.COMPLETED):
+        offset += len(batch)
+        for t in batch:
+            ident = plan_of(t)
+            if t.kind != "collect" or ident is None or ident.get("digest") != digest:
+                continue
+            entry = t.config["collect"].get("entry", {}).get("index")
+            if isinstance(entry, int):
+                out.setdefault(entry, t.id)
+    return out
+
+
+class Collector:
+    """Runs a plan on an open rig into a store: ``await Collector(...).run()``."""
+
+    def __init__(
+        self,
+        rig: Rig,
+        store: TrialStore,
+        plan: Plan,
+        calib: Calibration,
+        options: CollectOptions | None = None,
+        *,
+        confirm_reset: ConfirmReset | None = None,
+        progress: Progress | None = None,
+        on_step: StepHook | None = None,
+        faults: FaultLatch | None = None,
+    ) -> None:
+        if rig.gantry is None:
+            raise CollectError("collect needs the gantry rig (rig.mode = 'gantry')")
+        self.rig = rig
+        self.store = store
+        self.plan = plan
+        self.calib = calib
+        self.options = options or CollectOptions()
+        self.progress = progress
+        self.on_step = on_step
+        self.faults = faults or FaultLatch()
+        self.sim = rig.sim is not None
+        if self.sim:
+            inner = rig.sim.world.inner if rig.sim is not None else None
+            if not (hasattr(inner, "reset") and hasattr(inner, "obstacle_poses")):
+                raise CollectError("collect on the simulated rig needs sim.world = 'granular'")
+        ask = self.options.confirm_resets
+        self.ask = (not self.sim) if ask is None else ask
+        if self.ask and confirm_reset is None:
+            raise CollectError("collect needs a way to confirm each reset (confirm_reset)")
+        self.confirm_reset = confirm_reset
+        self.scale = 1.0 / rig.sim.config.speedup if rig.sim is not None else 1.0
+        grid = [(float(x), float(y)) for x, y in calib.grid_gantry_mm()]
+        if len(grid) != len(plan.grid_mm) or any(
+            math.dist(a, b) > 0.01 for a, b in zip(grid, plan.grid_mm, strict=True)
+        ):
+            raise CollectError("the calibration's action grid differs from the plan's")
+        self.result = CollectResult(plan=plan.identity(), counts=plan.counts())
+        self._settings_doc = rig.settings.model_dump(mode="json", exclude={"api"})
+        self._calib_doc = calib.to_dict()
+        self._last_dig: float | None = None
+        self._expected = 0
+        from drivers.sim.obstacles import shape_of
+
+        self._radius_cm = shape_of(plan.config.obstacle).radius_cm
+
+    # --- running -------------------------------------------------------------------
+
+    async def run(self, limit: int | None = None) -> CollectResult:
+        """Run every entry not completed yet (at most ``limit`` trials); returns the result.
+        Raises :class:`CollectError` when a trial ends in a fault."""
+        done = completed_entries(self.store, self.plan)
+        todo = [e for e in self.plan.entries if e.index not in done]
+        self.result.skipped = sorted(done)
+        if self.progress is not None:
+            self.progress.skip(len(self.plan.entries) - len(todo))
+        if done:
+            logger.info(
+                "plan %s: %d of %d trials already completed; %d to run",
+                self.plan.digest[:12],
+                len(done),
+                len(self.plan.entries),
+                len(todo),
+            )
+        if limit is not None:
+            todo = todo[:limit]
+        t0 = time.monotonic()
+        try:
+            for entry in todo:
+                if self.progress is not None:
+                    self.progress.trial_started(entry.index + 1)
+                await self._trial(entry)
+        except _Declined:
+            raise CollectError(
+                "collection stopped by the technician; run the same command again to resume"
+            ) from None
+        finally:
+            self.result.wall_s += time.monotonic() - t0
+        return self.result
+
+    async def _trial(self, entry: PlanEntry) -> None:
+        from grainctl.store import TrialStatus
+
+        config = {
+            "collect": {
+                "plan": self.plan.identity(),
+                "entry": entry.to_json(),
+                "options": dataclasses.asdict(self.options),
+                "speedup": 1.0 / self.scale,
+            },
+            "settings": self._settings_doc,
+            "calibration": self._calib_doc,
+        }
+        trial = await _durably(
+            self.store.create_trial,
+            "collect",
+            entry.group,
+            task=f"plan {self.plan.digest[:12]} entry {entry.index}",
+            config=config,
+            targets=[],
+            seed=entry.world_seed,
+            status=TrialStatus.PENDING,
+        )
+        self.result.trial_ids.append(trial.id)
+        try:
+            await self._reset(trial, entry)
+            trial = await _durably(self.store.set_status, trial.id, TrialStatus.RUNNING)
+            await self._steps(trial, entry)
+            if self.ask:
+                await self._move(self.options.reset_position_mm)
+            await _durably(self.store.set_status, trial.id, TrialStatus.COMPLETED, success=True)
+            self.result.completed.append(trial.id)
+        except DeviceFault as fault:
+            await self.rig.emergency_stop()
+            await self._end(trial.id, TrialStatus.FAULT, f"{type(fault).__name__}: {fault}")
+            raise CollectError(
+                f"collection stopped: trial {trial.id} (plan entry {entry.index}) ended in a "
+                f"fault: {fault}; everything was stopped. Fix the cause and run the same "
+                "command again to resume."
+            ) from fault
+        except (asyncio.CancelledError, KeyboardInterrupt):
+            await self.rig.stop()
+            await self._end(trial.id, TrialStatus.ABORTED, "stopped by the operator")
+            raise
+        except _Declined:
+            await self._end(trial.id, TrialStatus.ABORTED, "the technician stopped the collection")
+            raise
+        except BaseException as exc:
+            await self.rig.stop()
+            await self._end(trial.id, TrialStatus.ABORTED, f"{type(exc).__name__}: {exc}")
+            raise
+
+    async def _end(self, trial_id: int, status: str, reason: str) -> None:
+        try:
+            await _durably(self.store.set_status, trial_id, status, reason=reason)
+        except GrainctlError as err:
+            logger.error("trial %d: cannot record %s (%s): %s", trial_id, status, reason, err)
+        logger.warning("trial %d %s: %s", trial_id, status, reason)
+
+    async def _reset(self, trial: TrialRecord, entry: PlanEntry) -> None:
+        from grainctl.store import TrialStatus
+
+        t = time.monotonic()
+        if self.ask:
+            await _durably(self.store.set_status, trial.id, TrialStatus.AWAITING_RESET)
+            assert self.confirm_reset is not None
+            go = await self.confirm_reset(entry.index, entry)
+            if go is False:
+                raise _Declined()
+            self._check()
+        if self.sim:
+            await asyncio.to_thread(self._reset_world, entry)
+        self._phase("reset", t)
+
+    def _reset_world(self, entry: PlanEntry) -> None:
+        assert self.rig.sim is not None
+        world = self.rig.sim.world
+        with world.lock:
+            world.inner.reset(entry.world_seed, obstacles=list(entry.obstacles))  # type: ignore[attr-defined]
+
+    async def _steps(self, trial: TrialRecord, entry: PlanEntry) -> None:
+        assert self.rig.gantry is not None
+        leg = self.rig.leg()
+        park = self.options.park_mm
+        k = len(entry.obstacles)
+        self._expected = k
+        self._last_dig = None
+        view: _View | None = None
+        for action in entry.actions:
+            started = time.time()
+            dig_at = self.plan.location_mm(action)
+            look_at = park if park is not None else dig_at
+            if view is None or (
+                math.dist(view.at_mm, look_at) > _AT_MM and not self._keep_aside(view, look_at)
+            ):
+                await self._move(look_at)
+                view = await self._look(view, look_at, expected=k)
+            before = view
+            await self._move(dig_at)
+            await self._pace()
+            self._check()
+            t_dig = time.monotonic()
+            self._last_dig = t_dig
+            await leg.excavate(self.plan.config.direction)
+            self._phase("dig", t_dig)
+            # a frame taken aside before the dig is taken from there again after it
+            after_at = look_at if park is not None else before.at_mm
+            await self._move(after_at)
+            await self._sleep_until(time.monotonic() + self.options.settle_s * self.scale)
+            view = await self._look(before, after_at)
+            await self._record(
+                trial,
+                before,
+                action=action,
+                dig_at=dig_at,
+                after=view,
+                started=started,
+            )
+            if self.progress is not None:
+                self.progress.step_done()
+        assert view is not None
+        await self._record(trial, view, action=None, dig_at=None, after=None, started=time.time())
+
+    async def _look(
+        self, prev: _View | None, at_mm: tuple[float, float], expected: int | None = None
+    ) -> _View:
+        """A frame of the scene as it is now, observed with the gantry at ``at_mm``; when
+        the gantry hides (or is about to hide) an obstacle there, it first moves aside."""
+        view = await self._observe(prev, at_mm, expected)
+        if self.options.park_mm is not None or not self.options.aside:
+            return view
+        tracked = [(o.u_cm, o.v_cm) for o in view.obs.obstacles]
+        if len(self._seen(view)) >= self._expected and self._clear(at_mm, tracked):
+            return view
+        to = self._aside(at_mm, tracked)
+        if to is None:
+            return view
+        self.result.asides += 1
+        await self._move(to)
+        return await self._observe(prev, to, expected)
+
+    def _keep_aside(self, view: _View, look_at: tuple[float, float]) -> bool:
+        """Whether the frame just taken aside serves as the next one too (the gantry
+        would hide an obstacle at ``look_at``)."""
+        if self.options.park_mm is not None or not self.options.aside:
+            return False
+        tracked = [(o.u_cm, o.v_cm) for o in view.obs.obstacles]
+        return len(self._seen(view)) >= self._expected and not self._clear(look_at, tracked)
+
+    def _clear(self, at_mm: tuple[float, float], obstacles: Sequence[tuple[float, float]]) -> bool:
+        reach = self._radius_cm + self.options.aside_clearance_cm
+        return footprint_clear(self.calib.config, at_mm, obstacles, reach)
+
+    def _aside(
+        self, at_mm: tuple[float, float], obstacles: Sequence[tuple[float, float]]
+    ) -> tuple[float, float] | None:
+        assert self.rig.gantry is not None
+        reach = self._radius_cm + self.options.aside_clearance_cm
+        to = aside_mm(
+            self.calib.config, at_mm, obstacles, reach, self.rig.gantry.config.soft_limit_x_mm
+        )
+        if to is None and math.dist(at_mm, HOME_MM) > _AT_MM:
+            return HOME_MM
+        return to
+
+    async def _observe(
+        self, prev: _View | None, at_mm: tuple[float, float], expected: int | None
+    ) -> _View:
+        from grainctl.perception import observe
+
+        frame, truth = await self._fresh_frame()
+        t = time.monotonic()
+        # off the event loop: the drivers' keep-alive traffic (the legs' watchdog feed)
+        # must not wait behind image processing
+        obs = await asyncio.to_thread(
+            observe,
+            frame,
+            self.calib,
+            prev.obs if prev is not None else None,
+            gantry_mm=at_mm,
+            expected=expected if prev is None else None,
+        )
+        self._phase("observe", t)
+        return _View(frame, obs, truth, at_mm)
+
+    async def _fresh_frame(self) -> tuple[DepthFrame, list[Any] | None]:
+        assert self.rig.camera is not None
+        t = time.monotonic()
+        truth: list[Any] | None = None
+        if self.rig.sim is not None:
+            # The world settles any avalanche still running when asked for its poses; a
+            # frame numbered two past the last one sent was rendered after that.
+            truth, sent = await asyncio.to_thread(self._truth_and_frame_count)
+            while True:
+                frame = await self._next_frame()
+                if frame.frame_number >= sent + 2:
+                    break
+        else:
+            ready = time.monotonic() + self.options.frame_latency_s
+            while True:
+                frame = await self._next_frame()
+                if frame.received_monotonic >= ready:
+                    break
+        self._phase("frame", t)
+        return frame, truth
+
+    def _truth_and_frame_count(self) -> tuple[list[Any], int]:
+        assert self.rig.sim is not None and self.rig.sim.camera is not None
+        world = self.rig.sim.world
+        with world.lock:
+            poses = list(world.inner.obstacle_poses())  # type: ignore[attr-defined]
+            return poses, int(self.rig.sim.camera.frames_sent)
+
+    async def _next_frame(self) -> DepthFrame:
+        assert self.rig.camera is not None
+        self._check()
+        return await self.rig.camera.next_frame()
+
+    def _check(self) -> None:
+        """Raise the first fault any device latched, even one no command has met yet."""
+        self.faults.check()
+        for device in (self.rig.gantry, self.rig.legs, self.rig.camera):
+            fault = getattr(device, "fault", None) if device is not None else None
+            if fault is not None:
+                raise fault
+
+    async def _move(self, target: tuple[float, float]) -> None:
+        gantry = self.rig.gantry
+        assert gantry is not None
+        self._check()
+        if math.dist(gantry.position_mm, target) <= _AT_MM:
+            return
+        t = time.monotonic()
+        await gantry.move_to(*target)
+        await gantry.wait_idle()
+        self._phase("move", t)
+
+    async def _pace(self) -> None:
+        if self._last_dig is not None:
+            await self._sleep_until(self._last_dig + self.options.interval_s * self.scale)
+
+    async def _sleep_until(self, deadline: float) -> None:
+        t = time.monotonic()
+        remaining = deadline - t
+        self._check()
+        if remaining > 0:
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self.faults.event.wait(), remaining)
+            self._check()
+        self._phase("wait", t)
+
+    async def _record(
+        self,
+        trial: TrialRecord,
+        before: _View,
+        *,
+        action: int | None,
+        dig_at: tuple[float, float] | None,
+        after: _View | None,
+        started: float,
+    ) -> None:
+        t = time.monotonic()
+        seen_before = self._seen(before)
+        seen_after = self._seen(after) if after is not None else []
+        truth: dict[str, Any] | None = None
+        if before.truth is not None:
+            truth = {"before": before.truth}
+            if after is not None:
+                truth["after"] = after.truth
+        for v in (before, after) if after is not None else (before,):
+            self._score(v)
+        step = await _durably(
+            self.store.add_step,
+            trial.id,
+            before.frame,
+            action_index=action,
+            action_pos_mm=dig_at,
+            obstacles_before=seen_before,
+            obstacles_after=seen_after,
+            ground_truth=truth,
+            started_at=started,
+            ended_at=time.time(),
+        )
+        self._phase("record", t)
+        if action is not None:
+            self.result.steps += 1
+        if self.on_step is not None:
+            self.on_step(trial, step)
+
+    def _seen(self, view: _View) -> list[tuple[int, float, float]]:
+        """Obstacles detected in this frame (tracks held from earlier frames left out)."""
+        return [(o.id, o.u_cm, o.v_cm) for o in view.obs.obstacles if o.missed == 0]
+
+    def _score(self, view: _View) -> None:
+        seen = self._seen(view)
+        if len(seen) < self._expected:
+            self.result.undetected += 1
+        if view.truth is None or not seen or not view.truth:
+            return
+        import numpy as np
+
+        from grainctl.perception import assign
+
+        truth = [(float(p.u_cm), float(p.v_cm)) for p in view.truth]
+        d = np.hypot(
+            np.array([a for a, _ in truth])[:, None] - np.array([s[1] for s in seen])[None, :],
+            np.array([b for _, b in truth])[:, None] - np.array([s[2] for s in seen])[None, :],
+        )
+        self.result.error_cm.extend(float(d[i, j]) for i, j in assign(d))
+
+    def _phase(self, name: str, since: float) -> None:
+        ph = self.result.phase_s
+        ph[name] = ph.get(name, 0.0) + (time.monotonic() - since)
+
+
+async def _durably(fn: Callable[..., _T], *args: Any, **kwargs: Any) -> _T:
+    """Run a store write in a worker thread; if the caller is cancelled meanwhile, the
+    write still completes (or fails) before the cancellation goes on."""
+    write = asyncio.ensure_future(asyncio.to_thread(fn, *args, **kwargs))
+    try:
+        return await asyncio.shield(write)
+    except asyncio.CancelledError:
+        with contextlib.suppress(Exception):
+            await write
+        raise
+
+
+class _Declined(Exception):
+    """The technician declined a reset: the collection stops."""
+
+
+# --- the whole command -----------------------------------------------------------------
+
+
+async def prompt_line(message: str, stream: IO[str] | None = None) -> str:
+    """Print ``message`` and read one line from stdin without blocking the event loop
+    (and so that Ctrl-C can interrupt it). EOF reads as ``""``."""
+    out = stream if stream is not None else sys.stderr
+    out.write(message)
+    out.flush()
+    loop = asyncio.get_running_loop()
+    try:
+        fd = sys.stdin.fileno()
+    except (AttributeError, OSError, ValueError):
+        return ""
+    buf = bytearray()
+    done: asyncio.Future[str] = loop.create_future()
+
+    def readable() -> None:
+        try:
+            chunk = os.read(fd, 4096)
+        except BlockingIOError:
+            return
+        except OSError:
+            chunk = b""
+        buf.extend(chunk)
+        if (not chunk or b"\n" in buf) and not done.done():
+            done.set_result(buf.split(b"\n", 1)[0].decode("utf-8", "replace").strip())
+
+    try:
+        loop.add_reader(fd, readable)
+    except (PermissionError, OSError, ValueError):
+        return (await asyncio.to_thread(sys.stdin.readline)).strip()
+    try:
+        return await done
+    finally:
+        loop.remove_reader(fd)
+
+
+async def stdin_confirm_reset(index: int, entry: PlanEntry, plan: Plan | None = None) -> bool:
+    """The CLI's technician dialogue for one reset: describe it, wait for Enter."""
+    where = ", ".join(f"{k} at u = {u:.1f} cm, v = {v:.1f} cm" for k, u, v in entry.obstacles)
+    line = await prompt_line(
+        f"\nTrial {index + 1} ({entry.group}): smooth the slope (18 deg), place {where} "
+        f"(v downhill from the top edge, u from the left edge).\n"
+        "Press Enter when done, or type q and Enter to stop: "
+    )
+    return line.lower() not in ("q", "quit", "stop")
+
+
+def sim_settings(settings: Settings, speedup: float | None = None) -> Settings:
+    """The collection's settings for the simulated rig (others are returned as given):
+    time runs ``speedup`` (default :data:`COLLECT_SIM_SPEEDUP`) times faster, and a legs'
+    encoder deadline left at the driver's default is relaxed to
+    :data:`COLLECT_SIM_ENCODER_TIMEOUT_S`: the emulated ODrive computes each dig of the
+    simulated slope in its own thread, which on a busy machine can pause its encoder
+    stream past 0.1 s and fail a trial that no real ODrive would."""
+    if settings.rig.backend != "sim":
+        return settings
+    x = COLLECT_SIM_SPEEDUP if speedup is None else float(speedup)
+    update: dict[str, Any] = {"sim": dataclasses.replace(settings.sim, speedup=x)}
+    from drivers.odrive import OdriveConfig
+
+    if settings.legs.encoder_timeout_s == OdriveConfig().encoder_timeout_s:
+        update["legs"] = dataclasses.replace(
+            settings.legs, encoder_timeout_s=COLLECT_SIM_ENCODER_TIMEOUT_S
+        )
+    return settings.model_copy(update=update)
+
+
+async def calibration_frame(rig: Rig, *, ask: bool = True) -> DepthFrame:
+    """A frame of the empty slope with the gantry home: on the simulator the world is
+    reset without obstacles; on hardware the technician is asked to clear the slope."""
+    assert rig.gantry is not None and rig.camera is not None
+    if math.dist(rig.gantry.position_mm, HOME_MM) > _AT_MM:
+        await rig.gantry.move_to(*HOME_MM)
+        await rig.gantry.wait_idle()
+    if rig.sim is not None:
+        world = rig.sim.world
+        seed = rig.settings.sim.seed
+
+        def reset_empty() -> int:
+            with world.lock:
+                world.inner.reset(seed, obstacles=[])  # type: ignore[attr-defined]
+                world.inner.obstacle_poses()  # type: ignore[attr-defined]
+                assert rig.sim is not None and rig.sim.camera is not None
+                return int(rig.sim.camera.frames_sent)
+
+        sent = await asyncio.to_thread(reset_empty)
+        while True:
+            frame = await rig.camera.next_frame()
+            if frame.frame_number >= sent + 2:
+                return frame
+    if ask:
+        line = await prompt_line(
+            "\nCalibration: smooth the slope, take every obstacle out of the tank, and "
+            "press Enter (q to stop): "
+        )
+        if line.lower() in ("q", "quit", "stop"):
+            raise CollectError("calibration cancelled by the technician")
+    ready = time.monotonic() + 0.1
+    while True:
+        frame = await rig.camera.next_frame()
+        if frame.received_monotonic >= ready:
+            return frame
+
+
+async def collect(
+    settings: Settings,
+    plan_config: PlanConfig,
+    out: Path,
+    *,
+    options: CollectOptions | None = None,
+    export: Path | None = None,
+    calibration: Path | None = None,
+    confirm_reset: ConfirmReset | None = None,
+    progress: Progress | None = None,
+    on_step: StepHook | None = None,
+    limit: int | None = None,
+) -> CollectResult:
+    """Open the store and the rig, calibrate, run the plan, export: the whole command.
+
+    ``settings`` are used as given (see :func:`sim_settings` for the collection's
+    simulator defaults). Returns the result; raises :class:`CollectError` on a fault.
+    """
+    from grainctl.collect_plan import build_plan
+    from grainctl.perception import Calibration, calibrate
+    from grainctl.rig import Rig
+    from grainctl.store import ExportConfig, TrialStatus, TrialStore, export_release
+    from grainctl.store.export import LABEL_CSV
+
+    plan = build_plan(plan_config, settings.perception)
+    if export is not None and (export / LABEL_CSV).exists():
+        raise CollectError(f"{export / LABEL_CSV} exists; export to a new folder")
+    calib: Calibration | None = Calibration.read(calibration) if calibration else None
+    with TrialStore(out) as store:
+        done = completed_entries(store, plan)
+        result: CollectResult
+        if len(done) == len(plan.entries) and (export is None or calib is not None):
+            logger.info("plan %s: every trial already completed", plan.digest[:12])
+            result = CollectResult(plan=plan.identity(), counts=plan.counts(), skipped=sorted(done))
+            if progress is not None:
+                progress.skip(len(done))
+        else:
+            faults = FaultLatch()
+            async with Rig(settings, on_fault=faults) as rig:
+                if calib is None:
+                    frame = await calibration_frame(rig)
+                    calib = await asyncio.to_thread(calibrate, frame, settings.perception)
+                ask = confirm_reset
+                asks = (options or CollectOptions()).confirm_resets
+                if ask is None and (rig.sim is None if asks is None else asks):
+
+                    async def ask(index: int, entry: PlanEntry) -> bool:
+                        return await stdin_confirm_reset(index, entry, plan)
+
+                collector = Collector(
+                    rig,
+                    store,
+                    plan,
+                    calib,
+                    options,
+                    confirm_reset=ask,
+                    progress=progress,
+                    on_step=on_step,
+                    faults=faults,
+                )
+                try:
+                    result = await collector.run(limit=limit)
+                finally:
+                    if progress is not None:
+                        progress.close()
+        if export is not None:
+            assert calib is not None
+            ids = sorted(completed_entries(store, plan).values())
+            rep = export_release(
+                store,
+                export,
+                ids,
+                config=ExportConfig(
+                    near_mm=calib.config.near_mm,
+                    far_mm=calib.config.far_mm,
+                    crop=calib.config.crop,
+                ),
+                to_release=calib.to_release,
+            )
+            result.export = {
+                "out_dir": rep.out_dir,
+                "trials": len(rep.trials),
+                "rows": rep.n_rows,
+                "skipped": len(rep.skipped),
+                "warnings": len(rep.warnings),
+            }
+        n_live = store.count_trials(TrialStatus.RUNNING)
+        if n_live:
+            logger.warning("%d trials still running in the store", n_live)
+    return result
+
+
+async def calibrate_rig(settings: Settings, out: Path) -> Calibration:
+    """``grainctl calibrate``: one frame of the empty slope -> calibration.json + .png."""
+    from grainctl.perception import calibrate_command
+    from grainctl.rig import Rig
+
+    async with Rig(settings) as rig:
+        if rig.gantry is None:
+            raise CollectError("calibrate needs the gantry rig (rig.mode = 'gantry')")
+        frame = await calibration_frame(rig)
+    return await asyncio.to_thread(calibrate_command, frame, settings.perception, out)
+
+
+# --- CLI -------------------------------------------------------------------------------
+
+
+def _xy(text: str) -> tuple[float, float]:
+    try:
+        x, y = (float(p) for p in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected X,Y in mm, got {text!r}") from None
+    return (x, y)
+
+
+def _load(args: argparse.Namespace) -> tuple[Settings, Path]:
+    from grainctl.config import DEFAULT_CONFIG, load_settings
+
+    settings = load_settings(args.config)
+    base = (args.config or DEFAULT_CONFIG).resolve().parent
+    return settings, base
+
+
+def _run_main(coro: Awaitable[Any]) -> Any:
+    """``asyncio.run`` where SIGTERM cancels like Ctrl-C does."""
+
+    async def main() -> Any:
+        loop = asyncio.get_running_loop()
+        task = asyncio.current_task()
+        assert task is not None
+        with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+            loop.add_signal_handler(signal.SIGTERM, task.cancel)
+        try:
+            return await coro
+        finally:
+            with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+                loop.remove_signal_handler(signal.SIGTERM)
+
+    return asyncio.run(main())
+
+
+def _cmd_collect(args: argparse.Namespace) -> int:
+    from grainctl.collect_plan import PlanConfig
+
+    settings, base = _load(args)
+    settings = sim_settings(settings, args.speedup)
+    if args.speedup is not None and settings.rig.backend != "sim":
+        raise CollectError("--speedup applies to the simulated rig only")
+    try:
+        plan_config = PlanConfig(
+            trials=args.trials,
+            steps=args.steps,
+            seed=args.seed,
+            obstacle=args.obstacle,
+            obstacles=args.obstacles,
+        )
+        options = CollectOptions(interval_s=args.interval, settle_s=args.settle, park_mm=args.park)
+    except ValueError as err:
+        raise CollectError(f"collect: {err}") from None
+    out = args.out if args.out is not None else settings.data_dir(base)
+    progress = None if args.no_progress else Progress(plan_config.trials, plan_config.steps)
+    if not getattr(args, "verbose", False):
+        # a line per trial transition and per excavation would bury the progress bar
+        for name in ("grainctl.store", "drivers.odrive"):
+            logging.getLogger(name).setLevel(logging.WARNING)
+    try:
+        result = _run_main(
+            collect(
+                settings,
+                plan_config,
+                Path(out),
+                options=options,
+                export=args.export,
+                calibration=args.calibration,
+                progress=progress,
+            )
+        )
+    except (KeyboardInterrupt, asyncio.CancelledError):
+        print(
+            "grainctl: collection stopped; the trial under way was recorded aborted. "
+            "Run the same command again to resume.",
+            file=sys.stderr,
+        )
+        return 130
+    print(json.dumps(result.summary(), indent=2, sort_keys=True))
+    return 0
+
+
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    settings, base = _load(args)
+    out = args.out if args.out is not None else settings.data_dir(base)
+    calib = _run_main(calibrate_rig(sim_settings(settings, None), Path(out)))
+    print(
+        json.dumps(
+            {
+                "out_dir": str(out),
+                "distance_mm": round(calib.distance_mm, 2),
+                "tilt_deg": round(calib.tilt_deg, 3),
+                "fit_rms_mm": round(calib.fit_rms_mm, 3),
+                "inlier_fraction": round(calib.inlier_fraction, 4),
+            },
+            indent=2,
+        )
+    )
+    return 0
+
+
+def register(subparsers: Any) -> None:
+    """Add ``collect`` and ``calibrate`` to the ``grainctl`` parser."""
+    p = subparsers.add_parser(
+        "collect",
+        help="run the paper's data-collection protocol (resumable)",
+        description="Run the paper's data-collection protocol (100 trials x 10 excavations "
+        "by default) on the configured rig into the trial store; run it again with the same "
+        "options to resume.",
+    )
+    p.add_argument("--config", type=Path, default=None, help="TOML config (default: config.toml)")
+    p.add_argument("--trials", type=int, default=100, help="trials in the plan (default 100)")
+    p.add_argument("--steps", type=int, default=10, help="excavations per trial (default 10)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the plan (default 0)")
+    p.add_argument("--out", type=Path, default=None, help="trial store (default: the data dir)")
+    p.add_argument(
+        "--speedup",
+        type=float,
+        default=None,
+        help=f"simulated rig only: time speedup (default {COLLECT_SIM_SPEEDUP:g})",
+    )
+    p.add_argument("--export", type=Path, default=None, help="write the release format here")
+    p.add_argument(
+        "--calibration", type=Path, default=None, help="calibration.json from grainctl calibrate"
+    )
+    p.add_argument(
+        "--park",
+        type=_xy,
+        default=None,
+        metavar="X,Y",
+        help="take frames with the gantry parked here (mm; e.g. 0,0) instead of over the dig",
+    )
+    p.add_argument(
+        "--interval",
+        type=float,
+        default=PAPER_INTERVAL_S,
+        help=f"s between excavations (default {PAPER_INTERVAL_S:g}, the paper's)",
+    )
+    p.add_argument("--settle", type=float, default=2.0, help="s to settle before a frame")
+    p.add_argument("--obstacle", default="hemisphere", help="obstacle kind (default hemisphere)")
+    p.add_argument("--obstacles", type=int, default=1, help="obstacles per trial (default 1)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_collect)
+
+    p = subparsers.add_parser("calibrate", help="calibrate the camera on the empty slope")
+    p.add_argument("--config", type=Path, default=None, help="TOML config (default: config.toml)")
+    p.add_argument("--out", type=Path, default=None, help="folder (default: the data dir)")
+    p.set_defaults(func=_cmd_calibrate)
+
+
+# --- benchmark -------------------------------------------------------------------------
+
+
+def measure_collect_steps_per_s(quick: bool = False) -> dict[str, Any]:
+    """The collection on the simulated rig, full stack (emulators, drivers, perception,
+    store with fsyncs), into a temporary store. ``collect_steps_per_s`` counts
+    excavations over the whole wall time (rig start and calibration included)."""
+    from grainctl.collect_plan import PlanConfig
+    from grainctl.config import load_settings
+
+    settings = sim_settings(load_settings(), None)
+    trials, steps = (2, 5) if quick else (6, 10)
+    with tempfile.TemporaryDirectory(prefix="grainctl-collect-") as tmp:
+        t0 = time.monotonic()
+        result = asyncio.run(
+            collect(settings, PlanConfig(trials=trials, steps=steps, seed=1), Path(tmp) / "store")
+        )
+        wall = time.monotonic() - t0
+    s = result.summary()
+    return {
+        "collect_steps_per_s": result.steps / wall,
+        "collect_steps_per_s_in_trials": s["steps_per_s"],
+        "collect_steps": result.steps,
+        "collect_wall_s": wall,
+        "collect_speedup": settings.sim.speedup,
+        "collect_phase_ms_per_step": {
+            k: 1000.0 * v / max(result.steps, 1) for k, v in sorted(result.phase_s.items())
+        },
+        "collect_obstacle_error_cm_median": s["obstacle_error_cm_median"],
+        "collect_obstacle_error_cm_max": s["obstacle_error_cm_max"],
+    }
+
+
+def _main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="grainctl")
+    register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr)
+    try:
+        return int(args.func(args))
+    except GrainctlError as err:
+        print(f"grainctl: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(_main())
