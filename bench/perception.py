@@ -22,7 +22,8 @@
   ``id_lost_gantry_in_view``: the same trials with the frame taken while the gantry
   stays at the excavation (its arm hides what lies under it). ``id_error_cm_median`` /
   ``_max``: the tracked centres' error over the parked trials' steps.
-- ``collect_steps_per_s``: None here (measured on the full stack elsewhere).
+- ``collect_steps_per_s``: a short collection through the drivers on the simulated rig,
+  recorder on (:func:`grainctl.collect.measure_collect_steps_per_s`), with its phases.
 
 ``python -m bench.perception --json [--quick]`` prints the dict.
 """
@@ -44,6 +45,7 @@ import numpy as np
 
 from drivers.sim.granular import GranularWorld
 from drivers.sim.obstacles import KINDS, shape_of
+from grainctl.collect import measure_collect_steps_per_s
 from grainctl.perception.calibration import Calibration, calibrate
 from grainctl.perception.config import PerceptionConfig
 from grainctl.perception.observe import Grid, Observation, gantry_mask, observe
@@ -291,7 +293,7 @@ def run(quick: bool = False) -> dict[str, Any]:
         "calibration_distance_mm": calib.distance_mm,
         "calibration_tilt_deg": calib.tilt_deg,
         "grid_agreement_px": calib.grid_agreement_px(),
-        "collect_steps_per_s": None,
+        **measure_collect_steps_per_s(quick),
         "quick": quick,
     }
 
