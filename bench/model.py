@@ -9,8 +9,9 @@
   GEMMs and the decision's own GEMM shapes, with the same threads;
 - ``decision_efficiency``: ``paper_gflop_per_decision / time / matmul_peak_gflops``;
 - ``bf16_vs_fp32_max_diff_cm``: largest difference of a predicted centre, bf16 vs fp32,
-  over the decision inputs, for both presets (real release frames when present;
-  the small preset uses ``models/grain-release-small.pt`` when present);
+  over the decision inputs, for both presets (a release frame when present; the
+  trained ``models/grain-release-small.pt`` and ``runs/grain-release-paper.pt`` when
+  present, else random weights);
 - ``train_samples_per_s_paper`` / ``train_samples_per_s_small``: training throughput
   (bf16 autocast where supported, AdamW, L1).
 """
@@ -36,6 +37,7 @@ from grainctl.representations import ActionGrid, Preprocessing, action_images, t
 ROOT = Path(__file__).resolve().parents[1]
 RELEASE = ROOT.parent / "shared" / "data" / "grain-release"
 SMALL_CKPT = ROOT / "models" / "grain-release-small.pt"
+PAPER_CKPT = ROOT / "runs" / "grain-release-paper.pt"
 
 
 def vit_gflop(cfg: ViTConfig, batch: int) -> float:
@@ -132,6 +134,19 @@ def _train_rate(name: str, batch: int, steps: int) -> float:
     return batch / (statistics.median(ms) / 1000.0)
 
 
+def _paper_model() -> tuple[nn.Module, str]:
+    """The release-trained paper model when present (``runs/grain-release-paper.pt``),
+    else a random one whose head spreads its outputs so that bf16 differences show."""
+    if PAPER_CKPT.is_file():
+        from grainctl.model.checkpoint import load_model
+
+        return load_model(PAPER_CKPT)[0], str(PAPER_CKPT)
+    torch.manual_seed(0)
+    model = build_model(preset("paper"))
+    nn.init.normal_(model.head.fc2.weight, std=0.02)  # type: ignore[union-attr,arg-type]
+    return model, "random"
+
+
 def _small_model() -> nn.Module:
     if SMALL_CKPT.is_file():
         from grainctl.model.checkpoint import load_model
@@ -149,12 +164,9 @@ def run(quick: bool = False) -> dict[str, Any]:
     n_cand = inputs[0].shape[0] * inputs[2].shape[0]
     result: dict[str, Any] = {"threads": torch.get_num_threads(), "candidates": n_cand}
 
-    torch.manual_seed(0)
-    paper_cfg = preset("paper")
+    paper, paper_weights = _paper_model()
+    paper_cfg = paper.cfg
     assert isinstance(paper_cfg, ViTConfig)
-    paper = build_model(paper_cfg)
-    # Random trunk; a head with spread so that bf16 differences show in the outputs.
-    nn.init.normal_(paper.head.fc2.weight, std=0.02)  # type: ignore[union-attr,arg-type]
     diff_paper = _bf16_diff(paper, inputs)
     paper_ms = _time(lambda: decide(paper, *inputs), reps)
     gflop = vit_gflop(paper_cfg, n_cand)
@@ -185,6 +197,7 @@ def run(quick: bool = False) -> dict[str, Any]:
             "bf16_vs_fp32_max_diff_cm_paper": diff_paper,
             "bf16_vs_fp32_max_diff_cm_small": diff_small,
             "small_checkpoint": str(SMALL_CKPT) if SMALL_CKPT.is_file() else None,
+            "paper_weights": paper_weights,
             "train_samples_per_s_paper": _train_rate("paper", 8, 2 if quick else 4),
             "train_samples_per_s_small": _train_rate("small", 32, 3 if quick else 8),
         }

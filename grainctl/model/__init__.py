@@ -28,8 +28,10 @@ PRESETS: dict[str, ModelConfig] = {
         in_channels=6, action_input="vector", target="displacement", out_scale_cm=4.0
     ),
     # The CPU model, chosen on held-out release trials (see the project README).
-    "small": CNNConfig(),
-    "small-absolute": CNNConfig(target="absolute", pos_channel=False, out_scale_cm=40.0),
+    "small": CNNConfig(action_stage=3),
+    "small-absolute": CNNConfig(
+        action_stage=3, target="absolute", pos_channel=False, out_scale_cm=40.0
+    ),
     "small-vector": CNNConfig(in_channels=6, action_input="vector"),
     # A small ViT for comparison with the small CNN.
     "small-vit": ViTConfig(
@@ -45,8 +47,22 @@ PRESETS: dict[str, ModelConfig] = {
 
 # Training defaults per architecture family: the paper's settings for the paper presets.
 TRAIN_DEFAULTS: dict[str, dict[str, Any]] = {
-    "paper": {"lr": 5e-6, "weight_decay": 1e-3, "schedule": "constant", "batch_size": 32},
-    "small": {"lr": 2e-3, "weight_decay": 1e-2, "schedule": "onecycle", "batch_size": 32},
+    # The release code trains with batch 1; 8 keeps the CPU busy with the same lr.
+    "paper": {
+        "lr": 5e-6,
+        "weight_decay": 1e-3,
+        "schedule": "constant",
+        "batch_size": 8,
+        "epochs": 30,
+    },
+    # Chosen by 5-fold cross-validation by trial on the release.
+    "small": {
+        "lr": 1e-3,
+        "weight_decay": 1e-2,
+        "schedule": "onecycle",
+        "batch_size": 32,
+        "epochs": 30,
+    },
 }
 
 

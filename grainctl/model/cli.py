@@ -137,7 +137,7 @@ def register(subparsers: Any) -> None:
         default=Path("models/model.pt"),
         help="best checkpoint path (the resumable one is <out>.last.pt)",
     )
-    p.add_argument("--epochs", type=int, default=60)
+    p.add_argument("--epochs", type=int, default=None, help="default: the preset's (30)")
     p.add_argument("--batch-size", type=int, default=None, help="default: the preset's")
     p.add_argument("--lr", type=float, default=None, help="default: the preset's (paper: 5e-6)")
     p.add_argument(

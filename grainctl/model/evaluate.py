@@ -152,17 +152,21 @@ def plot_predictions(
         pos = dataset.pos_cm[i : i + 1].repeat(n_cols, 1)  # (5, 2)
         pred = model(images.to(device), pos.to(device), axy.to(device)).float().cpu().numpy()
         half = grid.side / 2 * scale
+        sx, sy = preprocessing.cm_to_model_px(dataset.pos_cm[i].numpy()) * scale
+        start = (round(sx), round(sy))
+        cv2.drawMarker(img, start, (255, 255, 255), cv2.MARKER_CROSS, 10, 2)
         for c, a in enumerate(idx):
             cx, cy = grid.center(a)
             p0 = (round(cx * scale - half), round(cy * scale - half))
             p1 = (round(cx * scale + half), round(cy * scale + half))
             cv2.rectangle(img, p0, p1, _COLOURS[c], 1)
             px, py = preprocessing.cm_to_model_px(pred[c]) * scale
-            cv2.circle(img, (round(px), round(py)), 4, _COLOURS[c], -1)
+            end = (round(px), round(py))
+            cv2.line(img, start, end, _COLOURS[c], 1)
+            cv2.circle(img, end, 5, (0, 0, 0), -1)
+            cv2.circle(img, end, 4, _COLOURS[c], -1)
         tx, ty = preprocessing.cm_to_model_px(dataset.target_cm[i].numpy()) * scale
         cv2.circle(img, (round(tx), round(ty)), radius, _COLOURS[int(actions[i]) % n_cols], 2)
-        sx, sy = preprocessing.cm_to_model_px(dataset.pos_cm[i].numpy()) * scale
-        cv2.drawMarker(img, (round(sx), round(sy)), (255, 255, 255), cv2.MARKER_CROSS, 12, 2)
         label = f"{dataset.trials[i]} step {dataset.steps[i]} action {int(actions[i])}"
         cv2.putText(img, label, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1)
         panels.append(img)

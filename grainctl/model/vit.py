@@ -184,15 +184,29 @@ class ViTDynamics(nn.Module):
 
     def features(self, images: torch.Tensor) -> torch.Tensor:
         """``(B, C_in, H, W)`` -> CLS features ``(B, width)``."""
-        x = images[:, : self.cfg.in_channels]  # (B, 7 or 6, H, W)
-        x = self.patch(x.to(self.patch.weight.dtype))  # (B, C, H/P, W/P)
-        x = x.flatten(2).transpose(1, 2)  # (B, N, C)
+        x = images[:, : self.cfg.in_channels].to(self.patch.weight.dtype)  # (B, 7 or 6, H, W)
+        if _fusable(x, self):
+            x = self._patchify_gemm(x)  # (B, N, C)
+        else:
+            x = self.patch(x)  # (B, C, H/P, W/P)
+            x = x.flatten(2).transpose(1, 2)  # (B, N, C)
         cls = self.cls.expand(x.shape[0], -1, -1)  # (B, 1, C)
         x = torch.cat([cls, x], dim=1) + self.pos_embed  # (B, 1 + N, C)
         x = self.drop(x)
         for block in self.blocks:
             x = block(x)  # (B, 1 + N, C)
         return self.ln(x[:, 0])  # (B, C)
+
+    def _patchify_gemm(self, x: torch.Tensor) -> torch.Tensor:
+        """The stride-P patch convolution as one GEMM: ``(B, C_in, H, W)`` -> ``(B, N, C)``."""
+        b, c, h, w = x.shape
+        p = self.cfg.patch_size
+        patches = x.view(b, c, h // p, p, w // p, p).permute(0, 2, 4, 1, 3, 5)
+        patches = patches.reshape(b * (h // p) * (w // p), c * p * p)  # (B * N, C_in * P * P)
+        weight = self.patch.weight.view(self.cfg.width, c * p * p)  # (C, C_in * P * P)
+        assert _POINTWISE is not None
+        out = _POINTWISE(patches, weight, self.patch.bias, "none", [], "")  # (B * N, C)
+        return out.view(b, (h // p) * (w // p), self.cfg.width)
 
     def forward(
         self, images: torch.Tensor, pos_cm: torch.Tensor, action_xy: torch.Tensor
