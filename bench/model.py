@@ -6,7 +6,9 @@
   candidates (15 actions x 4 obstacles), model in bf16 (head in fp32), inference mode;
 - ``paper_gflop_per_decision``: counted matmul/conv/attention FLOPs of that batch;
 - ``matmul_peak_gflops``: the best bf16 matmul rate measured in this run, over square
-  GEMMs and the decision's own GEMM shapes, with the same threads;
+  GEMMs and the decision's own GEMM shapes, with the same threads, each shape timed by
+  its median with its runs interleaved with the decision's (so that both see the same
+  load on a shared machine);
 - ``decision_efficiency``: ``paper_gflop_per_decision / time / matmul_peak_gflops``;
 - ``bf16_vs_fp32_max_diff_cm``: largest difference of a predicted centre, bf16 vs fp32,
   over the decision inputs, for both presets (a release frame when present; the
@@ -61,16 +63,20 @@ def _time(fn: Any, reps: int, warmup: int = 2) -> list[float]:
     return out
 
 
+def _gemms(shapes: list[tuple[int, int, int]]) -> list[tuple[float, Any]]:
+    """``(GFLOP, call)`` of one bf16 GEMM per ``(m, k, n)`` shape."""
+    out = []
+    for m, k, n in shapes:
+        a = torch.randn(m, k, dtype=torch.bfloat16)
+        b = torch.randn(k, n, dtype=torch.bfloat16)
+        out.append((2 * m * k * n / 1e9, lambda a=a, b=b: torch.mm(a, b)))
+    return out
+
+
 def matmul_peak_gflops(shapes: list[tuple[int, int, int]], reps: int) -> float:
-    """Best bf16 GEMM rate over ``(m, k, n)`` shapes."""
-    best = 0.0
+    """Best bf16 GEMM rate over ``(m, k, n)`` shapes, each timed by its median."""
     with torch.inference_mode():
-        for m, k, n in shapes:
-            a = torch.randn(m, k, dtype=torch.bfloat16)
-            b = torch.randn(k, n, dtype=torch.bfloat16)
-            ms = _time(lambda a=a, b=b: torch.mm(a, b), reps, warmup=2)
-            best = max(best, 2 * m * k * n / (min(ms) / 1000.0) / 1e9)
-    return best
+        return max(g / (statistics.median(_time(f, reps)) / 1000.0) for g, f in _gemms(shapes))
 
 
 Inputs = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]
@@ -159,7 +165,7 @@ def _small_model() -> nn.Module:
 
 
 def run(quick: bool = False) -> dict[str, Any]:
-    reps = 3 if quick else 10
+    reps = 3 if quick else 20
     inputs = _decision()
     n_cand = inputs[0].shape[0] * inputs[2].shape[0]
     result: dict[str, Any] = {"threads": torch.get_num_threads(), "candidates": n_cand}
@@ -168,7 +174,6 @@ def run(quick: bool = False) -> dict[str, Any]:
     paper_cfg = paper.cfg
     assert isinstance(paper_cfg, ViTConfig)
     diff_paper = _bf16_diff(paper, inputs)
-    paper_ms = _time(lambda: decide(paper, *inputs), reps)
     gflop = vit_gflop(paper_cfg, n_cand)
     t = 1 + paper_cfg.n_patches
     shapes = [
@@ -178,8 +183,25 @@ def run(quick: bool = False) -> dict[str, Any]:
         (n_cand * t, paper_cfg.mlp_dim, paper_cfg.width),
         (n_cand * t, paper_cfg.width, 3 * paper_cfg.width),
     ]
-    peak = matmul_peak_gflops(shapes, reps=max(2, reps // 2))
+    # The decision and the GEMMs of the peak are timed interleaved, so that both see the
+    # same machine; each is summarised by its median.
+    gemms = _gemms(shapes)
+    paper_ms: list[float] = []
+    gemm_ms: list[list[float]] = [[] for _ in gemms]
+    with torch.inference_mode():
+        for _, f in gemms:
+            f()
+        for _ in range(2):
+            decide(paper, *inputs)
+        for _ in range(reps):
+            paper_ms.extend(_time(lambda: decide(paper, *inputs), 1, warmup=0))
+            for j, (_, f) in enumerate(gemms):
+                gemm_ms[j].extend(_time(f, 1, warmup=0))
+    peak = max(
+        g / (statistics.median(ms) / 1000.0) for (g, _), ms in zip(gemms, gemm_ms, strict=True)
+    )
     p50 = statistics.median(paper_ms)
+    del gemms
 
     small = _small_model()
     diff_small = _bf16_diff(small, inputs)
@@ -188,6 +210,7 @@ def run(quick: bool = False) -> dict[str, Any]:
     result.update(
         {
             "paper_decision_ms_p50": p50,
+            "paper_decision_ms_min": min(paper_ms),
             "small_decision_ms_p50": statistics.median(small_ms),
             "paper_gflop_per_decision": gflop,
             "paper_decision_gflops": gflop / (p50 / 1000.0),

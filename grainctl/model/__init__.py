@@ -27,12 +27,16 @@ PRESETS: dict[str, ModelConfig] = {
     "paper-vector-displacement": ViTConfig(
         in_channels=6, action_input="vector", target="displacement", out_scale_cm=4.0
     ),
-    # The CPU model, chosen on held-out release trials (see the project README).
-    "small": CNNConfig(action_stage=3),
+    # The CPU model, chosen on held-out release trials: the action image at the input
+    # (models fusing it later learned to ignore it), the input average-pooled to 64x64
+    # so that a 60-candidate decision fits in 20 ms.
+    "small": CNNConfig(pool=2, channels=(32, 64, 96)),
     "small-absolute": CNNConfig(
-        action_stage=3, target="absolute", pos_channel=False, out_scale_cm=40.0
+        pool=2, channels=(32, 64, 96), target="absolute", pos_channel=False, out_scale_cm=40.0
     ),
-    "small-vector": CNNConfig(in_channels=6, action_input="vector"),
+    "small-vector": CNNConfig(pool=2, channels=(32, 64, 96), in_channels=6, action_input="vector"),
+    # The same CNN at full resolution (slower decisions).
+    "small-full": CNNConfig(),
     # A small ViT for comparison with the small CNN.
     "small-vit": ViTConfig(
         width=192,

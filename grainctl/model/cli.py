@@ -94,7 +94,11 @@ def _cmd_eval_model(args: argparse.Namespace) -> int:
             raise GrainctlError(f"{args.data}: none of the checkpoint's {args.split} trials")
     median = ckpt.metrics.get("train_median_displacement_cm")
     result: dict[str, Any] = evaluate(
-        model, ds, tuple(median) if median else None, batch_size=args.batch_size
+        model,
+        ds,
+        tuple(median) if median else None,
+        batch_size=args.batch_size,
+        spread=not args.no_action_spread,
     )
     result["checkpoint"] = str(args.checkpoint)
     result["data"] = [str(p) for p in args.data]
@@ -183,6 +187,11 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--plot", type=Path, default=None, help="write predictions vs truth (PNG)")
+    p.add_argument(
+        "--no-action-spread",
+        action="store_true",
+        help="skip action_spread_cm (a prediction for every action of every observation)",
+    )
     p.add_argument("--json", action="store_true", help="compact single-line JSON")
     p.set_defaults(func=_cmd_eval_model)
 

@@ -261,21 +261,46 @@ class CNNDynamics(nn.Module):
         """Every action for every obstacle: ``obs (K, 6, H, W)`` (Δx, x; others masked),
         ``pos_cm (K, 2)``, ``action_imgs (A, H, W)``, ``action_xy (A, 2)`` -> ``(K, A, 2)`` cm.
 
-        With late fusion the trunk runs K times instead of K * A."""
+        The same numbers as one forward per candidate, computed without repeating what
+        does not depend on the action: with the action at the input, the first
+        convolution is split into its observation part (K times) and its action part
+        (A times) and summed, since both are linear; with late fusion the trunk runs K
+        times; with the action as a vector everything but the head runs K times.
+        """
         k, a = obs.shape[0], action_imgs.shape[0]
         pos = pos_cm.repeat_interleave(a, dim=0)  # (K * A, 2)
         axy = action_xy.repeat(k, 1)  # (K * A, 2)
-        if self.cfg.late_action:
-            h = self.trunk(obs, pos_cm)  # (K, C, h, w)
-            h = h.repeat_interleave(a, dim=0)  # (K * A, C, h, w)
+        if self.cfg.action_input == "vector":
+            feats = self._rest_features(self.trunk(obs, pos_cm), None, pos_cm, action_xy[:1])
+            out = self._head(feats.repeat_interleave(a, dim=0), pos, axy)  # (K * A, 2)
+        elif self.cfg.late_action:
+            h = self.trunk(obs, pos_cm).repeat_interleave(a, dim=0)  # (K * A, C, h, w)
             out = self.rest(h, action_imgs.repeat(k, 1, 1), pos, axy)
         else:
-            images = torch.cat(
-                [
-                    obs.repeat_interleave(a, dim=0),
-                    action_imgs.to(obs.dtype).repeat(k, 1, 1)[:, None],
-                ],
-                dim=1,
-            )  # (K * A, 7, H, W)
-            out = self.forward(images, pos, axy)
+            x = self._first_stage_split(obs, pos_cm, action_imgs)  # (K * A, C1, S/2, S/2)
+            for stage in self.stages[1:]:
+                x = stage(x)  # (K * A, C, h, w)
+            out = self._head(self._readout(x, pos, axy), pos, axy)
         return out.view(k, a, 2)
+
+    def _first_stage_split(
+        self, obs: torch.Tensor, pos_cm: torch.Tensor, action_imgs: torch.Tensor
+    ) -> torch.Tensor:
+        """Stage 0 for every (obstacle, action) pair with the action at the input:
+        ``conv(obs ++ action) = conv_obs(obs) + conv_action(action)`` (no bias)."""
+        dtype = self._dtype
+        stem = self._stem(torch.cat([obs[:, :6], obs[:, :1]], dim=1), pos_cm)  # (K, stem, S, S)
+        act = action_imgs[:, None].to(dtype)  # (A, 1, H, W)
+        if self.cfg.pool > 1:
+            act = F.avg_pool2d(act, self.cfg.pool)  # (A, 1, S, S)
+        first = self.stages[0][0]  # type: ignore[index]  # conv -> batch norm -> GELU
+        conv: nn.Conv2d = first[0]  # type: ignore[index,assignment]
+        w = conv.weight  # (C1, stem, 3, 3), the action is input channel 6
+        w_obs = torch.cat([w[:, :6], w[:, 7:]], dim=1)
+        y_obs = F.conv2d(torch.cat([stem[:, :6], stem[:, 7:]], dim=1), w_obs, None, 2, 1)
+        y_act = F.conv2d(act, w[:, 6:7], None, 2, 1)  # (A, C1, S/2, S/2)
+        y = (y_obs[:, None] + y_act[None]).flatten(0, 1)  # (K * A, C1, S/2, S/2)
+        y = first[2](first[1](y))  # type: ignore[index]
+        for layer in self.stages[0][1:]:  # type: ignore[index]
+            y = layer(y)
+        return y

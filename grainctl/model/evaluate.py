@@ -96,6 +96,36 @@ def metrics(
     return out
 
 
+@torch.inference_mode()
+def action_spread_cm(
+    model: nn.Module,
+    dataset: DynamicsDataset,
+    device: str | torch.device = "cpu",
+    batch_size: int = 8,
+    bf16: bool = False,
+) -> float:
+    """How much the predictions depend on the action: per observation, the range (max -
+    min) over every grid action of the predicted centre, per axis; mean over both axes and
+    all observations, in cm. Near 0 means a model that ignores the action."""
+    from grainctl.model.inference import decide
+
+    device = torch.device(device)
+    grid = dataset.grid
+    acts = torch.from_numpy(action_images(grid)).to(device)  # (A, H, W)
+    axy = torch.from_numpy(grid.centers()).to(device)  # (A, 2)
+    was_training = model.training
+    model.eval()
+    ranges = []
+    for i in range(0, len(dataset), batch_size):
+        obs = dataset.images[i : i + batch_size, :6].to(device)  # (B, 6, H, W) uint8
+        pos = dataset.pos_cm[i : i + batch_size].to(device)  # (B, 2)
+        with _autocast(device, bf16):
+            out = decide(model, obs, pos, acts, axy)  # (B, A, 2)
+        ranges.append((out.amax(1) - out.amin(1)).float().cpu())  # (B, 2)
+    model.train(was_training)
+    return float(torch.cat(ranges).mean()) if ranges else float("nan")
+
+
 def evaluate(
     model: nn.Module,
     dataset: DynamicsDataset,
@@ -103,9 +133,15 @@ def evaluate(
     device: str | torch.device = "cpu",
     batch_size: int = 64,
     bf16: bool = False,
+    spread: bool = False,
 ) -> dict[str, Any]:
+    """:func:`metrics` of the model's predictions; with ``spread``, also
+    :func:`action_spread_cm` (one prediction per grid action for every observation)."""
     pred = predict(model, dataset, batch_size=batch_size, device=device, bf16=bf16)
-    return metrics(pred, dataset, median_displacement_cm)
+    out = metrics(pred, dataset, median_displacement_cm)
+    if spread:
+        out["action_spread_cm"] = action_spread_cm(model, dataset, device=device, bf16=bf16)
+    return out
 
 
 # BGR colours of the 5 grid columns (one per action in a row), as in the paper's figure.

@@ -428,7 +428,7 @@ def _train(
     }
     for name, ds in (("val", val_ds), ("test", test_ds), ("train", train_ds)):
         if len(ds):
-            m = evaluate(model, ds, median_disp, device=ctx.device)
+            m = evaluate(model, ds, median_disp, device=ctx.device, spread=name != "train")
             result[name] = {k: v for k, v in m.items() if k != "per_action"}
             if name == "test":
                 result[name]["per_action"] = m["per_action"]

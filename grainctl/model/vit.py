@@ -15,6 +15,14 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from grainctl.model.common import (
+    RegressionHead,
+    check_common,
+    head_extras,
+    n_extra_inputs,
+    to_position,
+)
+
 _POINTWISE = getattr(torch.ops.mkldnn, "_linear_pointwise", None)
 
 
@@ -41,15 +49,6 @@ def _linear_add(x: torch.Tensor, residual: torch.Tensor, layer: nn.Linear) -> to
     """``(N, in)``, ``(N, out)`` -> ``residual + layer(x)`` with the add fused."""
     assert _POINTWISE is not None
     return _POINTWISE.binary(x, residual, layer.weight, layer.bias, "add")
-
-
-from grainctl.model.common import (  # noqa: E402
-    RegressionHead,
-    check_common,
-    head_extras,
-    n_extra_inputs,
-    to_position,
-)
 
 
 @dataclass(frozen=True)

@@ -211,9 +211,9 @@ async def test_period_at_real_speed_and_watchdog_fed_while_moving(
             times = [t for t in times if t <= t0 + result.duration_s]
             gaps = [b - a for a, b in itertools.pairwise(times)]
             assert len(times) >= 2 * result.duration_s / rig.config.watchdog_timeout_s
-            # Fed at least twice per watchdog timeout; a loaded CI box may stretch one gap.
-            half = rig.config.watchdog_timeout_s / 2
-            assert sum(g > half for g in gaps) <= 1
+            # Fed about 4x per watchdog timeout (the median gap); a loaded CI box may
+            # stretch a few gaps, but none may reach the timeout.
+            assert statistics.median(gaps) <= rig.config.watchdog_timeout_s / 3
             assert max(gaps) < rig.config.watchdog_timeout_s
             assert rig.emulator.axis(0).watchdog_trips == 0
 

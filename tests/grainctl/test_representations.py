@@ -170,3 +170,14 @@ def test_preprocessing_validates_fields_and_maps_cm_to_pixels() -> None:
         rep.Preprocessing(near_mm=650.0, far_mm=600.0)
     with pytest.raises(ValueError, match="cm_per_unit"):
         rep.Preprocessing(cm_per_unit=0.0)
+
+
+def test_release_view_crops_the_tank_region_and_resizes() -> None:
+    frame = np.zeros((480, 640), dtype=np.uint16)
+    frame[110:370, 130:430] = 600  # exactly the crop
+    frame[110:240, 130:280] = 560  # its top-left quarter
+    view = rep.release_view(frame)
+    assert view.shape == (400, 400)
+    assert (view[:190, :190] == 560).all() and (view[210:, 210:] == 600).all()
+    with pytest.raises(ValueError, match="smaller than the crop"):
+        rep.release_view(frame[:300, :300])

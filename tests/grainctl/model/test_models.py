@@ -168,9 +168,11 @@ def test_decision_inputs_mask_the_other_obstacles() -> None:
         preset("small"),
         CNNConfig(),
         CNNConfig(action_stage=3, readout="roi"),
+        CNNConfig(pool=2, channels=(16, 32, 64), convs_per_stage=1, readout="roi"),
+        preset("small-vector"),
         dataclasses.replace(preset("paper"), depth=1, width=96, heads=2, mlp_dim=128),
     ],
-    ids=["small", "cnn-early", "cnn-late", "vit"],
+    ids=["small", "cnn-early", "cnn-late", "cnn-pool", "cnn-vector", "vit"],
 )
 def test_decide_equals_one_forward_per_candidate(cfg: CNNConfig | ViTConfig) -> None:
     torch.manual_seed(0)

@@ -83,6 +83,9 @@ def test_eval_model_reports_model_and_no_motion_errors_and_plots(
     assert rep["n_pairs"] == result["test"]["n_pairs"]
     assert rep["mae_cm"] == pytest.approx(result["test"]["mae_cm"], rel=1e-4)
     assert sum(a["n"] for a in rep["per_action"].values()) == rep["n_pairs"]
+    # The model's predictions depend on the action (the synthetic motion does).
+    assert rep["action_spread_cm"] > 0.0
+    assert rep["action_spread_cm"] == pytest.approx(result["test"]["action_spread_cm"], rel=1e-3)
     img = cv2.imread(str(plot))
     assert img is not None and img.shape[0] == 384 and img.shape[1] % 384 == 0
     assert model_cli([*args]) == 0
@@ -96,9 +99,10 @@ def test_eval_model_reports_model_and_no_motion_errors_and_plots(
 def test_two_process_torchrun_on_cpu(synth: Path, tmp_path: Path) -> None:
     out = tmp_path / "ddp.pt"
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
-    torchrun = Path(sys.executable).with_name("torchrun")
     cmd = [
-        str(torchrun),
+        sys.executable,
+        "-m",
+        "torch.distributed.run",  # torchrun
         "--standalone",
         "--nproc_per_node",
         "2",
