@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import logging
 from collections.abc import Callable
 from types import TracebackType
@@ -22,6 +23,19 @@ from drivers.sim.world import DepthCameraModel, FlatWorld, World
 from grainctl.config import Settings
 
 logger = logging.getLogger(__name__)
+
+
+def freeze_heap() -> None:
+    """Exclude everything allocated so far (imported modules, torch, the model) from
+    the garbage collector's full passes.
+
+    A full collection walks every tracked object with the interpreter stopped: with
+    torch loaded that is 0.1-0.3 s, longer than the legs' 0.2 s watchdog, so the feed
+    would stop and the board would trip. Called before the devices open; what is
+    created later is still collected.
+    """
+    gc.collect()
+    gc.freeze()
 
 
 def build_world(settings: Settings) -> World:
@@ -84,6 +98,7 @@ class Rig:
         """Start the simulator (if configured), open the camera and legs, home the gantry.
         Raises the first :class:`DeviceFault`; whatever was opened is closed again."""
         s = self.settings
+        freeze_heap()
         gantry_cfg = s.gantry if self.has_gantry else None
         legs_cfg = s.legs
         source = None

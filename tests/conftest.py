@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import gc
 import threading
 import time
 from collections.abc import Iterator
@@ -56,3 +57,12 @@ def shared_dir() -> Path:
     if not SHARED.is_dir():
         pytest.skip("../shared is absent")
     return SHARED
+
+
+def pytest_collection_finish(session: pytest.Session) -> None:
+    """Every test module is imported: keep those objects out of the collector's full
+    passes, whose pauses (0.1-0.3 s with torch loaded) would otherwise land inside the
+    timing-sensitive device tests, as :func:`grainctl.rig.freeze_heap` does for the
+    daemon."""
+    gc.collect()
+    gc.freeze()

@@ -135,6 +135,13 @@ class _Axis:
         )
 
 
+def _arrival(msg: can.Message, now: float, wall_minus_mono: float) -> float:
+    """When ``msg`` reached the bus, on the monotonic clock (python-can stamps frames with
+    ``time.time()``); ``now`` when the stamp is missing or not in the last second."""
+    t = msg.timestamp - wall_minus_mono if msg.timestamp else now
+    return t if now - 1.0 <= t <= now else now
+
+
 class OdriveEmulator:
     """Simulated ODrive axes on ``interface``/``channel``; a (sync) context manager."""
 
@@ -270,7 +277,11 @@ class OdriveEmulator:
         while not self._stop.is_set():
             timeout = max(0.0, min(next_hb, next_enc) - time.monotonic())
             try:
+                msgs = []
                 msg = bus.recv(timeout=timeout)
+                while msg is not None:  # every frame already waiting, oldest first
+                    msgs.append(msg)
+                    msg = bus.recv(timeout=0.0)
             except (can.CanError, OSError) as exc:
                 if self._stop.is_set():
                     break
@@ -278,11 +289,17 @@ class OdriveEmulator:
                 time.sleep(0.01)
                 continue
             now = time.monotonic()
+            wall_minus_mono = time.time() - now
             out: list[tuple[int, cs.Message]] = []
             with self._lock:
+                # Each frame takes effect when it reached the bus, as on the board (its CAN
+                # interrupt), even if this thread got to it late: a watchdog feed that
+                # arrived in time counts although the thread was not scheduled.
+                for m in msgs:
+                    t = _arrival(m, now, wall_minus_mono)
+                    self._advance(t)
+                    self._receive(m, t, out)
                 self._advance(now)
-                if msg is not None:
-                    self._receive(msg, now, out)
                 if now >= next_enc:
                     out.extend(
                         (a.node_id, cs.GetEncoderEstimates(a.pos, a.vel))
@@ -337,7 +354,11 @@ class OdriveEmulator:
                 a.axis_error |= cs.AxisError.WATCHDOG_TIMER_EXPIRED
                 a.watchdog_trips += 1
                 a.disarm()
-                log.info("odrive emulator: node %d watchdog expired", a.node_id)
+                log.info(
+                    "odrive emulator: node %d watchdog expired (no frame for %.0f ms)",
+                    a.node_id,
+                    (now - a.last_feed) * 1000.0,
+                )
             if a.state is not cs.AxisState.CLOSED_LOOP_CONTROL:
                 a.vel = 0.0
                 continue

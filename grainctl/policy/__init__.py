@@ -1,0 +1,86 @@
+"""Manipulation policies: which excavation next, given the obstacles and their targets.
+
+Methods (:data:`METHODS`, built by :func:`make_policy`):
+
+- ``grain``: the paper's greedy policy (Eq. 2 / 3) over an image-action model;
+- ``vector``: the same over the vector-action ablation model;
+- ``baseline``: the paper's non-learning strategy (no model);
+- ``grain-plus``: greedy on the predicted reduction of the summed distance to the
+  targets, protecting obstacles already placed (:mod:`grainctl.policy.plus`).
+
+The learned ones take a :class:`~grainctl.policy.predictor.ModelPredictor` (a checkpoint
+and the calibration); it is imported on first use, so that the interface costs no torch.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+from grainctl.policy.base import (
+    XY,
+    Candidate,
+    Decision,
+    DecisionInput,
+    Policy,
+    Predictor,
+    StepSummary,
+)
+from grainctl.policy.baseline import BaselinePolicy
+from grainctl.policy.errors import PolicyError
+from grainctl.policy.greedy import GreedyPolicy
+from grainctl.policy.plus import GrainPlusPolicy
+
+if TYPE_CHECKING:
+    from grainctl.policy.predictor import ModelPredictor
+
+METHODS = ("grain", "vector", "baseline", "grain-plus")
+# the action input of the model each learned method takes
+MODEL_ACTION_INPUT = {"grain": "image", "vector": "vector", "grain-plus": "image"}
+
+
+def make_policy(method: str, predictor: Predictor | None = None) -> Policy:
+    """The policy of ``method``; raises ValueError naming an unknown method, or a learned
+    one without a predictor or with a model of the wrong action input."""
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {', '.join(METHODS)}, not {method!r}")
+    if method == "baseline":
+        return BaselinePolicy()
+    if predictor is None:
+        raise ValueError(f"method {method!r} needs a predictor (a dynamics model checkpoint)")
+    want = MODEL_ACTION_INPUT[method]
+    got = getattr(predictor, "action_input", want)
+    if got != want:
+        raise ValueError(
+            f"method {method!r} needs a model with {want} actions, "
+            f"predictor {predictor.name!r} has {got} actions"
+        )
+    if method == "grain-plus":
+        return GrainPlusPolicy(predictor)
+    return GreedyPolicy(predictor, name=method)
+
+
+def __getattr__(name: str) -> Any:
+    if name == "ModelPredictor":
+        from grainctl.policy.predictor import ModelPredictor
+
+        return ModelPredictor
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+__all__ = [
+    "METHODS",
+    "MODEL_ACTION_INPUT",
+    "XY",
+    "BaselinePolicy",
+    "Candidate",
+    "Decision",
+    "DecisionInput",
+    "GrainPlusPolicy",
+    "GreedyPolicy",
+    "ModelPredictor",
+    "Policy",
+    "PolicyError",
+    "Predictor",
+    "StepSummary",
+    "make_policy",
+]

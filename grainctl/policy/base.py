@@ -1,0 +1,94 @@
+"""What every manipulation policy sees and answers.
+
+All positions are slope coordinates in cm (``u`` across the slope, ``v`` downhill), as
+perception reports them; a predictor converts to and from its model's own frame.
+
+A decision takes the current obstacle centres, the targets still to reach, the
+available excavations (the 15 grid locations of the gantry rig, or the two front legs
+of the quadruped) and the trial's history, and answers one excavation or ``None``
+(stop: no excavation is expected to bring the obstacles closer), with the score and,
+for learned policies, the predicted next centre of every obstacle for every candidate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Protocol
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from grainctl.perception import Observation
+
+XY = tuple[float, float]
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One available excavation: ``index`` is the grid location (0-14, row-major as in the
+    release) or, on the quadruped, the leg's CAN node id; ``at_cm`` is where it digs."""
+
+    index: int
+    at_cm: XY
+
+
+@dataclass(frozen=True)
+class StepSummary:
+    """One earlier step of the trial: the excavation and the centres before and after."""
+
+    action: int
+    before: dict[int, XY]
+    after: dict[int, XY]
+
+
+@dataclass(frozen=True, eq=False)
+class DecisionInput:
+    positions: dict[int, XY]  # every tracked obstacle, by id
+    targets: dict[int, XY]  # the targets still being pursued, by obstacle id
+    candidates: tuple[Candidate, ...]
+    history: tuple[StepSummary, ...] = ()
+    obs: Observation | None = None  # the perceived frame, for policies with a model
+    # every target of the trial (for sequential tasks, the later ones too), by obstacle id
+    all_targets: dict[int, tuple[XY, ...]] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, eq=False)
+class Decision:
+    action: Candidate | None  # None: stop
+    scores: tuple[float, ...]  # one per candidate, higher is better (empty: not scored)
+    # predicted next centre, per obstacle id: (n_candidates, 2) cm, in candidate order
+    predictions: dict[int, np.ndarray] | None
+    reason: str  # why this action (or why stop), for the record and the dashboard
+
+    def to_json(self) -> dict[str, object]:
+        return {
+            "action": None if self.action is None else self.action.index,
+            "scores": [float(s) for s in self.scores],
+            "predictions": None
+            if self.predictions is None
+            else {str(k): np.asarray(v).round(3).tolist() for k, v in self.predictions.items()},
+            "reason": self.reason,
+        }
+
+
+class Predictor(Protocol):
+    """A dynamics model behind the policy: the next centre of every obstacle of ``obs``
+    for every candidate, each obstacle predicted with the others masked (Alg. 2)."""
+
+    name: str
+
+    def predict(
+        self, obs: Observation, positions: dict[int, XY], candidates: tuple[Candidate, ...]
+    ) -> dict[int, np.ndarray]:
+        """-> ``{id: (n_candidates, 2) cm}`` for every obstacle in ``positions``."""
+        ...
+
+
+class Policy(Protocol):
+    name: str
+
+    def reset(self, seed: int) -> None:
+        """A new trial starts (policies with state forget it; random choices reseeded)."""
+        ...
+
+    def decide(self, inp: DecisionInput) -> Decision: ...
