@@ -58,6 +58,7 @@ class OdriveConfig:
     vel_ramp_rev_s2: float = 10.0
     pos_gain: float = 20.0  # (rev/s)/rev, sent at open; holds the end angle
     heartbeat_period_s: float = 0.1  # axis.config.can.heartbeat_rate_ms
+    heartbeat_timeout_s: float = 0.3  # no heartbeat for this long: a silent leg (3 periods)
     encoder_period_s: float = 0.01  # axis.config.can.encoder_rate_ms
     # Expected axis.config.watchdog_timeout, s (not settable over CANSimple 0.5).
     watchdog_timeout_s: float = 0.2
@@ -102,6 +103,11 @@ class OdriveConfig:
                 raise ValueError(f"{name} must be > 0")
         if self.rev_per_s > 10.0:
             raise ValueError("rev_per_s must be <= 10")
+        if not (
+            math.isfinite(self.heartbeat_timeout_s)
+            and self.heartbeat_timeout_s >= 2.0 * self.heartbeat_period_s
+        ):
+            raise ValueError("heartbeat_timeout_s must be >= 2 heartbeat periods")
         if not (0 < self.watchdog_timeout_s <= 0.2):
             raise ValueError("watchdog_timeout_s must be in (0, 0.2]")
         if self.end_tolerance_deg > 90.0:
@@ -113,8 +119,8 @@ class OdriveConfig:
 
     @property
     def stale_after_s(self) -> float:
-        """A heartbeat older than this is a silent leg (3 periods)."""
-        return 3.0 * self.heartbeat_period_s
+        """A heartbeat older than this is a silent leg."""
+        return self.heartbeat_timeout_s
 
     @property
     def feed_period_s(self) -> float:

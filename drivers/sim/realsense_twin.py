@@ -189,16 +189,17 @@ class RealSenseTwin:
         period = 1.0 / self.fps  # s
         next_t = time.monotonic()
         while not self._stop.wait(max(0.0, next_t - time.monotonic())):
+            exposure = next_t  # the sensor's clock: frames on a regular grid
             next_t += period
             now = time.monotonic()
             if now - next_t > period:
                 next_t = now + period
             try:
-                self._tick()
+                self._tick(exposure)
             except Exception:
                 logger.exception("camera twin: frame failed")
 
-    def _tick(self) -> None:
+    def _tick(self, exposure: float) -> None:
         with self._lock:
             if self._paused or self._unplugged:
                 return
@@ -226,7 +227,7 @@ class RealSenseTwin:
             frame.pixels = depth
             frame.bpp = 2
             frame.stride = cam.width * 2  # bytes per row
-            frame.timestamp = (time.monotonic() - self._t0) * 1000.0  # ms, device clock
+            frame.timestamp = (exposure - self._t0) * 1000.0  # ms, device clock
             frame.domain = rs.timestamp_domain.hardware_clock
             frame.frame_number = self._frame_number
             frame.depth_units = cam.depth_unit_m

@@ -40,6 +40,12 @@ class SimConfig:
     seed: int = 0
     world: str = "granular"  # "granular": the avalanche model; "flat": an inert plane
     homing_time_s: float = 2.0  # simulated seconds a $H cycle takes
+    # The emulators share the host's interpreter and CPU: a pause of the whole process
+    # (the OS preempting it on a loaded machine) silences both ends of the CAN bus at
+    # once, which separate boards never see. The legs' silence deadlines (the emulated
+    # board's watchdog, the host's heartbeat and encoder timeouts) are multiplied by
+    # this; 1 keeps the board's real deadlines (the fault tests use 1).
+    deadline_slack: float = 1.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.speedup) and 0 < self.speedup <= 1000):
@@ -48,6 +54,8 @@ class SimConfig:
             raise ValueError("world must be 'granular' or 'flat'")
         if not self.homing_time_s >= 0:
             raise ValueError("homing_time_s must be >= 0")
+        if not (math.isfinite(self.deadline_slack) and 1.0 <= self.deadline_slack <= 10.0):
+            raise ValueError("deadline_slack must be in [1, 10]")
 
 
 class SimRig:
@@ -112,7 +120,7 @@ class SimRig:
                 node_ids=legs.node_ids,
                 world=self.world,
                 speedup=speedup,
-                watchdog_timeout_s=legs.watchdog_timeout_s,
+                watchdog_timeout_s=legs.watchdog_timeout_s * self.config.deadline_slack,
                 vel_ramp_rev_s2=legs.vel_ramp_rev_s2,
                 heartbeat_period_s=legs.heartbeat_period_s,
                 encoder_period_s=legs.encoder_period_s,
@@ -152,7 +160,14 @@ class SimRig:
 
     @property
     def legs_config(self) -> OdriveConfig:
-        return dataclasses.replace(self._legs_cfg, interface="virtual", channel=self._channel)
+        legs, slack = self._legs_cfg, self.config.deadline_slack
+        return dataclasses.replace(
+            legs,
+            interface="virtual",
+            channel=self._channel,
+            heartbeat_timeout_s=legs.heartbeat_timeout_s * slack,
+            encoder_timeout_s=legs.encoder_timeout_s * slack,
+        )
 
     @property
     def camera_source(self) -> RealSenseTwin:

@@ -137,10 +137,14 @@ def test_velocity_ramp_and_world_rotation(channel: str, host: can.BusABC) -> Non
             send(host, 0, cs.SetInputVel(1.0))  # keep the watchdog fed
             time.sleep(0.02)
         send(host, 0, cs.SetAxisState(cs.AxisState.IDLE))
-        recv_until(host, heartbeat_of(0, lambda hb: hb.axis_state is cs.AxisState.IDLE))
+        t_idle, _, _ = recv_until(
+            host, heartbeat_of(0, lambda hb: hb.axis_state is cs.AxisState.IDLE)
+        )
         snap = emu.axis(0)
-    # About 0.2 s wall x 5 x 1 rev/s, less the ramp.
-    assert 0.8 <= snap.pos_rev <= 1.3
+    # At 1 rev/s x speedup 5 from the command until IDLE, less the ramp (0.05 rev): at
+    # least 0.2 s wall, at most until the IDLE heartbeat came back (a loaded machine may
+    # delay it).
+    assert 5.0 * 0.2 - 0.1 <= snap.pos_rev <= 5.0 * (t_idle - t_cmd)
     assert world.leg_rev[0] == pytest.approx(snap.pos_rev, abs=1e-9)
 
 
@@ -155,7 +159,10 @@ def test_position_mode_switch_copies_the_estimate_into_input_pos(
         send(
             host, 0, cs.SetControllerMode(cs.ControlMode.POSITION_CONTROL, cs.InputMode.PASSTHROUGH)
         )
-        time.sleep(0.02)
+        deadline = time.monotonic() + 1.0
+        while emu.axis(0).control_mode is not cs.ControlMode.POSITION_CONTROL:
+            assert time.monotonic() < deadline, "the mode switch was not applied"
+            time.sleep(0.005)
         snap = emu.axis(0)
         assert snap.input_pos_rev != pytest.approx(5.0)
         assert abs(snap.input_pos_rev - snap.pos_rev) < 0.5
