@@ -27,6 +27,9 @@ def serve(
             log_level="info",
             # One process owns the devices: no reload, no workers.
             workers=1,
+            # Open event streams (a dashboard tab) would hold the exit forever; the
+            # lifespan's shutdown, which stops the motors, runs after this.
+            timeout_graceful_shutdown=2,
         )
     )
     # uvicorn turns SIGINT/SIGTERM into a graceful exit, which runs the lifespan's
