@@ -12,10 +12,10 @@ from pathlib import Path
 
 from grainctl.errors import GrainctlError
 
-BENCHES = ("devices", "sim", "perception", "model")
+BENCHES = ("devices", "sim", "perception", "model", "api", "trial", "heldout")
 # Modules that add their own subcommands with ``register(subparsers)``; each imports
 # its heavy dependencies (torch, the rig) only inside its handlers.
-PLUGINS = ("grainctl.model.cli", "grainctl.collect")
+PLUGINS = ("grainctl.model.cli", "grainctl.collect", "grainctl.client", "grainctl.trials.cli")
 
 
 def _add_config(p: argparse.ArgumentParser) -> None:
@@ -32,8 +32,19 @@ def _cmd_check_config(args: argparse.Namespace) -> int:
 
 def _cmd_bench(args: argparse.Namespace) -> int:
     module = importlib.import_module(f"bench.{args.name}")
-    result = module.run(quick=args.quick)
-    print(json.dumps(result, indent=None if args.json else 2, sort_keys=True))
+    # Options after the name: --json and --quick are the command's; the rest go to the
+    # benchmark's own parse_options (bench heldout --data DIR ...).
+    rest = [o for o in args.options if o not in ("--json", "--quick")]
+    compact = args.json or "--json" in args.options
+    quick = args.quick or "--quick" in args.options
+    kwargs: dict[str, object] = {}
+    if rest:
+        parse = getattr(module, "parse_options", None)
+        if parse is None:
+            raise GrainctlError(f"bench {args.name} takes no options: {' '.join(rest)}")
+        kwargs = parse(rest)
+    result = module.run(quick=quick, **kwargs)
+    print(json.dumps(result, indent=None if compact else 2, sort_keys=True))
     return 0
 
 
@@ -64,6 +75,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("name", choices=BENCHES)
     p.add_argument("--json", action="store_true", help="compact single-line JSON")
     p.add_argument("--quick", action="store_true", help="fewer repetitions (smoke run)")
+    p.add_argument(
+        "options",
+        nargs=argparse.REMAINDER,
+        help="the benchmark's own options (see python -m bench.heldout --help)",
+    )
     p.set_defaults(func=_cmd_bench)
 
     for name in PLUGINS:

@@ -57,16 +57,25 @@ import time
 from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, TYPE_CHECKING, Any, TypeVar
+from typing import IO, TYPE_CHECKING, Any
 
 from drivers.faults import DeviceFault
 from grainctl.errors import GrainctlError
+from grainctl.stepping import AT_MM as _AT_MM
+from grainctl.stepping import HOME_MM as HOME_MM
+from grainctl.stepping import FaultLatch as FaultLatch
+from grainctl.stepping import RigSteps
+from grainctl.stepping import View as _View
+from grainctl.stepping import aside_mm as aside_mm
+from grainctl.stepping import durably as _durably
+from grainctl.stepping import footprint_clear as footprint_clear
+from grainctl.stepping import seen as _seen_in
 
 if TYPE_CHECKING:
     from drivers.realsense import DepthFrame
     from grainctl.collect_plan import Plan, PlanConfig, PlanEntry
     from grainctl.config import Settings
-    from grainctl.perception import Calibration, Observation, PerceptionConfig
+    from grainctl.perception import Calibration
     from grainctl.rig import Rig
     from grainctl.store import StepRecord, TrialRecord, TrialStore
 
@@ -75,9 +84,6 @@ logger = logging.getLogger(__name__)
 COLLECT_SIM_SPEEDUP = 50.0  # the collection's default on the simulated rig
 COLLECT_SIM_ENCODER_TIMEOUT_S = 0.5  # see sim_settings
 PAPER_INTERVAL_S = 12.0  # between consecutive excavations on the paper's rig
-HOME_MM = (0.0, 0.0)
-_T = TypeVar("_T")
-_AT_MM = 0.05  # the gantry counts as at a target this close to it
 
 ConfirmReset = Callable[[int, "PlanEntry"], Awaitable[bool | None]]
 StepHook = Callable[["TrialRecord", "StepRecord"], None]
@@ -209,32 +215,6 @@ class Progress:
             self.stream.flush()
 
 
-# --- faults reported by the devices on their own ------------------------------------
-
-
-class FaultLatch:
-    """Pass as the rig's ``on_fault``: remembers the first fault and wakes the waits."""
-
-    def __init__(self) -> None:
-        self.fault: DeviceFault | None = None
-        self._event: asyncio.Event | None = None
-
-    def __call__(self, fault: DeviceFault) -> None:
-        if self.fault is None:
-            self.fault = fault
-        self.event.set()
-
-    @property
-    def event(self) -> asyncio.Event:
-        if self._event is None:
-            self._event = asyncio.Event()
-        return self._event
-
-    def check(self) -> None:
-        if self.fault is not None:
-            raise self.fault
-
-
 # --- result ----------------------------------------------------------------------------
 
 
@@ -278,54 +258,6 @@ class CollectResult:
 
 
 # --- the collector ---------------------------------------------------------------------
-
-
-@dataclass
-class _View:
-    frame: DepthFrame
-    obs: Observation
-    truth: list[Any] | None  # simulator: the world's obstacle poses at the frame
-    at_mm: tuple[float, float]
-
-
-def footprint_clear(
-    config: PerceptionConfig,
-    at_mm: tuple[float, float],
-    obstacles_cm: Sequence[tuple[float, float]],
-    reach_cm: float,
-) -> bool:
-    """Whether the gantry's footprint (``config.gantry_mask_cm`` around the leg) with the
-    gantry at ``at_mm`` stays ``reach_cm`` away from every obstacle centre ``(u, v)``."""
-    ou, ov = config.gantry_origin_cm
-    lu, lv = ou + at_mm[0] / 10.0, ov + at_mm[1] / 10.0
-    b = config.gantry_mask_cm
-    for u, v in obstacles_cm:
-        for i in range(0, len(b), 4):
-            du = max(lu + b[i] - u, 0.0, u - (lu + b[i + 1]))
-            dv = max(lv + b[i + 2] - v, 0.0, v - (lv + b[i + 3]))
-            if math.hypot(du, dv) < reach_cm:
-                return False
-    return True
-
-
-def aside_mm(
-    config: PerceptionConfig,
-    at_mm: tuple[float, float],
-    obstacles_cm: Sequence[tuple[float, float]],
-    reach_cm: float,
-    x_limits_mm: tuple[float, float],
-    step_mm: int = 10,
-) -> tuple[float, float] | None:
-    """The nearest gantry position across the slope (same ``y``, within ``x_limits_mm``)
-    whose footprint is clear of every obstacle; None when there is none."""
-    lo, hi = x_limits_mm
-    x0, y0 = at_mm
-    span = int(hi - lo) + step_mm
-    for dx in sorted(range(-span, span + 1, step_mm), key=lambda d: (abs(d), d)):
-        x = x0 + dx
-        if dx and lo <= x <= hi and footprint_clear(config, (x, y0), obstacles_cm, reach_cm):
-            return (x, y0)
-    return None
 
 
 def plan_of(trial: TrialRecord) -> dict[str, Any] | None:
@@ -400,11 +332,19 @@ class Collector:
         self.result = CollectResult(plan=plan.identity(), counts=plan.counts())
         self._settings_doc = rig.settings.model_dump(mode="json", exclude={"api"})
         self._calib_doc = calib.to_dict()
-        self._last_dig: float | None = None
-        self._expected = 0
         from drivers.sim.obstacles import shape_of
 
-        self._radius_cm = shape_of(plan.config.obstacle).radius_cm
+        o = self.options
+        self.ops = RigSteps(
+            rig,
+            calib,
+            self.faults,
+            frame_latency_s=o.frame_latency_s,
+            aside=o.aside and o.park_mm is None,
+            aside_clearance_cm=o.aside_clearance_cm,
+            radius_cm=shape_of(plan.config.obstacle).radius_cm,
+            phase_s=self.result.phase_s,
+        )
 
     # --- running -------------------------------------------------------------------
 
@@ -438,6 +378,7 @@ class Collector:
             ) from None
         finally:
             self.result.wall_s += time.monotonic() - t0
+            self.result.asides = self.ops.asides
         return self.result
 
     async def _trial(self, entry: PlanEntry) -> None:
@@ -510,45 +451,35 @@ class Collector:
             if go is False:
                 raise _Declined()
             self._check()
+            self._phase("reset", t)
         if self.sim:
-            await asyncio.to_thread(self._reset_world, entry)
-        self._phase("reset", t)
-
-    def _reset_world(self, entry: PlanEntry) -> None:
-        assert self.rig.sim is not None
-        world = self.rig.sim.world
-        with world.lock:
-            world.inner.reset(entry.world_seed, obstacles=list(entry.obstacles))  # type: ignore[attr-defined]
+            await self.ops.reset_world(entry.world_seed, entry.obstacles)
 
     async def _steps(self, trial: TrialRecord, entry: PlanEntry) -> None:
         assert self.rig.gantry is not None
         leg = self.rig.leg()
         park = self.options.park_mm
         k = len(entry.obstacles)
-        self._expected = k
-        self._last_dig = None
+        self.ops.expected = k
+        self.ops.last_dig = None
         view: _View | None = None
         for action in entry.actions:
             started = time.time()
             dig_at = self.plan.location_mm(action)
             look_at = park if park is not None else dig_at
             if view is None or (
-                math.dist(view.at_mm, look_at) > _AT_MM and not self._keep_aside(view, look_at)
+                math.dist(_at(view), look_at) > _AT_MM and not self._keep_aside(view, look_at)
             ):
                 await self._move(look_at)
                 view = await self._look(view, look_at, expected=k)
             before = view
             await self._move(dig_at)
-            await self._pace()
-            self._check()
-            t_dig = time.monotonic()
-            self._last_dig = t_dig
-            await leg.excavate(self.plan.config.direction)
-            self._phase("dig", t_dig)
+            await self.ops.pace(self.options.interval_s)
+            await self.ops.excavate(leg, self.plan.config.direction)
             # a frame taken aside before the dig is taken from there again after it
-            after_at = look_at if park is not None else before.at_mm
+            after_at = look_at if park is not None else _at(before)
             await self._move(after_at)
-            await self._sleep_until(time.monotonic() + self.options.settle_s * self.scale)
+            await self.ops.settle(self.options.settle_s)
             view = await self._look(before, after_at)
             await self._record(
                 trial,
@@ -563,133 +494,21 @@ class Collector:
         assert view is not None
         await self._record(trial, view, action=None, dig_at=None, after=None, started=time.time())
 
-    async def _look(
+    def _look(
         self, prev: _View | None, at_mm: tuple[float, float], expected: int | None = None
-    ) -> _View:
+    ) -> Awaitable[_View]:
         """A frame of the scene as it is now, observed with the gantry at ``at_mm``; when
         the gantry hides (or is about to hide) an obstacle there, it first moves aside."""
-        view = await self._observe(prev, at_mm, expected)
-        if self.options.park_mm is not None or not self.options.aside:
-            return view
-        tracked = [(o.u_cm, o.v_cm) for o in view.obs.obstacles]
-        if len(self._seen(view)) >= self._expected and self._clear(at_mm, tracked):
-            return view
-        to = self._aside(at_mm, tracked)
-        if to is None:
-            return view
-        self.result.asides += 1
-        await self._move(to)
-        return await self._observe(prev, to, expected)
+        return self.ops.look(prev, at_mm, expected)
 
     def _keep_aside(self, view: _View, look_at: tuple[float, float]) -> bool:
-        """Whether the frame just taken aside serves as the next one too (the gantry
-        would hide an obstacle at ``look_at``)."""
-        if self.options.park_mm is not None or not self.options.aside:
-            return False
-        tracked = [(o.u_cm, o.v_cm) for o in view.obs.obstacles]
-        return len(self._seen(view)) >= self._expected and not self._clear(look_at, tracked)
-
-    def _clear(self, at_mm: tuple[float, float], obstacles: Sequence[tuple[float, float]]) -> bool:
-        reach = self._radius_cm + self.options.aside_clearance_cm
-        return footprint_clear(self.calib.config, at_mm, obstacles, reach)
-
-    def _aside(
-        self, at_mm: tuple[float, float], obstacles: Sequence[tuple[float, float]]
-    ) -> tuple[float, float] | None:
-        assert self.rig.gantry is not None
-        reach = self._radius_cm + self.options.aside_clearance_cm
-        to = aside_mm(
-            self.calib.config, at_mm, obstacles, reach, self.rig.gantry.config.soft_limit_x_mm
-        )
-        if to is None and math.dist(at_mm, HOME_MM) > _AT_MM:
-            return HOME_MM
-        return to
-
-    async def _observe(
-        self, prev: _View | None, at_mm: tuple[float, float], expected: int | None
-    ) -> _View:
-        from grainctl.perception import observe
-
-        frame, truth = await self._fresh_frame()
-        t = time.monotonic()
-        # off the event loop: the drivers' keep-alive traffic (the legs' watchdog feed)
-        # must not wait behind image processing
-        obs = await asyncio.to_thread(
-            observe,
-            frame,
-            self.calib,
-            prev.obs if prev is not None else None,
-            gantry_mm=at_mm,
-            expected=expected if prev is None else None,
-        )
-        self._phase("observe", t)
-        return _View(frame, obs, truth, at_mm)
-
-    async def _fresh_frame(self) -> tuple[DepthFrame, list[Any] | None]:
-        assert self.rig.camera is not None
-        t = time.monotonic()
-        truth: list[Any] | None = None
-        if self.rig.sim is not None:
-            # The world settles any avalanche still running when asked for its poses; a
-            # frame numbered two past the last one sent was rendered after that.
-            truth, sent = await asyncio.to_thread(self._truth_and_frame_count)
-            while True:
-                frame = await self._next_frame()
-                if frame.frame_number >= sent + 2:
-                    break
-        else:
-            ready = time.monotonic() + self.options.frame_latency_s
-            while True:
-                frame = await self._next_frame()
-                if frame.received_monotonic >= ready:
-                    break
-        self._phase("frame", t)
-        return frame, truth
-
-    def _truth_and_frame_count(self) -> tuple[list[Any], int]:
-        assert self.rig.sim is not None and self.rig.sim.camera is not None
-        world = self.rig.sim.world
-        with world.lock:
-            poses = list(world.inner.obstacle_poses())  # type: ignore[attr-defined]
-            return poses, int(self.rig.sim.camera.frames_sent)
-
-    async def _next_frame(self) -> DepthFrame:
-        assert self.rig.camera is not None
-        self._check()
-        return await self.rig.camera.next_frame()
+        return self.ops.keep_aside(view, look_at)
 
     def _check(self) -> None:
-        """Raise the first fault any device latched, even one no command has met yet."""
-        self.faults.check()
-        for device in (self.rig.gantry, self.rig.legs, self.rig.camera):
-            fault = getattr(device, "fault", None) if device is not None else None
-            if fault is not None:
-                raise fault
+        self.ops.check()
 
-    async def _move(self, target: tuple[float, float]) -> None:
-        gantry = self.rig.gantry
-        assert gantry is not None
-        self._check()
-        if math.dist(gantry.position_mm, target) <= _AT_MM:
-            return
-        t = time.monotonic()
-        await gantry.move_to(*target)
-        await gantry.wait_idle()
-        self._phase("move", t)
-
-    async def _pace(self) -> None:
-        if self._last_dig is not None:
-            await self._sleep_until(self._last_dig + self.options.interval_s * self.scale)
-
-    async def _sleep_until(self, deadline: float) -> None:
-        t = time.monotonic()
-        remaining = deadline - t
-        self._check()
-        if remaining > 0:
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self.faults.event.wait(), remaining)
-            self._check()
-        self._phase("wait", t)
+    def _move(self, target: tuple[float, float]) -> Awaitable[None]:
+        return self.ops.move(target)
 
     async def _record(
         self,
@@ -731,11 +550,11 @@ class Collector:
 
     def _seen(self, view: _View) -> list[tuple[int, float, float]]:
         """Obstacles detected in this frame (tracks held from earlier frames left out)."""
-        return [(o.id, o.u_cm, o.v_cm) for o in view.obs.obstacles if o.missed == 0]
+        return _seen_in(view)
 
     def _score(self, view: _View) -> None:
         seen = self._seen(view)
-        if len(seen) < self._expected:
+        if len(seen) < self.ops.expected:
             self.result.undetected += 1
         if view.truth is None or not seen or not view.truth:
             return
@@ -751,20 +570,12 @@ class Collector:
         self.result.error_cm.extend(float(d[i, j]) for i, j in assign(d))
 
     def _phase(self, name: str, since: float) -> None:
-        ph = self.result.phase_s
-        ph[name] = ph.get(name, 0.0) + (time.monotonic() - since)
+        self.ops.phase(name, since)
 
 
-async def _durably(fn: Callable[..., _T], *args: Any, **kwargs: Any) -> _T:
-    """Run a store write in a worker thread; if the caller is cancelled meanwhile, the
-    write still completes (or fails) before the cancellation goes on."""
-    write = asyncio.ensure_future(asyncio.to_thread(fn, *args, **kwargs))
-    try:
-        return await asyncio.shield(write)
-    except asyncio.CancelledError:
-        with contextlib.suppress(Exception):
-            await write
-        raise
+def _at(view: _View) -> tuple[float, float]:
+    assert view.at_mm is not None  # the collection's frames are taken on the gantry rig
+    return view.at_mm
 
 
 class _Declined(Exception):
@@ -856,12 +667,12 @@ async def calibration_frame(rig: Rig, *, ask: bool = True) -> DepthFrame:
                 world.inner.reset(seed, obstacles=[])  # type: ignore[attr-defined]
                 world.inner.obstacle_poses()  # type: ignore[attr-defined]
                 assert rig.sim is not None and rig.sim.camera is not None
-                return int(rig.sim.camera.frames_sent)
+                return rig.sim.camera.frames_numbered
 
         sent = await asyncio.to_thread(reset_empty)
         while True:
             frame = await rig.camera.next_frame()
-            if frame.frame_number >= sent + 2:
+            if frame.frame_number > sent:
                 return frame
     if ask:
         line = await prompt_line(

@@ -199,18 +199,31 @@ class RealSenseTwin:
             except Exception:
                 logger.exception("camera twin: frame failed")
 
+    @property
+    def frames_numbered(self) -> int:
+        """The number of the last frame rendered (sent or not); read under the world's
+        lock, every frame numbered above it was rendered from a later world."""
+        with self._lock:
+            return self._frame_number
+
     def _tick(self, exposure: float) -> None:
         with self._lock:
             if self._paused or self._unplugged:
                 return
             zero, invalid = self._zero, self._invalid
         cam = self.camera
-        if zero:
-            depth = np.zeros((cam.height, cam.width), dtype=np.uint16)
-        elif invalid:
-            depth = np.full((cam.height, cam.width), self.invalid_counts, dtype=np.uint16)
-        else:
-            depth = np.ascontiguousarray(self.world.render_depth(), dtype=np.uint16)
+        # Rendered and numbered under the world's lock (a LockedWorld's): whoever reads
+        # frames_numbered under that lock knows every later number shows a later world.
+        with getattr(self.world, "lock", None) or contextlib.nullcontext():
+            if zero:
+                depth = np.zeros((cam.height, cam.width), dtype=np.uint16)
+            elif invalid:
+                depth = np.full((cam.height, cam.width), self.invalid_counts, dtype=np.uint16)
+            else:
+                depth = np.ascontiguousarray(self.world.render_depth(), dtype=np.uint16)
+            with self._lock:
+                self._frame_number += 1
+                number = self._frame_number
         if depth.shape != (cam.height, cam.width):
             logger.error(
                 "camera twin: world rendered %s, stream is %dx%d; frame dropped",
@@ -222,14 +235,13 @@ class RealSenseTwin:
         with self._lock:
             if self._paused or self._unplugged:
                 return
-            self._frame_number += 1
             frame = rs.software_video_frame()
             frame.pixels = depth
             frame.bpp = 2
             frame.stride = cam.width * 2  # bytes per row
             frame.timestamp = (exposure - self._t0) * 1000.0  # ms, device clock
             frame.domain = rs.timestamp_domain.hardware_clock
-            frame.frame_number = self._frame_number
+            frame.frame_number = number
             frame.depth_units = cam.depth_unit_m
             frame.profile = self.profile
             self._keep.append((depth, frame))

@@ -156,7 +156,9 @@ class SimRig:
     def gantry_config(self) -> GrblConfig | None:
         if self._gantry_cfg is None:
             return None
-        return dataclasses.replace(self._gantry_cfg, port=self._tty)
+        return dataclasses.replace(
+            self._gantry_cfg, port=self._tty, time_scale=max(1.0, self.config.speedup)
+        )
 
     @property
     def legs_config(self) -> OdriveConfig:

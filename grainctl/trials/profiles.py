@@ -1,0 +1,79 @@
+"""Settings profiles of the trials: the quadruped rig, and the simulator's defaults.
+
+The quadruped (``rig.mode = "quadruped"``): no gantry; the two front legs are ODrive
+nodes 0 and 1 on one CAN bus, standing at two of the gantry's grid locations (the
+middle row's outer columns, :data:`QUADRUPED_LEG_LOCATIONS`: 12 cm apart across the
+slope, where the dynamics model was trained to see excavations). As a config file::
+
+    [rig]
+    mode = "quadruped"
+    [legs]
+    node_ids = [0, 1]
+    [world]
+    gantry_leg_nodes = []
+    fixed_leg_nodes = [0, 1]
+    fixed_leg_u_cm = [23.62, 35.78]
+    fixed_leg_v_cm = [35.4, 35.4]
+
+On hardware the ``world.fixed_leg_*`` keys say where the legs stand in the slope frame.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from grainctl.config import Settings
+
+QUADRUPED_NODES = (0, 1)  # left and right front leg
+QUADRUPED_LEG_LOCATIONS = (5, 9)  # grid indices under the legs' axes
+TRIAL_SIM_SPEEDUP = 50.0  # see grainctl.trials.evaluate
+TRIAL_SIM_ENCODER_TIMEOUT_S = 0.5  # as the collection's (grainctl.collect.sim_settings)
+
+
+def quadruped_legs_cm(settings: Settings) -> tuple[tuple[float, float], ...]:
+    """Slope (u, v) cm of the front legs: the grid locations of
+    :data:`QUADRUPED_LEG_LOCATIONS`, rounded to the 0.01 cm."""
+    p = settings.perception
+    grid = p.grid_locations_mm()
+    ou, ov = p.gantry_origin_cm
+    return tuple(
+        (round(ou + grid[i][0] / 10.0, 2), round(ov + grid[i][1] / 10.0, 2))
+        for i in QUADRUPED_LEG_LOCATIONS
+    )
+
+
+def quadruped_settings(settings: Settings) -> Settings:
+    """``settings`` as the quadruped rig (no gantry, two front legs, see the module)."""
+    legs = quadruped_legs_cm(settings)
+    return settings.model_copy(
+        update={
+            "rig": settings.rig.model_copy(update={"mode": "quadruped"}),
+            "legs": dataclasses.replace(settings.legs, node_ids=QUADRUPED_NODES),
+            "world": dataclasses.replace(
+                settings.world,
+                gantry_leg_nodes=(),
+                fixed_leg_nodes=QUADRUPED_NODES,
+                fixed_leg_u_cm=tuple(u for u, _ in legs),
+                fixed_leg_v_cm=tuple(v for _, v in legs),
+            ),
+        }
+    )
+
+
+def trial_sim_settings(settings: Settings, speedup: float | None = None) -> Settings:
+    """The trials' settings for the simulated rig (others are returned as given): time
+    runs ``speedup`` (default :data:`TRIAL_SIM_SPEEDUP`) times faster, and a legs' encoder
+    deadline left at the driver's default is relaxed as for the collection."""
+    if settings.rig.backend != "sim":
+        return settings
+    from drivers.odrive import OdriveConfig
+
+    x = TRIAL_SIM_SPEEDUP if speedup is None else float(speedup)
+    update: dict[str, Any] = {"sim": dataclasses.replace(settings.sim, speedup=x)}
+    if settings.legs.encoder_timeout_s == OdriveConfig().encoder_timeout_s:
+        update["legs"] = dataclasses.replace(
+            settings.legs, encoder_timeout_s=TRIAL_SIM_ENCODER_TIMEOUT_S
+        )
+    return settings.model_copy(update=update)
