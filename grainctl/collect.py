@@ -652,27 +652,29 @@ def sim_settings(settings: Settings, speedup: float | None = None) -> Settings:
 
 
 async def calibration_frame(rig: Rig, *, ask: bool = True) -> DepthFrame:
-    """A frame of the empty slope with the gantry home: on the simulator the world is
-    reset without obstacles; on hardware the technician is asked to clear the slope."""
-    assert rig.gantry is not None and rig.camera is not None
-    if math.dist(rig.gantry.position_mm, HOME_MM) > _AT_MM:
+    """A frame of the empty slope, the gantry (if any) home: on the simulator the world
+    is reset without obstacles; on hardware the technician is asked to clear the slope
+    (``ask=False``: the slope is taken to be clear already)."""
+    assert rig.camera is not None
+    if rig.gantry is not None and math.dist(rig.gantry.position_mm, HOME_MM) > _AT_MM:
         await rig.gantry.move_to(*HOME_MM)
         await rig.gantry.wait_idle()
     if rig.sim is not None:
-        world = rig.sim.world
+        world, camera = rig.sim.world, rig.sim.camera
         seed = rig.settings.sim.seed
 
         def reset_empty() -> int:
             with world.lock:
-                world.inner.reset(seed, obstacles=[])  # type: ignore[attr-defined]
-                world.inner.obstacle_poses()  # type: ignore[attr-defined]
-                assert rig.sim is not None and rig.sim.camera is not None
-                return rig.sim.camera.frames_numbered
+                if hasattr(world.inner, "reset"):  # a flat world is empty already
+                    world.inner.reset(seed, obstacles=[])
+                    world.inner.obstacle_poses()  # type: ignore[attr-defined]
+                assert camera is not None
+                return camera.frames_numbered
 
-        sent = await asyncio.to_thread(reset_empty)
+        numbered = await asyncio.to_thread(reset_empty)
         while True:
             frame = await rig.camera.next_frame()
-            if frame.frame_number > sent:
+            if frame.frame_number > numbered:
                 return frame
     if ask:
         line = await prompt_line(
@@ -786,8 +788,6 @@ async def calibrate_rig(settings: Settings, out: Path) -> Calibration:
     from grainctl.rig import Rig
 
     async with Rig(settings) as rig:
-        if rig.gantry is None:
-            raise CollectError("calibrate needs the gantry rig (rig.mode = 'gantry')")
         frame = await calibration_frame(rig)
     return await asyncio.to_thread(calibrate_command, frame, settings.perception, out)
 

@@ -858,31 +858,10 @@ def _since(mark: dict[str, float], now: dict[str, float]) -> dict[str, float]:
 
 
 async def calibrate_on_rig(rig: Rig, *, ask: bool = True) -> Calibration:
-    """Calibrate from a frame of the empty slope: on the simulator the world is reset
-    without obstacles (with a gantry, it first goes home); on hardware with a gantry the
-    technician is asked to clear the slope (:func:`grainctl.collect.calibration_frame`)."""
+    """Calibrate from a frame of the empty slope
+    (:func:`grainctl.collect.calibration_frame`)."""
+    from grainctl.collect import calibration_frame
     from grainctl.perception import calibrate
 
-    if rig.gantry is not None:
-        from grainctl.collect import calibration_frame
-
-        frame = await calibration_frame(rig, ask=ask)
-    elif rig.sim is not None and rig.camera is not None:
-        world, camera = rig.sim.world, rig.sim.camera
-        seed = rig.settings.sim.seed
-
-        def reset_empty() -> int:
-            with world.lock:
-                world.inner.reset(seed, obstacles=[])  # type: ignore[attr-defined]
-                world.inner.obstacle_poses()  # type: ignore[attr-defined]
-                assert camera is not None
-                return camera.frames_numbered
-
-        sent = await asyncio.to_thread(reset_empty)
-        while True:
-            frame = await rig.camera.next_frame()
-            if frame.frame_number > sent:
-                break
-    else:
-        raise TrialError("the quadruped rig on hardware needs a calibration file")
+    frame = await calibration_frame(rig, ask=ask)
     return await asyncio.to_thread(calibrate, frame, rig.settings.perception)
