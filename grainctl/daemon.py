@@ -1,32 +1,95 @@
-"""The daemon: one state machine that owns the rig.
+"""The daemon: one state machine that owns the rig, the trial store and the trials.
 
 Every command (HTTP or CLI) goes through :class:`Daemon`, so requests never race the
 control loop. States:
 
 - ``idle``: devices open, nothing moving;
 - ``running``: a trial owns the rig;
-- ``awaiting_reset``: between collection trials, waiting for the technician;
+- ``awaiting_reset``: a collection trial waits for the technician to reset the tank
+  (:meth:`Daemon.continue_` confirms it);
 - ``fault``: a device fault latched; everything was stopped;
 - ``estopped``: an e-stop latched; everything was e-stopped.
 
 Faults and e-stops latch: leaving them takes :meth:`Daemon.reset`, which succeeds
 only when no fault is active and never starts motion.
+
+Trials: at most one runs, as a background task, through the same code as the CLI
+(:class:`grainctl.collect.Collector` for ``collect``, the manipulation runner of
+:mod:`grainctl.trials.runner` for ``manipulate``). The trial's own code records its
+life cycle in the store; the daemon watches those writes (to publish them and to learn
+the trial's id) and decides the outcome of what it ends itself: an abort records the
+trial ``aborted``, an e-stop ``estopped``, whatever the trial's code was doing then.
+
+The store opens at start in the data directory (trials a dead process left unfinished
+become ``interrupted``). The calibration is ``<data dir>/calibration.json`` when
+present; otherwise, on the simulated rig, it is computed at start from a frame of the
+empty slope, as ``grainctl calibrate`` does; on hardware without one, trials are
+refused until ``grainctl calibrate`` has written it.
+
+Nothing slow runs on the event loop (the legs' watchdog feed must never wait): store
+writes and reads, perception and PNG encoding run in worker threads.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import dataclasses
 import enum
 import logging
+import math
+import sys
 import time
-from typing import Any
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
+import cv2
+import numpy as np
+
+# Everything a request or a trial may need is imported here, at start: an import on the
+# event loop (compiling a module, say) could hold it past the legs' watchdog.
 from drivers.faults import DeviceFault
-from grainctl.config import Settings
+from drivers.sim.obstacles import KINDS, shape_of
+from grainctl.collect import (
+    CollectError,
+    CollectOptions,
+    Collector,
+    FaultLatch,
+    calibration_frame,
+)
+from grainctl.collect_plan import GROUPS, PAPER_GROUP_TRIALS, PlanConfig, build_plan
+from grainctl.config import DEFAULT_CONFIG, Settings
+from grainctl.errors import GrainctlError
 from grainctl.events import EventBus
+from grainctl.perception import Calibration, Observation, PerceptionError, calibrate, observe
+from grainctl.perception.config import PerceptionConfig
+from grainctl.policy import MODEL_ACTION_INPUT, make_policy
+from grainctl.representations import depth_to_jet
 from grainctl.rig import Rig
+from grainctl.store import StepRecord, TrialNotFound, TrialRecord, TrialStatus, TrialStore
+from grainctl.store.records import jsonable
+from grainctl.trials.runner import TrialError, TrialRunner
+from grainctl.trials.tasks import spec_of
+
+if TYPE_CHECKING:
+    from drivers.realsense import DepthFrame
+    from grainctl.collect_plan import PlanEntry
 
 logger = logging.getLogger(__name__)
+
+CALIBRATION_FILE = "calibration.json"
+# the dynamics model of the learned policies (``grain``, ``grain-plus``)
+DEFAULT_CHECKPOINT = DEFAULT_CONFIG.parent / "models" / "grain-release-small.pt"
+MAX_OBSTACLES = 4  # K: obstacles in one trial
+# the depth view: an obstacle's circle (the hemisphere's radius), a target's square (half
+# its side: the paper's success distance)
+OBSTACLE_RADIUS_CM = 2.5
+TARGET_HALF_CM = 2.5
+SWITCH_INTERVAL_S = 0.001  # the interpreter's GIL switch interval while the daemon runs
+_IDLE_OBSERVE_S = 1.0  # at most one idle observation (for the depth view) this often
+_WIND_DOWN_S = 10.0  # an abort waits this long for the trial to record its end
 
 
 class RigState(enum.StrEnum):
@@ -37,24 +100,411 @@ class RigState(enum.StrEnum):
     ESTOPPED = "estopped"
 
 
-class Conflict(Exception):
+class Conflict(GrainctlError):
     """A command that the current state does not allow (HTTP 409)."""
 
 
+class NotFound(GrainctlError):
+    """No such trial (HTTP 404)."""
+
+
+class Unavailable(GrainctlError):
+    """What was asked for does not exist yet, e.g. no camera frame (HTTP 503)."""
+
+
+class InvalidRequest(ValueError):
+    """A trial request out of range; ``field`` names the request's field (HTTP 422)."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(message)
+        self.field = field
+
+
+# --- the collection trial ------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CollectRequest:
+    """One trial of the paper's collection protocol, run by :class:`Collector`.
+
+    ``method`` is the plan group (``same_location``, ``same_start``, ``vary_both``; None
+    draws it as the paper's proportions do for the seed); ``max_steps`` excavations;
+    ``seed`` seeds the plan (obstacle start, locations, the simulated slope);
+    ``obstacles`` (simulated rig only) places the obstacles at these ``(u, v)`` cm
+    instead of the plan's starts; ``confirm_reset`` waits for :meth:`Daemon.continue_`
+    before the trial (None: on hardware only).
+    """
+
+    method: str | None = None
+    max_steps: int = 10
+    seed: int = 0
+    obstacle: str = "hemisphere"
+    n_obstacles: int = 1
+    obstacles: tuple[tuple[float, float], ...] = ()
+    confirm_reset: bool | None = None
+
+    def __post_init__(self) -> None:
+        if self.method is not None and self.method not in GROUPS:
+            raise InvalidRequest("method", f"method must be one of {', '.join(GROUPS)} or null")
+        if self.obstacle not in KINDS:
+            raise InvalidRequest("obstacle", f"obstacle must be one of {', '.join(KINDS)}")
+        if self.obstacles:
+            if len(self.obstacles) > MAX_OBSTACLES:
+                raise InvalidRequest("obstacles", f"obstacles: at most {MAX_OBSTACLES} (K <= 4)")
+            if self.n_obstacles != len(self.obstacles):
+                raise InvalidRequest("obstacles", "n_obstacles must equal len(obstacles)")
+            r = shape_of(self.obstacle).radius_cm
+            tank_u, tank_v = PerceptionConfig().tank_cm
+            for i, (u, v) in enumerate(self.obstacles):
+                if not (math.isfinite(u) and math.isfinite(v)):
+                    raise InvalidRequest("obstacles", f"obstacles[{i}] must be finite")
+                if not (r <= u <= tank_u - r and r <= v <= tank_v - r):
+                    raise InvalidRequest(
+                        "obstacles",
+                        f"obstacles[{i}] ({u:g}, {v:g}) cm is outside the tank "
+                        f"(u within {r:g}-{tank_u - r:g}, v within {r:g}-{tank_v - r:g} cm)",
+                    )
+                for j, (a, b) in enumerate(self.obstacles[:i]):
+                    if math.hypot(u - a, v - b) < 2 * r:
+                        raise InvalidRequest(
+                            "obstacles", f"obstacles[{j}] and obstacles[{i}] overlap"
+                        )
+        try:
+            self.plan_config()
+        except ValueError as err:
+            name, _, rest = str(err).partition(" ")
+            name = {"steps": "max_steps", "obstacles": "n_obstacles"}.get(name, name)
+            raise InvalidRequest(name, f"{name} {rest}") from None
+
+    def plan_config(self) -> Any:
+        weights = PAPER_GROUP_TRIALS
+        if self.method is not None:
+            weights = tuple(int(g == self.method) for g in GROUPS)  # type: ignore[assignment]
+        return PlanConfig(
+            trials=1,
+            steps=self.max_steps,
+            seed=self.seed,
+            obstacle=self.obstacle,
+            obstacles=self.n_obstacles,
+            group_weights=weights,
+        )
+
+    def to_json(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["obstacles"] = [list(p) for p in self.obstacles]
+        return d
+
+
+# --- a trial under way ---------------------------------------------------------------
+
+
+@dataclass
+class LiveTrial:
+    """The trial the daemon runs (at most one)."""
+
+    kind: str
+    method: str
+    task_name: str | None
+    request: dict[str, Any]
+    faults: FaultLatch
+    created: asyncio.Future[int]
+    id: int | None = None
+    status: str = "pending"
+    steps: int = 0  # steps recorded (the final observation of a collection included)
+    awaiting: bool = False
+    # set by an abort or e-stop: the status and reason the trial's end is recorded with
+    override: tuple[str, str] | None = None
+    resume: asyncio.Event = field(default_factory=asyncio.Event)
+    task: asyncio.Task[None] | None = None
+    error: BaseException | None = None
+    success: bool | None = None  # as recorded (completed trials)
+    reason: str | None = None  # as recorded
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "id": self.id,
+            "kind": self.kind,
+            "method": self.method,
+            "task": self.task_name,
+            "status": self.status,
+            "step": self.steps,
+            "awaiting_reset": self.awaiting,
+            "success": self.success,
+            "reason": self.reason,
+        }
+
+
+class _WatchedStore:
+    """The store as a trial's code sees it: every call goes to the real store; status
+    writes of the live trial are published (and an abort's or e-stop's outcome
+    replaces the one the trial's code records). Methods run in worker threads."""
+
+    def __init__(
+        self,
+        store: TrialStore,
+        live: LiveTrial,
+        loop: asyncio.AbstractEventLoop,
+        on_record: Callable[[LiveTrial, TrialRecord], None],
+        *,
+        hide_history: bool = False,
+    ) -> None:
+        self._store = store
+        self._live = live
+        self._loop = loop
+        self._on_record = on_record
+        self._hide_history = hide_history
+        self._trial_id: int | None = None
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._store, name)
+
+    def create_trial(self, *args: Any, **kwargs: Any) -> TrialRecord:
+        record = self._store.create_trial(*args, **kwargs)
+        if self._trial_id is None:
+            self._trial_id = record.id
+        self._loop.call_soon_threadsafe(self._on_record, self._live, record)
+        return record
+
+    def set_status(
+        self,
+        trial_id: int,
+        status: str,
+        *,
+        success: bool | None = None,
+        reason: str | None = None,
+    ) -> TrialRecord:
+        override = self._live.override
+        if override is not None and trial_id == self._trial_id and TrialStatus(status).terminal:
+            status, reason = override
+            success = None
+        record = self._store.set_status(trial_id, status, success=success, reason=reason)
+        self._loop.call_soon_threadsafe(self._on_record, self._live, record)
+        return record
+
+    def list_trials(self, *args: Any, **kwargs: Any) -> list[TrialRecord]:
+        # a trial started here is one request, never the resumption of a plan
+        if self._hide_history:
+            return []
+        return self._store.list_trials(*args, **kwargs)
+
+
+# --- the depth view --------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class DepthView:
+    """What the depth picture shows: slope cm positions, each ``{id, x_cm, y_cm}``."""
+
+    frame: DepthFrame
+    calib: Calibration | None
+    obstacles: tuple[dict[str, Any], ...]
+    targets: tuple[dict[str, Any], ...]
+    predictions: tuple[dict[str, Any], ...]
+
+
+def render_depth_view(view: DepthView) -> bytes:
+    """The depth frame as JET (near..far mm) with obstacles (circles and ids), targets
+    (squares) and predicted positions (dots) drawn; PNG bytes."""
+    cfg = view.calib.config if view.calib is not None else PerceptionConfig()
+    mm = np.asarray(view.frame.depth, dtype=np.float32) * np.float32(
+        view.frame.depth_scale_m * 1000.0
+    )
+    img = np.ascontiguousarray(depth_to_jet(mm, cfg.near_mm, cfg.far_mm)[:, :, ::-1])
+    calib = view.calib
+    if calib is not None:
+        white, black, magenta = (255, 255, 255), (0, 0, 0), (255, 0, 255)
+
+        def px(u: float, v: float, h: float = 0.0) -> tuple[int, int]:
+            x, y = calib.slope_to_pixel(u, v, h)
+            return round(float(x)), round(float(y))
+
+        def scale(u: float, v: float) -> float:  # px per cm around (u, v)
+            a, b = px(u - 0.5, v), px(u + 0.5, v)
+            return max(math.hypot(b[0] - a[0], b[1] - a[1]), 1.0)
+
+        for t in view.targets:
+            c = px(t["x_cm"], t["y_cm"])
+            half = round(TARGET_HALF_CM * scale(t["x_cm"], t["y_cm"]))
+            cv2.rectangle(img, (c[0] - half, c[1] - half), (c[0] + half, c[1] + half), white, 2)
+            if t.get("id") is not None:
+                cv2.putText(
+                    img, str(t["id"]), (c[0] + half + 2, c[1] + half),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.4, white, 1, cv2.LINE_AA,
+                )  # fmt: skip
+        for o in view.obstacles:
+            c = px(o["x_cm"], o["y_cm"], cfg.label_height_cm)
+            r = round(OBSTACLE_RADIUS_CM * scale(o["x_cm"], o["y_cm"]))
+            cv2.circle(img, c, r, black, 2, cv2.LINE_AA)
+            cv2.putText(
+                img, str(o["id"]), (c[0] - 4, c[1] + 4),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.45, white, 1, cv2.LINE_AA,
+            )  # fmt: skip
+        for p in view.predictions:
+            c = px(p["x_cm"], p["y_cm"], cfg.label_height_cm)
+            cv2.circle(img, c, 4, magenta, -1, cv2.LINE_AA)
+    ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    if not ok:
+        raise GrainctlError("cannot encode the depth view as PNG")
+    return bytes(buf.tobytes())
+
+
+def predicted_points(predictions: Any, action: int | None) -> list[dict[str, Any]]:
+    """The predicted next centre of every obstacle for the chosen action, from a step's
+    recorded ``predictions``: the manipulation runner's ``{"decision": {"predictions":
+    {id: [[x, y] per candidate]}}, "chosen": column}``, a bare decision's
+    ``{"predictions": {...}, "action": i}``, or ``{"predicted": {id: [x, y]}}``."""
+    if not isinstance(predictions, Mapping):
+        return []
+    out: list[dict[str, Any]] = []
+    direct = predictions.get("predicted")
+    if isinstance(direct, Mapping):
+        for k, xy in direct.items():
+            with contextlib.suppress(TypeError, ValueError, IndexError):
+                out.append({"id": int(k), "x_cm": float(xy[0]), "y_cm": float(xy[1])})
+        return out
+    decision = predictions.get("decision")
+    doc = decision if isinstance(decision, Mapping) else predictions
+    per = doc.get("predictions")
+    col = predictions.get("chosen")
+    if not isinstance(col, int):
+        col = doc.get("action", action)
+    if not isinstance(per, Mapping) or not isinstance(col, int):
+        return []
+    for k, rows in per.items():
+        with contextlib.suppress(TypeError, ValueError, IndexError):
+            xy = rows[col]
+            out.append({"id": int(k), "x_cm": float(xy[0]), "y_cm": float(xy[1])})
+    return out
+
+
+def _pursued_targets(predictions: Any) -> list[dict[str, Any]] | None:
+    """The targets a manipulation step pursued, ``{track id: [x, y]}`` in its record."""
+    doc = predictions.get("targets") if isinstance(predictions, Mapping) else None
+    if not isinstance(doc, Mapping):
+        return None
+    out = []
+    for k, xy in doc.items():
+        with contextlib.suppress(TypeError, ValueError, IndexError):
+            out.append({"id": int(k), "x_cm": float(xy[0]), "y_cm": float(xy[1])})
+    return out
+
+
+def _record_targets(targets: Any) -> list[dict[str, Any]]:
+    """A manipulate trial's recorded targets (per obstacle, ``[[x, y], ...]``)."""
+    out: list[dict[str, Any]] = []
+    for ts in targets if isinstance(targets, list) else ():
+        with contextlib.suppress(TypeError, ValueError, IndexError):
+            for xy in ts:
+                out.append({"id": None, "x_cm": float(xy[0]), "y_cm": float(xy[1])})
+    return out
+
+
+def _positions(values: Any) -> list[dict[str, Any]]:
+    """``{id, x_cm, y_cm}`` dicts from obstacle records, mappings or ``(id, x, y)``."""
+    out = []
+    for i, v in enumerate(values or ()):
+        with contextlib.suppress(TypeError, ValueError, KeyError, IndexError):
+            if hasattr(v, "to_json"):
+                v = v.to_json()
+            if isinstance(v, Mapping):
+                ident = v.get("id", i)
+                x, y = float(v["x_cm"]), float(v["y_cm"])
+            elif len(v) == 3:
+                ident, x, y = v
+            else:
+                ident, (x, y) = i, v
+            out.append({"id": None if ident is None else int(ident), "x_cm": float(x),
+                        "y_cm": float(y)})  # fmt: skip
+    return out
+
+
+def step_event(step: StepRecord) -> dict[str, Any]:
+    """The ``step`` event of one recorded step."""
+    return {
+        "trial_id": step.trial_id,
+        "index": step.index,
+        "action": step.action_index,
+        "action_pos_mm": None if step.action_pos_mm is None else list(step.action_pos_mm),
+        "obstacles_before": [o.to_json() for o in step.obstacles_before],
+        "obstacles_after": [o.to_json() for o in step.obstacles_after],
+        "predictions": step.predictions,
+        "predicted": predicted_points(step.predictions, step.action_index),
+        "started_at": step.started_at,
+        "ended_at": step.ended_at,
+    }
+
+
+# --- the daemon --------------------------------------------------------------------------
+
+
 class Daemon:
-    def __init__(self, settings: Settings) -> None:
+    """The rig, the trial store, the calibration and the one trial under way.
+
+    ``data_dir`` (default: the settings' data directory, relative to the default config's
+    folder) holds the trial store and ``calibration.json``; ``checkpoint`` is the dynamics
+    model of the learned policies (default: the shipped one). ``preload_model`` imports
+    the model's libraries (torch) at start, before the devices open: imported during a
+    trial, they would take the CPU from the drivers' keep-alive traffic.
+    """
+
+    def __init__(
+        self,
+        settings: Settings,
+        *,
+        data_dir: Path | str | None = None,
+        checkpoint: Path | str | None = None,
+        preload_model: bool = True,
+    ) -> None:
         self.settings = settings
+        self.data_dir = (
+            Path(data_dir) if data_dir is not None else settings.data_dir(DEFAULT_CONFIG.parent)
+        )
         self.state = RigState.IDLE
         self.reason = ""  # why the state is fault/estopped
         self.last_fault: dict[str, str] = {}  # device name -> last fault message
         self.started_at = time.time()
         self.rig: Rig | None = None
+        self.store: TrialStore | None = None
+        self.calibration: Calibration | None = None
+        self.calibration_source = "none"  # "file", "computed" or "none"
         self.events = EventBus()
+        self.trial: LiveTrial | None = None
+        self.last_trial: dict[str, Any] | None = None
+        # what the depth view shows (slope cm)
+        self.obstacles: list[dict[str, Any]] = []
+        self.targets: list[dict[str, Any]] = []
+        self.predictions: list[dict[str, Any]] = []
+        self._view_version = 0
+        self._geometry: dict[str, Any] | None = None
+        self.checkpoint = checkpoint if checkpoint is not None else DEFAULT_CHECKPOINT
+        self._predictor: Any = None
+        self.preload_model = preload_model
+        self._png: tuple[tuple[int, int], asyncio.Future[bytes]] | None = None
+        self._idle_obs: Observation | None = None
+        self._idle_observed_at = -math.inf
         self._background: set[asyncio.Task[None]] = set()
         self._shutdown_done = False
+        self._switch_interval: float | None = None
+
+    # --- start ------------------------------------------------------------------------
 
     async def start(self) -> None:
-        """Open the rig. A device that fails to open leaves the daemon up, in ``fault``."""
+        """Open the store and the rig, load or compute the calibration. A device that
+        fails to open leaves the daemon up, in ``fault``; a store that cannot be opened
+        (another process holds it, say) stops start-up."""
+        self.store = await asyncio.to_thread(TrialStore, self.data_dir)
+        if self.preload_model:
+            await asyncio.to_thread(_preload_model)
+        # The event loop shares the interpreter with the emulators' and workers' threads;
+        # a thread that wants the GIL waits up to the switch interval for it, at every
+        # wake-up of the loop. Shorter than the default 5 ms, so that the loop (the legs'
+        # watchdog feed, the HTTP requests) waits less behind number crunching.
+        self._switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
+        if self.store.recovered:
+            logger.warning(
+                "trials %s were left unfinished: now interrupted", list(self.store.recovered)
+            )
         self.rig = Rig(self.settings, on_fault=self._on_device_fault)
         try:
             await self.rig.open()
@@ -62,11 +512,45 @@ class Daemon:
             self._latch_fault(fault)
         except OSError as err:
             self._latch(RigState.FAULT, f"rig failed to open: {err}")
+        await self._load_calibration()
+
+    async def _load_calibration(self) -> None:
+        path = self.data_dir / CALIBRATION_FILE
+        if path.is_file():
+            try:
+                self.calibration = await asyncio.to_thread(Calibration.read, path)
+                self.calibration_source = "file"
+                logger.info("calibration read from %s", path)
+                return
+            except PerceptionError as err:
+                logger.error("%s; run grainctl calibrate to write a new one", err)
+        rig = self.rig
+        if rig is None or rig.sim is None or rig.camera is None or self.state is not RigState.IDLE:
+            if rig is not None and rig.sim is None:
+                logger.warning(
+                    "no calibration in %s: trials are refused until grainctl calibrate "
+                    "has written %s",
+                    self.data_dir,
+                    CALIBRATION_FILE,
+                )
+            return
+        try:
+            frame = await calibration_frame(rig, ask=False)
+            self.calibration = await asyncio.to_thread(calibrate, frame, self.settings.perception)
+            self.calibration_source = "computed"
+            logger.info("calibration computed from a frame of the empty simulated slope")
+        except (PerceptionError, DeviceFault, GrainctlError) as err:
+            logger.error("simulated rig: calibration failed: %s", err)
 
     # --- commands -------------------------------------------------------------------
 
     async def estop(self) -> None:
-        """E-stop every actuator; idempotent, never refused."""
+        """E-stop every actuator; idempotent, never refused. A trial under way ends
+        ``estopped``."""
+        live = self.trial
+        if live is not None and live.task is not None and not live.task.done():
+            live.override = ("estopped", "emergency stop requested")
+            live.task.cancel()
         if self.rig is not None:
             await self.rig.emergency_stop()
         if self.state is not RigState.ESTOPPED:
@@ -76,6 +560,8 @@ class Daemon:
         """Clear a latched fault or e-stop if nothing is still failing; no motion."""
         if self.state not in (RigState.FAULT, RigState.ESTOPPED):
             return
+        if self.trial is not None:
+            raise Conflict("cannot reset: the trial under way is still stopping; try again")
         rig = self.rig
         if rig is None or rig.camera is None or rig.legs is None:
             raise Conflict(f"cannot reset: {self.reason}")
@@ -91,18 +577,147 @@ class Daemon:
         logger.info("reset: %s cleared", self.state)
         self._set_state(RigState.IDLE, "")
 
+    async def start_trial(self, request: Any) -> int:
+        """Start a trial (a :class:`CollectRequest`, or the manipulation runner's
+        ``TrialRequest``) in the background; returns its id once it is recorded.
+
+        Raises :class:`InvalidRequest` for what this rig cannot do (whatever the state),
+        :class:`Conflict` while another trial runs or the rig is not idle."""
+        if self.store is None or self.rig is None:
+            raise Conflict("the daemon is not started")
+        if self.calibration is None:
+            raise Conflict(
+                f"no calibration: run grainctl calibrate (it writes {CALIBRATION_FILE} in "
+                f"{self.data_dir}) and restart the daemon"
+            )
+        loop = asyncio.get_running_loop()
+        collect = isinstance(request, CollectRequest)
+        live = LiveTrial(
+            kind="collect" if collect else "manipulate",
+            method=(request.method or "plan") if collect else str(getattr(request, "method", "")),
+            task_name=None if collect else getattr(request, "task", None),
+            request=request.to_json() if collect else _request_json(request),
+            faults=FaultLatch(),
+            created=loop.create_future(),
+        )
+        # validated against this rig first (nothing moves, nothing is recorded)
+        if isinstance(request, CollectRequest):
+            run = self._collect_runner(live, request)
+        else:
+            run = await self._manipulate_runner(live, request)
+        if self.trial is not None:
+            raise Conflict(f"trial {self.trial.id} is {self.trial.status}; abort it first")
+        if self.state is not RigState.IDLE:
+            raise Conflict(
+                f"the rig is {self.state}" + (f" ({self.reason})" if self.reason else "")
+                + ("; POST /api/reset first" if self.state in (RigState.FAULT,
+                                                               RigState.ESTOPPED) else "")
+            )  # fmt: skip
+        # the trial is the daemon's from here (no await since the checks above)
+        self.trial = live
+        self.targets = [] if collect else _positions(getattr(request, "targets", None))
+        self.predictions = []
+        self._touch_view()
+        self._set_state(RigState.RUNNING, "")
+        live.task = loop.create_task(self._run_trial(live, run), name="trial")
+        waits: set[asyncio.Future[Any]] = {live.created, live.task}
+        await asyncio.wait(waits, return_when=asyncio.FIRST_COMPLETED)
+        if live.created.done() and not live.created.cancelled():
+            return live.created.result()
+        await asyncio.wait({live.task})
+        err = live.error
+        if isinstance(err, InvalidRequest):
+            raise err
+        raise Conflict(f"the trial could not start: {err}" if err else "the trial did not start")
+
+    async def abort(self, trial_id: int) -> dict[str, Any]:
+        """Abort the trial under way (it is recorded ``aborted``); returns it as stored."""
+        live = await self._live(trial_id)
+        if live.task is not None and not live.task.done():
+            if live.override is None:
+                live.override = ("aborted", "aborted by the operator")
+            live.task.cancel()
+            await asyncio.wait({live.task}, timeout=_WIND_DOWN_S)
+        return await self.get_trial(trial_id)
+
+    async def continue_(self, trial_id: int) -> dict[str, Any]:
+        """The technician has reset the tank: the trial ``awaiting_reset`` goes on."""
+        live = await self._live(trial_id)
+        if not live.awaiting:
+            raise Conflict(f"trial {trial_id} is {live.status}, not awaiting_reset")
+        live.resume.set()
+        return live.to_json()
+
+    async def _live(self, trial_id: int) -> LiveTrial:
+        """The trial under way if it is ``trial_id``; :class:`NotFound` for no such trial,
+        :class:`Conflict` for one that has ended."""
+        live = self.trial
+        if live is None or live.id != trial_id:
+            trial = await self.get_trial(trial_id)
+            raise Conflict(f"trial {trial_id} is {trial['status']}, not under way")
+        return live
+
     async def shutdown(self) -> None:
-        """The one shutdown path: stop and close every device, once."""
+        """The one shutdown path: end the trial, stop and close every device, once."""
         if self._shutdown_done:
             return
         self._shutdown_done = True
+        live = self.trial
+        if live is not None and live.task is not None:
+            if live.override is None:
+                live.override = ("aborted", "the daemon shut down")
+            live.task.cancel()
+            await asyncio.gather(live.task, return_exceptions=True)
         for task in list(self._background):
             task.cancel()
         await asyncio.gather(*self._background, return_exceptions=True)
+        if self._png is not None:
+            await asyncio.gather(self._png[1], return_exceptions=True)
         if self.rig is not None:
             await self.rig.close()
+        if self.store is not None:
+            await asyncio.to_thread(self.store.close)
+        if self._switch_interval is not None:
+            sys.setswitchinterval(self._switch_interval)
 
-    # --- views ------------------------------------------------------------------------
+    # --- queries ----------------------------------------------------------------------
+
+    async def list_trials(self, limit: int = 50, offset: int = 0) -> dict[str, Any]:
+        store = self._store()
+
+        def read() -> tuple[list[TrialRecord], int]:
+            return store.list_trials(offset=offset, limit=limit), store.count_trials()
+
+        trials, total = await asyncio.to_thread(read)
+        return {
+            "trials": [_trial_summary(t) for t in trials],
+            "total": total,
+            "limit": limit,
+            "offset": offset,
+        }
+
+    async def get_trial(self, trial_id: int) -> dict[str, Any]:
+        """The trial as stored, with its steps; :class:`NotFound` when there is none."""
+        store = self._store()
+
+        def read() -> tuple[TrialRecord, list[StepRecord]]:
+            return store.get_trial(trial_id), store.steps(trial_id)
+
+        try:
+            trial, steps = await asyncio.to_thread(read)
+        except TrialNotFound:
+            raise NotFound(f"trial {trial_id} not found") from None
+        out = _trial_summary(trial)
+        out["config"] = trial.config
+        out["steps"] = [_step_json(s) for s in steps]
+        live = self.trial
+        out["live"] = live is not None and live.id == trial_id
+        return out
+
+    def _store(self) -> TrialStore:
+        if self.store is None:
+            raise Unavailable("the trial store is not open")
+        return self.store
 
     def status(self) -> dict[str, Any]:
         rig = self.rig
@@ -140,10 +755,336 @@ class Daemon:
             "devices": devices,
             "last_fault": dict(self.last_fault),
             "gantry_position_mm": gantry_position,
+            "trial": self.trial.to_json() if self.trial is not None else None,
+            "last_trial": self.last_trial,
+            "obstacles": list(self.obstacles),
+            "targets": list(self.targets),
+            "predicted": list(self.predictions),
+            "calibrated": self.calibration is not None,
+            "calibration_source": self.calibration_source,
             "uptime_s": round(time.time() - self.started_at, 3),
         }
 
-    # --- private ----------------------------------------------------------------------
+    # --- the depth view ---------------------------------------------------------------
+
+    async def depth_png(self) -> bytes:
+        """The latest frame as a PNG with obstacles, targets and predictions drawn
+        (:class:`Unavailable` before the first frame). Rendered off the event loop, once
+        per frame and view; concurrent requests share one rendering."""
+        rig = self.rig
+        frame = rig.camera.latest() if rig is not None and rig.camera is not None else None
+        if frame is None:
+            raise Unavailable("no camera frame yet")
+        key = (int(frame.frame_number), self._view_version)
+        if self._png is not None and self._png[0] == key:
+            return await asyncio.shield(self._png[1])
+        observe_now = (
+            self.trial is None
+            and self.calibration is not None
+            and self.state is RigState.IDLE
+            and time.monotonic() - self._idle_observed_at >= _IDLE_OBSERVE_S
+        )
+        gantry_mm = (
+            tuple(rig.gantry.position_mm) if rig is not None and rig.gantry is not None else None
+        )
+        fut = asyncio.ensure_future(self._render(frame, observe_now, gantry_mm))
+        self._png = (key, fut)
+        return await asyncio.shield(fut)
+
+    async def _render(
+        self, frame: DepthFrame, observe_now: bool, gantry_mm: tuple[float, ...] | None
+    ) -> bytes:
+        calib = self.calibration
+        if observe_now and calib is not None:
+            self._idle_observed_at = time.monotonic()
+            prev = self._idle_obs
+            obs = await asyncio.to_thread(self._observe_idle, frame, calib, prev, gantry_mm)
+            if obs is not None and self.trial is None:
+                self._idle_obs = obs
+                self.obstacles = [
+                    {"id": o.id, "x_cm": round(o.u_cm, 2), "y_cm": round(o.v_cm, 2)}
+                    for o in obs.obstacles
+                    if o.missed == 0
+                ]
+        view = DepthView(
+            frame=frame,
+            calib=calib,
+            obstacles=tuple(self.obstacles),
+            targets=tuple(self.targets),
+            predictions=tuple(self.predictions),
+        )
+        return await asyncio.to_thread(render_depth_view, view)
+
+    @staticmethod
+    def _observe_idle(
+        frame: DepthFrame,
+        calib: Calibration,
+        prev: Observation | None,
+        gantry_mm: tuple[float, ...] | None,
+    ) -> Observation | None:
+        at = (float(gantry_mm[0]), float(gantry_mm[1])) if gantry_mm is not None else None
+        try:
+            return observe(frame, calib, prev, gantry_mm=at)
+        except PerceptionError as err:
+            logger.debug("idle observation failed: %s", err)
+            return None
+
+    def camera_geometry(self) -> dict[str, Any]:
+        """How the depth picture maps to the slope, for a client that places targets by
+        clicking on it: 3x3 homographies between pixels and slope cm (on the prepared
+        surface, h = 0), the tank and the action grid."""
+        if self._geometry is not None:
+            return self._geometry
+        calib = self.calibration
+        cam = self.settings.camera
+        out: dict[str, Any] = {
+            "width": cam.width,
+            "height": cam.height,
+            "calibrated": calib is not None,
+            "tank_cm": list(self.settings.perception.tank_cm),
+        }
+        if calib is None:
+            return out
+        u0, v0 = 0.0, 0.0
+        u1, v1 = calib.config.tank_cm
+        uv = np.array([[u0, v0], [u1, v0], [u1, v1], [u0, v1], [u1 / 2, v1 / 2]], np.float64)
+        x, y = calib.slope_to_pixel(uv[:, 0], uv[:, 1])
+        xy = np.stack([x, y], -1)
+        h_px_to_cm, _ = cv2.findHomography(xy, uv)
+        grid = calib.grid_slope_cm()
+        gx, gy = calib.slope_to_pixel(grid[:, 0], grid[:, 1])
+        out.update(
+            {
+                "width": calib.width,
+                "height": calib.height,
+                "pixel_to_slope": np.asarray(h_px_to_cm).round(9).tolist(),
+                "slope_to_pixel": np.linalg.inv(h_px_to_cm).round(9).tolist(),
+                "grid": [
+                    {
+                        "index": i,
+                        "x_cm": round(float(grid[i, 0]), 3),
+                        "y_cm": round(float(grid[i, 1]), 3),
+                        "px": round(float(gx[i]), 2),
+                        "py": round(float(gy[i]), 2),
+                    }
+                    for i in range(len(grid))
+                ],
+            }
+        )
+        self._geometry = out
+        return out
+
+    # --- running a trial ------------------------------------------------------------------
+
+    def _collect_runner(self, live: LiveTrial, request: CollectRequest) -> Callable[[], Any]:
+        rig, calib = self.rig, self.calibration
+        assert rig is not None and calib is not None and self.store is not None
+        if request.obstacles and rig.sim is None:
+            raise InvalidRequest("obstacles", "obstacle placement is for the simulated rig only")
+        try:
+            plan = build_plan(request.plan_config(), self.settings.perception)
+        except ValueError as err:
+            raise InvalidRequest("obstacles", str(err)) from None
+        if request.obstacles:
+            entry = dataclasses.replace(
+                plan.entries[0],
+                obstacles=tuple(
+                    (request.obstacle, round(u, 2), round(v, 2)) for u, v in request.obstacles
+                ),
+            )
+            plan = dataclasses.replace(plan, entries=(entry,))
+        store = _WatchedStore(
+            self.store, live, asyncio.get_running_loop(), self._on_record, hide_history=True
+        )
+
+        async def confirm(index: int, entry: PlanEntry) -> bool:
+            return await self._await_reset(live)
+
+        try:
+            collector = Collector(
+                rig,
+                store,  # type: ignore[arg-type]
+                plan,
+                calib,
+                CollectOptions(confirm_resets=request.confirm_reset),
+                confirm_reset=confirm,
+                on_step=lambda trial, step: self._on_step(live, step),
+                faults=live.faults,
+            )
+        except CollectError as err:
+            raise Conflict(str(err)) from None
+
+        async def run() -> None:
+            await collector.run()
+
+        return run
+
+    async def _manipulate_runner(self, live: LiveTrial, request: Any) -> Callable[[], Any]:
+        rig, calib = self.rig, self.calibration
+        assert rig is not None and calib is not None and self.store is not None
+        store = _WatchedStore(self.store, live, asyncio.get_running_loop(), self._on_record)
+        try:
+            runner = TrialRunner(
+                rig,
+                store,  # type: ignore[arg-type]
+                calib,
+                _NoPolicy(),
+                on_step=lambda trial, step, *_: self._on_step(live, step),
+                faults=live.faults,
+            )
+        except TrialError as err:
+            raise Conflict(str(err)) from None
+        if spec_of(request.task).quadruped != runner.quadruped:
+            raise InvalidRequest(
+                "task", f"task {request.task!r} cannot run on this rig (rig.mode = {runner.mode!r})"
+            )
+        try:
+            request.check_workspace(runner.workspace)
+        except ValueError as err:
+            raise InvalidRequest("targets", str(err)) from None
+        runner.policy = await self._policy(str(request.method), calib)
+
+        async def run() -> None:
+            outcome = await runner.run(request)
+            if getattr(outcome, "status", None) == "fault":
+                raise _TrialFault(str(outcome.reason))
+
+        return run
+
+    async def _policy(self, method: str, calib: Calibration) -> Any:
+        """The policy of ``method``; learned ones share one predictor of the shipped
+        checkpoint, loaded (off the event loop) on first use."""
+        predictor = None
+        if method in MODEL_ACTION_INPUT:
+            if self._predictor is None:
+                from grainctl.policy.predictor import ModelPredictor
+
+                self._predictor = await asyncio.to_thread(ModelPredictor, self.checkpoint, calib)
+            predictor = self._predictor
+        try:
+            return make_policy(method, predictor)
+        except ValueError as err:
+            raise InvalidRequest("method", str(err)) from None
+
+    async def _await_reset(self, live: LiveTrial) -> bool:
+        """The collection's reset dialogue: wait for :meth:`continue_`."""
+        live.awaiting = True
+        live.resume.clear()
+        if self.state is RigState.RUNNING:
+            self._set_state(
+                RigState.AWAITING_RESET,
+                f"trial {live.id}: reset the tank, then continue the trial",
+            )
+        self.events.publish("trial", self._trial_event(live))
+        try:
+            await live.resume.wait()
+        finally:
+            live.awaiting = False
+        if self.state is RigState.AWAITING_RESET:
+            self._set_state(RigState.RUNNING, "")
+        return True
+
+    async def _run_trial(self, live: LiveTrial, run: Callable[[], Any]) -> None:
+        try:
+            await run()
+        except asyncio.CancelledError:
+            logger.info("trial %s: stopped (%s)", live.id, live.override)
+        except BaseException as err:
+            live.error = err
+            fault = _device_fault(err)
+            if isinstance(err, _TrialFault):
+                self._latch_trial_fault(live, str(err))
+            elif fault is not None:
+                self._latch_fault(fault)
+                if self.rig is not None:
+                    await self.rig.emergency_stop()
+            elif not isinstance(err, (GrainctlError, InvalidRequest)):
+                logger.exception("trial %s failed", live.id)
+            else:
+                logger.error("trial %s: %s", live.id, err)
+        finally:
+            try:
+                await self._settle_record(live)
+            finally:
+                self._trial_ended(live)
+
+    async def _settle_record(self, live: LiveTrial) -> None:
+        """A trial whose code could not record its end is recorded here."""
+        if live.id is None or self.store is None:
+            return
+        store = self.store
+        trial_id = live.id
+        try:
+            record = await asyncio.to_thread(store.get_trial, trial_id)
+            if record.status.terminal:
+                self._on_record(live, record)
+                if record.status == "fault":
+                    self._latch_trial_fault(live, str(record.reason))
+                return
+            if live.override is not None:
+                status, reason = live.override
+            elif live.error is not None and _device_fault(live.error) is not None:
+                status, reason = "fault", f"{type(live.error).__name__}: {live.error}"
+            else:
+                status = "aborted"
+                reason = f"{type(live.error).__name__}: {live.error}" if live.error else "ended"
+            record = await asyncio.to_thread(store.set_status, trial_id, status, reason=reason)
+            self._on_record(live, record)
+        except GrainctlError as err:
+            logger.error("trial %d: cannot record its end: %s", trial_id, err)
+
+    def _trial_ended(self, live: LiveTrial) -> None:
+        if self.trial is live:
+            self.trial = None
+        self.last_trial = live.to_json()
+        self.predictions = []
+        self._touch_view()
+        self._idle_obs = None
+        self._idle_observed_at = -math.inf
+        if self.state in (RigState.RUNNING, RigState.AWAITING_RESET):
+            self._set_state(RigState.IDLE, "")
+        if not live.created.done():
+            live.created.cancel()
+
+    def _on_record(self, live: LiveTrial, record: TrialRecord) -> None:
+        """A status write of the live trial committed (called on the event loop)."""
+        if live.id is None:
+            live.id = record.id
+        if record.id != live.id:
+            return
+        live.status = str(record.status)
+        live.method, live.task_name = record.method, record.task
+        live.steps = record.n_steps
+        live.success, live.reason = record.success, record.reason
+        self.events.publish("trial", self._trial_event(live))
+        if record.status.terminal:
+            self.last_trial = live.to_json()
+        if not live.created.done():
+            live.created.set_result(record.id)
+            if live.kind == "manipulate" and record.targets:
+                self.targets = _record_targets(record.targets)
+                self._touch_view()
+
+    def _trial_event(self, live: LiveTrial) -> dict[str, Any]:
+        return live.to_json()
+
+    def _on_step(self, live: LiveTrial, step: StepRecord) -> None:
+        """A step of the live trial was recorded (called on the event loop)."""
+        live.steps = step.index + 1
+        seen = step.obstacles_after if step.action_index is not None else step.obstacles_before
+        self.obstacles = [o.to_json() for o in seen]
+        event = step_event(step)
+        self.predictions = event["predicted"]
+        pursued = _pursued_targets(step.predictions)
+        if pursued:
+            self.targets = pursued
+        self._touch_view()
+        self.events.publish("step", event)
+
+    def _touch_view(self) -> None:
+        self._view_version += 1
+
+    # --- state ------------------------------------------------------------------------
 
     def _set_state(self, state: RigState, reason: str) -> None:
         changed = (state, reason) != (self.state, self.reason)
@@ -161,10 +1102,94 @@ class Daemon:
         if self.state is not RigState.ESTOPPED:
             self._latch(RigState.FAULT, str(fault))
 
+    def _latch_trial_fault(self, live: LiveTrial, reason: str) -> None:
+        """A trial ended ``fault``: latch the devices' own faults (or the trial's reason),
+        unless a fault (or an e-stop) latched already."""
+        if self.state in (RigState.FAULT, RigState.ESTOPPED):
+            return
+        rig = self.rig
+        faults = [
+            getattr(d, "fault", None)
+            for d in ((rig.gantry, rig.legs, rig.camera) if rig is not None else ())
+        ]
+        found = [f for f in faults if isinstance(f, DeviceFault)]
+        for f in found:
+            self._latch_fault(f)
+        if not found and self.state not in (RigState.FAULT, RigState.ESTOPPED):
+            self._latch(RigState.FAULT, f"trial {live.id}: {reason}")
+
     def _on_device_fault(self, fault: DeviceFault) -> None:
         """A device latched a fault on its own: everything else stops too."""
+        if self.trial is not None:
+            self.trial.faults(fault)
         self._latch_fault(fault)
         if self.rig is not None:
             task = asyncio.get_running_loop().create_task(self.rig.stop(), name="stop-on-fault")
             self._background.add(task)
             task.add_done_callback(self._background.discard)
+
+
+def _preload_model() -> None:
+    try:
+        import grainctl.policy.predictor  # noqa: F401
+    except ImportError as err:
+        logger.warning("learned policies unavailable: %s", err)
+
+
+class _NoPolicy:
+    """Stands in until the trial's policy is built (the runner takes one at once)."""
+
+    name = "none"
+
+    def reset(self, seed: int) -> None:
+        pass
+
+    def decide(self, inp: Any) -> Any:
+        raise GrainctlError("no policy")
+
+
+class _TrialFault(GrainctlError):
+    """The trial's code ended the trial ``fault`` (a device fault) and returned."""
+
+
+def _device_fault(err: BaseException | None) -> DeviceFault | None:
+    """The device fault behind an error (the error itself or one of its causes)."""
+    seen = 0
+    while err is not None and seen < 10:
+        if isinstance(err, DeviceFault):
+            return err
+        err = err.__cause__ or err.__context__
+        seen += 1
+    return None
+
+
+def _trial_summary(t: TrialRecord) -> dict[str, Any]:
+    return {
+        "id": t.id,
+        "kind": t.kind,
+        "method": t.method,
+        "task": t.task,
+        "status": str(t.status),
+        "success": t.success,
+        "reason": t.reason,
+        "seed": t.seed,
+        "targets": t.targets,
+        "created_at": t.created_at,
+        "started_at": t.started_at,
+        "ended_at": t.ended_at,
+        "n_steps": t.n_steps,
+    }
+
+
+def _step_json(s: StepRecord) -> dict[str, Any]:
+    d = s.to_json()
+    d["action"] = d.pop("action_index")
+    d["predicted"] = predicted_points(s.predictions, s.action_index)
+    return d
+
+
+def _request_json(request: Any) -> dict[str, Any]:
+    with contextlib.suppress(TypeError):
+        if dataclasses.is_dataclass(request) and not isinstance(request, type):
+            return dict(jsonable(dataclasses.asdict(request)))
+    return {}

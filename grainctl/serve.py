@@ -7,7 +7,7 @@ from pathlib import Path
 import uvicorn
 
 from grainctl.api import create_app
-from grainctl.config import Settings
+from grainctl.config import DEFAULT_CONFIG, Settings
 
 
 def serve(
@@ -17,7 +17,9 @@ def serve(
     port: int | None = None,
     config_path: Path | None = None,
 ) -> int:
-    app = create_app(settings)
+    # a relative data_dir is relative to the config file's folder
+    base = (config_path or DEFAULT_CONFIG).resolve().parent
+    app = create_app(settings, data_dir=settings.data_dir(base))
     server = uvicorn.Server(
         uvicorn.Config(
             app,

@@ -4,11 +4,15 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-# pyrealsense2 loads libusb-1.0 even for its software device.
-if ! ldconfig -p | grep -q 'libusb-1.0.so.0'; then
+# pyrealsense2 loads libusb-1.0 even for its software device; the dashboard's test
+# drives Debian's Chromium (Playwright never downloads a browser of its own here).
+missing=()
+ldconfig -p | grep -q 'libusb-1.0.so.0' || missing+=(libusb-1.0-0)
+[ -x /usr/bin/chromium ] || missing+=(chromium)
+if [ "${#missing[@]}" -gt 0 ]; then
     SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
     $SUDO apt-get update -qq
-    $SUDO apt-get install -y -qq libusb-1.0-0
+    $SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${missing[@]}"
 fi
 
 stamp=.venv/.installed

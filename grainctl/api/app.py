@@ -3,23 +3,66 @@
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from pathlib import Path
+from typing import Any
 
-from fastapi import FastAPI
+from fastapi import FastAPI, Request, status
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
+from fastapi.responses import FileResponse, JSONResponse
 
 from grainctl import __version__
-from grainctl.api import events, system
+from grainctl.api import camera, events, system, trials
 from grainctl.api.auth import resolve_token
 from grainctl.config import Settings
-from grainctl.daemon import Daemon
+from grainctl.daemon import Conflict, Daemon, NotFound, Unavailable
 
 logger = logging.getLogger(__name__)
 
+MAX_BODY_BYTES = 64 * 1024
+STATIC_DIR = Path(__file__).resolve().parent / "static"
 
-def create_app(settings: Settings, *, token: str | None = None) -> FastAPI:
-    """Build the API around a new :class:`Daemon`; devices open in the lifespan."""
+
+def _finite(value: Any) -> Any:
+    """JSON-safe: NaN and infinities (which a body may carry) become strings."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(v) for v in value]
+    return value
+
+
+async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
+    errors = exc.errors() if isinstance(exc, RequestValidationError) else [str(exc)]
+    return JSONResponse(
+        {"detail": _finite(jsonable_encoder(errors))},
+        status_code=status.HTTP_422_UNPROCESSABLE_CONTENT,
+    )
+
+
+def _error(code: int) -> Any:
+    async def handler(request: Request, exc: Exception) -> JSONResponse:
+        return JSONResponse({"detail": str(exc)}, status_code=code)
+
+    return handler
+
+
+def create_app(
+    settings: Settings,
+    *,
+    token: str | None = None,
+    data_dir: Path | str | None = None,
+    preload_model: bool = True,
+) -> FastAPI:
+    """Build the API around a new :class:`Daemon`; devices open in the lifespan.
+    ``data_dir`` overrides the settings' data directory (the store and calibration);
+    ``preload_model`` see :class:`Daemon`."""
     api_token, generated = (token, False) if token else resolve_token(settings.api.token)
 
     @asynccontextmanager
@@ -27,15 +70,18 @@ def create_app(settings: Settings, *, token: str | None = None) -> FastAPI:
         if generated:
             # Printed once, for the operator; never logged again.
             print(f"grainctl: API token (generated for this run): {api_token}", flush=True)
-        daemon = Daemon(settings)
+        daemon = Daemon(settings, data_dir=data_dir, preload_model=preload_model)
         app.state.daemon = daemon
-        await daemon.start()
         try:
+            await daemon.start()
             yield
         finally:
             await daemon.shutdown()
 
-    app = FastAPI(title="grainctl", version=__version__, lifespan=lifespan)
+    # bodies over MAX_BODY_BYTES are refused with 413 before they are parsed
+    app = FastAPI(
+        title="grainctl", version=__version__, lifespan=lifespan, max_body_size=MAX_BODY_BYTES
+    )
     app.state.api_token = api_token
     if settings.api.cors_origins:
         app.add_middleware(
@@ -44,6 +90,27 @@ def create_app(settings: Settings, *, token: str | None = None) -> FastAPI:
             allow_methods=["GET", "POST"],
             allow_headers=["Authorization", "Content-Type"],
         )
+    app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_exception_handler(Conflict, _error(status.HTTP_409_CONFLICT))
+    app.add_exception_handler(NotFound, _error(status.HTTP_404_NOT_FOUND))
+    app.add_exception_handler(Unavailable, _error(status.HTTP_503_SERVICE_UNAVAILABLE))
     app.include_router(system.router)
     app.include_router(events.router)
+    app.include_router(trials.router)
+    app.include_router(camera.router)
+    _mount_dashboard(app)
     return app
+
+
+def _mount_dashboard(app: FastAPI) -> None:
+    """The web dashboard (plain files under ``static/``): ``/`` is its index.html."""
+    index = STATIC_DIR / "index.html"
+    if not index.is_file():
+        return
+    from fastapi.staticfiles import StaticFiles
+
+    @app.get("/", include_in_schema=False)
+    async def dashboard() -> FileResponse:
+        return FileResponse(index, headers={"Cache-Control": "no-cache"})
+
+    app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")

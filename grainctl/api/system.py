@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from fastapi import APIRouter, HTTPException, status
+from fastapi.responses import JSONResponse
 
 from grainctl.api.auth import Authorized
 from grainctl.api.deps import DaemonDep
@@ -19,8 +20,10 @@ async def health() -> dict[str, str]:
 
 
 @router.get("/status")
-async def get_status(daemon: DaemonDep) -> dict[str, Any]:
-    return daemon.status()
+async def get_status(daemon: DaemonDep) -> JSONResponse:
+    """State, devices (lifecycle state, last fault), the trial under way, the gantry's
+    position, obstacles, targets and predicted positions (slope cm)."""
+    return JSONResponse(daemon.status())
 
 
 @router.post("/estop")

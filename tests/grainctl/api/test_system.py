@@ -1,22 +1,19 @@
 from __future__ import annotations
 
-from collections.abc import Iterator
+import re
+from collections.abc import Callable
 
 import pytest
+from fastapi.routing import APIRoute
 from fastapi.testclient import TestClient
 
-from grainctl.api import create_app
 from grainctl.config import parse_settings
-
-TOKEN = "test-token"
-AUTH = {"Authorization": f"Bearer {TOKEN}"}
+from tests.grainctl.api.support import AUTH
 
 
 @pytest.fixture
-def client() -> Iterator[TestClient]:
-    settings = parse_settings({"sim": {"world": "flat", "speedup": 20.0}})
-    with TestClient(create_app(settings, token=TOKEN)) as c:
-        yield c
+def client(make_client: Callable[..., TestClient]) -> TestClient:
+    return make_client(parse_settings({"sim": {"world": "flat", "speedup": 20.0}}))
 
 
 def test_health_and_status(client: TestClient) -> None:
@@ -30,13 +27,23 @@ def test_health_and_status(client: TestClient) -> None:
 def test_every_mutating_route_needs_the_token(client: TestClient) -> None:
     paths = client.get("/openapi.json").json()["paths"]
     mutating = [
-        (path.replace("{id}", "1"), method.upper())
+        (re.sub(r"\{[^}]+\}", "1", path), method.upper())
         for path, ops in paths.items()
         for method in ops
         if method.upper() not in ("GET", "HEAD", "OPTIONS")
     ]
-    assert mutating, "no mutating routes found"
-    for path, method in mutating:
+    # routes left out of the schema too
+    hidden = [
+        (re.sub(r"\{[^}]+\}", "1", route.path), method)
+        for route in client.app.routes  # type: ignore[attr-defined]
+        if isinstance(route, APIRoute) and not route.include_in_schema
+        for method in route.methods
+        if method not in ("GET", "HEAD", "OPTIONS")
+    ]
+    expected = {"/api/estop", "/api/reset", "/api/trials", "/api/trials/1/abort",
+                "/api/trials/1/continue"}  # fmt: skip
+    assert expected <= {p for p, _ in mutating}, mutating
+    for path, method in mutating + hidden:
         assert client.request(method, path).status_code == 401, path
         bad = {"Authorization": "Bearer wrong"}
         assert client.request(method, path, headers=bad).status_code == 401, path

@@ -1,0 +1,335 @@
+"""API benchmark: the daemon on the simulated rig, served by uvicorn in this process, under
+dashboard-like load.
+
+``grainctl bench api --json`` prints one JSON object:
+
+- ``status_p99_ms`` (and ``_p50``): ``GET /api/status`` round trips seen by 8 clients, each
+  polling every ``poll_interval_s`` (its own connection, the clients' phases spread over
+  the period, as independent dashboards would be), while 4 clients follow
+  ``GET /api/events`` and manipulation trials run; the load runs in a separate process
+  for at least 10 s (the whole loaded phase);
+- ``step_time_ratio_under_load``: the median step wall time of the trials run under that
+  load over the median of the same trials (same seeds) run without it. A step's wall
+  time is the time between two consecutive recorded excavations of a trial (perception,
+  decision, motion at the simulator's speedup, settling, the store's write).
+
+The trials: ``task single``, ``method grain`` (the shipped model), seeds 1, 2, ... until
+the unloaded phase has lasted ``min_load_s``, after one warm-up trial, on the simulated
+rig at ``SPEEDUP``. A trial that ends in a device fault (on a busy machine the
+emulators or the legs' watchdog feed can be starved) is run again after a reset; the
+count is ``trial_faults``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import json
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+TOKEN = "bench-token"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+POLLERS = 8
+SUBSCRIBERS = 4
+MIN_LOAD_S = 10.0
+POLL_INTERVAL_S = 0.05  # each poller: 20 requests/s (160/s in all)
+SPEEDUP = 20.0
+# the simulated legs' silence deadlines, relaxed: a busy machine that pauses this process
+# silences both ends of the emulated bus at once (see drivers.sim.rig.SimConfig)
+DEADLINE_SLACK = 3.0
+_TERMINAL = ("completed", "aborted", "fault", "estopped", "interrupted")
+
+
+class ServerThread:
+    """uvicorn serving ``app`` on a free loopback port, in a thread with its own event
+    loop (the lifespan opens the daemon there); a context manager."""
+
+    def __init__(self, app: Any, *, name: str = "api-server") -> None:
+        import uvicorn
+
+        # IPPROTO_TCP named: asyncio sets TCP_NODELAY only on sockets whose proto says TCP,
+        # and without it each response waits ~40 ms for the client's delayed ACK (Nagle)
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM, socket.IPPROTO_TCP)
+        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self._sock.bind(("127.0.0.1", 0))
+        self.port = int(self._sock.getsockname()[1])
+        self.url = f"http://127.0.0.1:{self.port}"
+        # open event streams would hold a graceful shutdown forever
+        config = uvicorn.Config(
+            app,
+            lifespan="on",
+            log_level="warning",
+            access_log=False,
+            timeout_graceful_shutdown=1,
+        )
+        self.server = uvicorn.Server(config)
+        self._thread = threading.Thread(
+            target=self.server.run, kwargs={"sockets": [self._sock]}, name=name
+        )
+
+    def __enter__(self) -> ServerThread:
+        self._thread.start()
+        deadline = time.monotonic() + 60.0
+        while not self.server.started:
+            if not self._thread.is_alive():
+                raise RuntimeError("the API server did not start")
+            if time.monotonic() > deadline:
+                self.close()
+                raise RuntimeError("the API server did not start within 60 s")
+            time.sleep(0.02)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self.server.should_exit = True
+        if self._thread.is_alive():
+            self._thread.join(timeout=30.0)
+        self._sock.close()
+
+
+def _pct(values: list[float], q: float) -> float:
+    ordered = sorted(values)
+    k = min(len(ordered) - 1, max(0, round(q / 100.0 * (len(ordered) - 1))))
+    return ordered[k]
+
+
+def _settings() -> Any:
+    import dataclasses
+
+    from grainctl.collect import sim_settings
+    from grainctl.config import load_settings
+
+    settings = sim_settings(load_settings(), SPEEDUP)
+    sim = dataclasses.replace(settings.sim, deadline_slack=DEADLINE_SLACK)
+    return settings.model_copy(update={"sim": sim})
+
+
+class _Faulted(Exception):
+    pass
+
+
+def _trial(client: Any, seed: int) -> list[float]:
+    """One trial; the wall time of each of its steps after the first, s."""
+    body = {"kind": "manipulate", "task": "single", "method": "grain", "seed": seed}
+    r = client.post("/api/trials", json=body, headers=AUTH)
+    r.raise_for_status()
+    trial_id = r.json()["id"]
+    deadline = time.monotonic() + 300.0
+    while True:
+        trial = client.get(f"/api/trials/{trial_id}").json()
+        if trial["status"] in _TERMINAL:
+            break
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"trial {trial_id} did not end")
+        time.sleep(0.1)
+    if trial["status"] == "fault":
+        raise _Faulted(trial["reason"])
+    if trial["status"] != "completed":
+        raise RuntimeError(f"trial {trial_id} ended {trial['status']}: {trial['reason']}")
+    done = [s["recorded_at"] for s in trial["steps"] if s["action"] is not None]
+    return [b - a for a, b in itertools.pairwise(done)]
+
+
+def _trial_retried(client: Any, seed: int, faults: list[str]) -> list[float]:
+    """:func:`_trial`, run again after a device fault (reset first), at most 3 times."""
+    for _ in range(3):
+        try:
+            return _trial(client, seed)
+        except _Faulted as err:
+            faults.append(str(err))
+            deadline = time.monotonic() + 10.0
+            while client.get("/api/status").json()["trial"] is not None:
+                if time.monotonic() > deadline:
+                    raise RuntimeError("the faulted trial did not end") from None
+                time.sleep(0.05)
+            client.post("/api/reset", headers=AUTH).raise_for_status()
+    raise RuntimeError(f"seed {seed}: three device faults in a row: {faults[-3:]}")
+
+
+def _start_load(url: str, interval_s: float) -> subprocess.Popen[str]:
+    code = (
+        "import sys, asyncio, json, bench.api as b; "
+        f"print(json.dumps(asyncio.run(b._load({url!r}, {interval_s!r}))), flush=True)"
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=str(Path(__file__).resolve().parent.parent),
+    )
+    assert proc.stdout is not None
+    line = proc.stdout.readline()  # "ready" once every client is connected
+    if line.strip() != "ready":
+        proc.kill()
+        raise RuntimeError(f"the load process did not start: {line!r}")
+    return proc
+
+
+def _stop_load(proc: subprocess.Popen[str]) -> dict[str, Any]:
+    out, _ = proc.communicate("stop\n", timeout=60.0)
+    result: dict[str, Any] = json.loads(out.strip().splitlines()[-1])
+    return result
+
+
+async def _load(url: str, interval_s: float) -> dict[str, Any]:
+    """The load process: pollers and subscribers until a line arrives on stdin."""
+    import httpx
+
+    stop = asyncio.Event()
+    latencies: list[float] = []
+    errors = 0
+    events = [0] * SUBSCRIBERS
+    connected = 0
+    all_connected = asyncio.Event()
+
+    def one_connected() -> None:
+        nonlocal connected
+        connected += 1
+        if connected == POLLERS + SUBSCRIBERS:
+            all_connected.set()
+
+    async def poller(i: int) -> None:
+        nonlocal errors
+        async with httpx.AsyncClient(base_url=url, timeout=10.0) as c:
+            await c.get("/api/health")
+            one_connected()
+            await all_connected.wait()
+            # independent clients: each polls at its own phase of the period
+            nxt = time.perf_counter() + interval_s * i / POLLERS
+            await asyncio.sleep(interval_s * i / POLLERS)
+            while not stop.is_set():
+                t = time.perf_counter()
+                try:
+                    r = await c.get("/api/status")
+                    if r.status_code == 200:
+                        latencies.append((time.perf_counter() - t) * 1000.0)
+                    else:
+                        errors += 1
+                except httpx.HTTPError:
+                    errors += 1
+                nxt += interval_s
+                await asyncio.sleep(max(0.0, nxt - time.perf_counter()))
+
+    async def subscriber(i: int) -> None:
+        timeout = httpx.Timeout(10.0, read=None)
+        async with (
+            httpx.AsyncClient(base_url=url, timeout=timeout) as c,
+            c.stream("GET", "/api/events") as r,
+        ):
+            one_connected()
+            lines = r.aiter_lines()
+            while not stop.is_set():
+                get = asyncio.ensure_future(anext(lines))
+                halt = asyncio.ensure_future(stop.wait())
+                done, _ = await asyncio.wait({get, halt}, return_when=asyncio.FIRST_COMPLETED)
+                if get not in done:
+                    get.cancel()
+                    break
+                halt.cancel()
+                if get.result().startswith("event:"):
+                    events[i] += 1
+
+    async def stopper() -> None:
+        await all_connected.wait()
+        print("ready", flush=True)
+        await asyncio.to_thread(sys.stdin.readline)
+        stop.set()
+
+    t0 = time.perf_counter()
+    await asyncio.gather(
+        *(poller(i) for i in range(POLLERS)),
+        *(subscriber(i) for i in range(SUBSCRIBERS)),
+        stopper(),
+    )
+    return {
+        "latencies_ms": latencies,
+        "errors": errors,
+        "events": events,
+        "duration_s": time.perf_counter() - t0,
+    }
+
+
+def measure(
+    *, min_load_s: float = MIN_LOAD_S, poll_interval_s: float = POLL_INTERVAL_S
+) -> dict[str, Any]:
+    import httpx
+
+    from grainctl.api import create_app
+
+    settings = _settings()
+    with tempfile.TemporaryDirectory(prefix="grainctl-bench-api-") as tmp:
+        app = create_app(settings, token=TOKEN, data_dir=tmp)
+        with (
+            ServerThread(app, name="bench-server") as server,
+            httpx.Client(base_url=server.url, timeout=30.0) as client,
+        ):
+            faults: list[str] = []
+            _trial_retried(client, 0, faults)  # warm-up: the model is loaded on first use
+            base: list[float] = []
+            seeds: list[int] = []
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < min_load_s:
+                seeds.append(len(seeds) + 1)
+                base.extend(_trial_retried(client, seeds[-1], faults))
+            base_s = time.monotonic() - t0
+            proc = _start_load(server.url, poll_interval_s)
+            try:
+                t1 = time.monotonic()
+                loaded: list[float] = []
+                for seed in seeds:
+                    loaded.extend(_trial_retried(client, seed, faults))
+                while time.monotonic() - t1 < min_load_s:  # the load lasts min_load_s
+                    time.sleep(0.1)
+                loaded_s = time.monotonic() - t1
+            finally:
+                load = _stop_load(proc)
+    lat = load["latencies_ms"]
+    med_base, med_loaded = statistics.median(base), statistics.median(loaded)
+    return {
+        "status_p99_ms": _pct(lat, 99),
+        "status_p50_ms": _pct(lat, 50),
+        "status_max_ms": max(lat),
+        "status_requests": len(lat),
+        "status_errors": load["errors"],
+        "status_requests_per_s": len(lat) / load["duration_s"],
+        "sse_events_min": min(load["events"]),
+        "load_s": round(load["duration_s"], 2),
+        "pollers": POLLERS,
+        "subscribers": SUBSCRIBERS,
+        "poll_interval_s": poll_interval_s,
+        "step_time_ratio_under_load": med_loaded / med_base,
+        "step_ms_median": round(1000.0 * med_base, 2),
+        "step_ms_median_under_load": round(1000.0 * med_loaded, 2),
+        "steps": len(base),
+        "steps_under_load": len(loaded),
+        "trials": len(seeds),
+        "unloaded_s": round(base_s, 2),
+        "loaded_s": round(loaded_s, 2),
+        "speedup": SPEEDUP,
+        "deadline_slack": DEADLINE_SLACK,
+        "method": "grain",
+        # trials run again after a device fault of the simulated rig (a starved emulator
+        # or watchdog feed on a busy machine); their steps are not counted
+        "trial_faults": len(faults),
+    }
+
+
+def run(quick: bool = False) -> dict[str, Any]:
+    result = measure(min_load_s=3.0 if quick else MIN_LOAD_S)
+    result["quick"] = quick
+    return result
+
+
+if __name__ == "__main__":
+    print(json.dumps(run(quick="--quick" in sys.argv), sort_keys=True))

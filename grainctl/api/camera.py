@@ -1,0 +1,34 @@
+"""The depth view: the latest frame with obstacles, targets and predictions drawn."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter
+from fastapi.responses import Response
+
+from grainctl.api.deps import DaemonDep
+
+router = APIRouter(prefix="/api/camera", tags=["camera"])
+
+
+@router.get(
+    "/depth.png",
+    response_class=Response,
+    responses={
+        200: {"content": {"image/png": {}}, "description": "the depth view"},
+        503: {"description": "no camera frame yet"},
+    },
+)
+async def depth_png(daemon: DaemonDep) -> Response:
+    """The latest depth frame as a JET colormap (near to far), obstacles as circles with
+    their ids, targets as squares, predicted positions as dots."""
+    png = await daemon.depth_png()
+    return Response(png, media_type="image/png", headers={"Cache-Control": "no-store"})
+
+
+@router.get("/geometry")
+async def geometry(daemon: DaemonDep) -> dict[str, Any]:
+    """How pixels of the depth view map to slope cm (3x3 homographies on the prepared
+    surface), the tank's size and the action grid."""
+    return daemon.camera_geometry()

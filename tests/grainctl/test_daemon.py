@@ -1,0 +1,200 @@
+from __future__ import annotations
+
+import asyncio
+import math
+from collections.abc import AsyncIterator
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pytest
+
+from firmware_protocol import cansimple as cs
+from grainctl.daemon import (
+    CALIBRATION_FILE,
+    CollectRequest,
+    Conflict,
+    Daemon,
+    DepthView,
+    InvalidRequest,
+    NotFound,
+    RigState,
+    predicted_points,
+    render_depth_view,
+)
+from grainctl.events import Subscription
+from grainctl.store import TrialStatus, TrialStore
+from tests.grainctl.api.support import sim_settings
+
+
+@pytest.fixture
+async def daemon(tmp_path: Path) -> AsyncIterator[Daemon]:
+    d = Daemon(sim_settings(), data_dir=tmp_path, preload_model=False)
+    await d.start()
+    try:
+        yield d
+    finally:
+        await d.shutdown()
+
+
+async def _next(sub: Subscription, kind: str, pred: Any = None, within: float = 20.0) -> Any:
+    """The next event of ``kind`` (for which ``pred`` holds)."""
+    async with asyncio.timeout(within):
+        while True:
+            ev = await sub.get()
+            if ev is not None and ev.kind == kind and (pred is None or pred(ev.data)):
+                return ev.data
+
+
+async def _ended(d: Daemon, trial_id: int) -> dict[str, Any]:
+    live = d.trial
+    if live is not None and live.task is not None:
+        await asyncio.wait_for(asyncio.shield(live.task), 20.0)
+    assert d.trial is None
+    return await d.get_trial(trial_id)
+
+
+async def test_start_recovers_the_store_and_reads_the_calibration_file(tmp_path: Path) -> None:
+    first = Daemon(sim_settings(), data_dir=tmp_path, preload_model=False)
+    await first.start()
+    try:
+        assert first.state is RigState.IDLE and first.calibration_source == "computed"
+        assert first.calibration is not None and first.store is not None
+        first.calibration.write(tmp_path / CALIBRATION_FILE)
+        # a trial a dead process left running
+        left = first.store.create_trial("collect", "same_location", status=TrialStatus.RUNNING)
+    finally:
+        await first.shutdown()
+    second = Daemon(sim_settings(), data_dir=tmp_path, preload_model=False)
+    await second.start()
+    try:
+        assert second.calibration_source == "file"
+        assert second.calibration is not None
+        assert second.calibration.distance_mm == pytest.approx(first.calibration.distance_mm)
+        assert second.store is not None and second.store.recovered == (left.id,)
+        trial = await second.get_trial(left.id)
+        assert trial["status"] == "interrupted" and "interrupted" in trial["reason"]
+    finally:
+        await second.shutdown()
+    with TrialStore(tmp_path, readonly=True) as store:  # the daemon let go of the store
+        assert store.get_trial(left.id).status is TrialStatus.INTERRUPTED
+
+
+async def test_device_fault_ends_the_trial_fault_and_latches(daemon: Daemon) -> None:
+    rig = daemon.rig
+    assert rig is not None and rig.sim is not None and rig.sim.odrive is not None
+    async with daemon.events.subscribe() as sub:
+        trial_id = await daemon.start_trial(CollectRequest(max_steps=6, seed=2))
+        await _next(sub, "step")
+        rig.sim.odrive.set_axis_error(0, cs.AxisError.MOTOR_FAILED)
+        fault = await _next(sub, "fault")
+        assert fault["device"] == "leg0" and "MOTOR_FAILED" in fault["reason"]
+        trial = await _ended(daemon, trial_id)
+    assert trial["status"] == "fault" and "MOTOR_FAILED" in trial["reason"]
+    assert 1 <= trial["n_steps"] < 7
+    assert daemon.state is RigState.FAULT and "leg0" in daemon.last_fault
+    with pytest.raises(Conflict, match="fault"):
+        await daemon.start_trial(CollectRequest(max_steps=1))
+    assert daemon.status()["last_trial"]["status"] == "fault"
+
+
+async def test_abort_while_awaiting_reset(daemon: Daemon) -> None:
+    async with daemon.events.subscribe() as sub:
+        trial_id = await daemon.start_trial(CollectRequest(max_steps=1, confirm_reset=True))
+        await _next(sub, "state", lambda d: d["state"] == "awaiting_reset")
+    with pytest.raises(Conflict, match="is awaiting_reset"):
+        await daemon.start_trial(CollectRequest(max_steps=1))
+    with pytest.raises(NotFound):
+        await daemon.abort(trial_id + 100)
+    trial = await daemon.abort(trial_id)
+    assert trial["status"] == "aborted" and trial["n_steps"] == 0
+    assert daemon.state is RigState.IDLE and daemon.trial is None
+
+
+async def test_shutdown_during_a_trial_records_it_aborted(tmp_path: Path) -> None:
+    d = Daemon(sim_settings(), data_dir=tmp_path, preload_model=False)
+    await d.start()
+    try:
+        trial_id = await d.start_trial(CollectRequest(max_steps=50))
+    finally:
+        await d.shutdown()
+    await d.shutdown()  # once only
+    with TrialStore(tmp_path, readonly=True) as store:
+        trial = store.get_trial(trial_id)
+    assert trial.status is TrialStatus.ABORTED and trial.reason == "the daemon shut down"
+
+
+def test_collect_requests_are_validated_naming_the_field() -> None:
+    five = tuple((30.0, 8.0 + 6 * i) for i in range(5))
+    cases = [
+        ({"max_steps": 0}, "max_steps"),
+        ({"method": "nowhere"}, "method"),
+        ({"obstacles": five, "n_obstacles": 5}, "obstacles"),
+        ({"obstacles": ((30.0, 20.0), (31.0, 21.0)), "n_obstacles": 2}, "obstacles"),
+        ({"n_obstacles": 5}, "n_obstacles"),
+        ({"seed": -1}, "seed"),
+    ]
+    for kwargs, field in cases:
+        with pytest.raises(InvalidRequest) as info:
+            CollectRequest(**kwargs)
+        assert info.value.field == field and field in str(info.value), kwargs
+    assert CollectRequest(method="vary_both", max_steps=3).plan_config().steps == 3
+
+
+async def test_depth_view_draws_obstacles_targets_and_predictions(daemon: Daemon) -> None:
+    rig, calib = daemon.rig, daemon.calibration
+    assert rig is not None and rig.camera is not None and calib is not None
+    frame = rig.camera.latest()
+    assert frame is not None
+    ob, tg, pr = (30.0, 20.0), (27.0, 33.0), (33.0, 26.0)
+    plain = cv2.imdecode(
+        np.frombuffer(render_depth_view(DepthView(frame, calib, (), (), ())), np.uint8),
+        cv2.IMREAD_COLOR,
+    )
+    drawn_png = render_depth_view(
+        DepthView(
+            frame,
+            calib,
+            ({"id": 0, "x_cm": ob[0], "y_cm": ob[1]},),
+            ({"id": 0, "x_cm": tg[0], "y_cm": tg[1]},),
+            ({"id": 0, "x_cm": pr[0], "y_cm": pr[1]},),
+        )
+    )
+    drawn = cv2.imdecode(np.frombuffer(drawn_png, np.uint8), cv2.IMREAD_COLOR)
+    assert drawn.shape == plain.shape == (480, 640, 3)
+
+    def at(uv: tuple[float, float], h: float = 0.0) -> tuple[int, int]:
+        x, y = calib.slope_to_pixel(uv[0], uv[1], h)
+        return round(float(x)), round(float(y))
+
+    # the prediction: a magenta dot at its centre
+    x, y = at(pr, calib.config.label_height_cm)
+    assert tuple(drawn[y, x]) == (255, 0, 255)
+    # the obstacle: a black circle of its radius around its centre
+    x, y = at(ob, calib.config.label_height_cm)
+    r = math.dist(at((ob[0] - 2.5, ob[1])), at((ob[0] + 2.5, ob[1]))) / 2.0
+    ring = [
+        drawn[round(y + r * math.sin(a)), round(x + r * math.cos(a))]
+        for a in np.linspace(0, 2 * math.pi, 16, endpoint=False)
+    ]
+    assert sum(int(p.max()) < 60 for p in ring) >= 12
+    # the target: a white square's edge; elsewhere the picture is the plain depth view
+    x, y = at(tg)
+    half = round(math.dist(at((tg[0] - 2.5, tg[1])), at((tg[0] + 2.5, tg[1]))) / 2.0)
+    edge = drawn[y, x + half - 2 : x + half + 3]
+    assert any(tuple(p) == (255, 255, 255) for p in edge), edge
+    assert np.array_equal(drawn[:40], plain[:40])
+
+
+def test_predicted_points_of_the_runners_record() -> None:
+    doc = {
+        "decision": {"action": 7, "predictions": {"3": [[1.0, 2.0], [30.5, 21.0], [5, 6]]}},
+        "chosen": 1,
+        "candidates": [[6, 1, 1], [7, 2, 2], [8, 3, 3]],
+    }
+    assert predicted_points(doc, 7) == [{"id": 3, "x_cm": 30.5, "y_cm": 21.0}]
+    assert predicted_points({"predicted": {"2": [1.5, 2.5]}}, None) == [
+        {"id": 2, "x_cm": 1.5, "y_cm": 2.5}
+    ]
+    assert predicted_points(None, 3) == [] and predicted_points({"stop": "reached"}, None) == []
