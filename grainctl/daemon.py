@@ -68,7 +68,14 @@ from grainctl.perception.config import PerceptionConfig
 from grainctl.policy import MODEL_ACTION_INPUT, make_policy
 from grainctl.representations import depth_to_jet
 from grainctl.rig import Rig
-from grainctl.store import StepRecord, TrialNotFound, TrialRecord, TrialStatus, TrialStore
+from grainctl.store import (
+    StepRecord,
+    StoreError,
+    TrialNotFound,
+    TrialRecord,
+    TrialStatus,
+    TrialStore,
+)
 from grainctl.store.records import jsonable
 from grainctl.trials.runner import TrialError, TrialRunner
 from grainctl.trials.tasks import spec_of
@@ -98,6 +105,14 @@ class RigState(enum.StrEnum):
     AWAITING_RESET = "awaiting_reset"
     FAULT = "fault"
     ESTOPPED = "estopped"
+
+
+def _load_predictor(checkpoint: Path | str, calib: Calibration) -> Any:
+    """The model predictor, imported and loaded off the event loop (importing torch
+    there would stall the legs' watchdog feed)."""
+    from grainctl.policy.predictor import ModelPredictor
+
+    return ModelPredictor(checkpoint, calib)
 
 
 class Conflict(GrainctlError):
@@ -957,9 +972,12 @@ class Daemon:
         predictor = None
         if method in MODEL_ACTION_INPUT:
             if self._predictor is None:
-                from grainctl.policy.predictor import ModelPredictor
-
-                self._predictor = await asyncio.to_thread(ModelPredictor, self.checkpoint, calib)
+                try:
+                    self._predictor = await asyncio.to_thread(
+                        _load_predictor, self.checkpoint, calib
+                    )
+                except GrainctlError as err:  # a missing or corrupt checkpoint
+                    raise Conflict(f"cannot start a {method} trial: {err}") from None
             predictor = self._predictor
         try:
             return make_policy(method, predictor)
@@ -986,6 +1004,10 @@ class Daemon:
 
     async def _run_trial(self, live: LiveTrial, run: Callable[[], Any]) -> None:
         try:
+            gantry = self.rig.gantry if self.rig is not None else None
+            if gantry is not None and not gantry.homed:
+                # an alarm or an e-stop mid-move lost the position; reset() never moves
+                await gantry.home()
             await run()
         except asyncio.CancelledError:
             logger.info("trial %s: stopped (%s)", live.id, live.override)
@@ -998,6 +1020,11 @@ class Daemon:
                 self._latch_fault(fault)
                 if self.rig is not None:
                     await self.rig.emergency_stop()
+            elif isinstance(err, StoreError):  # nothing more can be recorded safely
+                if self.rig is not None:
+                    await self.rig.stop()
+                if self.state not in (RigState.FAULT, RigState.ESTOPPED):
+                    self._latch(RigState.FAULT, f"trial store: {err}")
             elif not isinstance(err, (GrainctlError, InvalidRequest)):
                 logger.exception("trial %s failed", live.id)
             else:
@@ -1023,7 +1050,9 @@ class Daemon:
                 return
             if live.override is not None:
                 status, reason = live.override
-            elif live.error is not None and _device_fault(live.error) is not None:
+            elif live.error is not None and (
+                _device_fault(live.error) is not None or isinstance(live.error, StoreError)
+            ):
                 status, reason = "fault", f"{type(live.error).__name__}: {live.error}"
             else:
                 status = "aborted"
@@ -1097,9 +1126,11 @@ class Daemon:
         self._set_state(state, reason)
 
     def _latch_fault(self, fault: DeviceFault) -> None:
+        """Record a device fault; the state's reason stays the first fault's (what
+        follows from stopping everything, a move interrupted say, is not the cause)."""
         self.last_fault[fault.device] = fault.reason
         self.events.publish("fault", {"device": fault.device, "reason": fault.reason})
-        if self.state is not RigState.ESTOPPED:
+        if self.state not in (RigState.FAULT, RigState.ESTOPPED):
             self._latch(RigState.FAULT, str(fault))
 
     def _latch_trial_fault(self, live: LiveTrial, reason: str) -> None:

@@ -6,7 +6,7 @@ import asyncio
 import json
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Query, status
+from fastapi import APIRouter, Path, Query, status
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import Response
 from pydantic import BaseModel, ConfigDict, Field
@@ -16,6 +16,9 @@ from grainctl.api.deps import DaemonDep
 from grainctl.daemon import CollectRequest, InvalidRequest
 from grainctl.trials.runner import TrialRequest
 from grainctl.trials.tasks import spec_of
+
+_MAX_ID = 2**63 - 1  # SQLite's integers
+TrialId = Annotated[int, Path(ge=1, le=_MAX_ID)]
 
 router = APIRouter(prefix="/api", tags=["trials"])
 
@@ -168,25 +171,25 @@ async def start_trial(body: TrialBody, daemon: DaemonDep, _: Authorized) -> Tria
 async def list_trials(
     daemon: DaemonDep,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=_MAX_ID)] = 0,
 ) -> Response:
     """Trials newest first: ``{trials: [...], total, limit, offset}``."""
     return await json_response(await daemon.list_trials(limit=limit, offset=offset))
 
 
 @router.get("/trials/{trial_id}")
-async def get_trial(trial_id: int, daemon: DaemonDep) -> Response:
+async def get_trial(trial_id: TrialId, daemon: DaemonDep) -> Response:
     """One trial with its steps (actions, obstacle positions, predictions) and outcome."""
     return await json_response(await daemon.get_trial(trial_id))
 
 
 @router.post("/trials/{trial_id}/abort")
-async def abort_trial(trial_id: int, daemon: DaemonDep, _: Authorized) -> dict[str, Any]:
+async def abort_trial(trial_id: TrialId, daemon: DaemonDep, _: Authorized) -> dict[str, Any]:
     """Abort the trial under way; it is recorded ``aborted``. Answers the trial."""
     return await daemon.abort(trial_id)
 
 
 @router.post("/trials/{trial_id}/continue")
-async def continue_trial(trial_id: int, daemon: DaemonDep, _: Authorized) -> dict[str, Any]:
+async def continue_trial(trial_id: TrialId, daemon: DaemonDep, _: Authorized) -> dict[str, Any]:
     """The technician has reset the tank: the trial ``awaiting_reset`` goes on."""
     return await daemon.continue_(trial_id)
