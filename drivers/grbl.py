@@ -66,6 +66,7 @@ logger = logging.getLogger(__name__)
 # GRBL pauses about 500 ms after an ALARM line; a reset's banner may follow it.
 _ALARM_PAUSE_S = 0.5
 _MAX_POLL_HZ = 5.0
+_REQUERY_S = 0.25  # a status query unanswered this long is asked again
 
 
 @dataclass(frozen=True)
@@ -789,7 +790,11 @@ class GrblGantry:
                     )
                 )
                 continue
-            if now - self._last_query_t >= period * 0.95:
+            # One query in flight (asked again only after _REQUERY_S without an
+            # answer): a report then answers a known query, so a report asked for
+            # before the last line was planned is never taken for a later one.
+            outstanding = first is not None and now - first < _REQUERY_S
+            if now - self._last_query_t >= period * 0.95 and not outstanding:
                 try:
                     self._send_query()
                 except GantryFault:

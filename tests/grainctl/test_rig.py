@@ -19,10 +19,13 @@ async def test_sim_rig_moves_digs_and_sees() -> None:
         await rig.gantry.move_to(120.0, 240.0)
         status = await rig.gantry.wait_idle()
         assert status.position_mm == pytest.approx((120.0, 240.0), abs=0.01)
-        assert world.gantry_mm == pytest.approx((120.0, 240.0), abs=0.01)
+        assert rig.sim is not None
+        with rig.sim.world.lock:  # the emulators' reports, all applied
+            assert world.gantry_mm == pytest.approx((120.0, 240.0), abs=0.01)
         dig = await rig.leg().excavate()
         assert abs(dig.end_error_deg) <= 5.0
-        assert world.leg_rev[0] == pytest.approx(1.0, abs=5.0 / 360.0)
+        with rig.sim.world.lock:
+            assert world.leg_rev[0] == pytest.approx(1.0, abs=5.0 / 360.0)
         assert rig.camera is not None
         frame = await rig.camera.next_frame()
         assert frame.depth.shape == (480, 640)
