@@ -15,6 +15,7 @@ from hypothesis import HealthCheck, given, settings  # noqa: E402
 from schemathesis.checks import not_a_server_error  # noqa: E402
 
 from grainctl.api import create_app  # noqa: E402
+from grainctl.api.auth import FailedAuthLimiter  # noqa: E402
 from tests.grainctl.api.support import AUTH, TOKEN, live_server, sim_settings  # noqa: E402
 
 MAX_EXAMPLES = 20  # per operation
@@ -77,6 +78,8 @@ def test_generated_requests_never_get_a_server_error(tmp_path: Path) -> None:
     failed: dict[str, str] = {}
     seen: dict[str, set[int]] = {}
     with live_server(sim_settings(), tmp_path) as server, requests.Session() as session:
+        # every case is also tried without the token: no lock-out here (test_abuse.py)
+        server.server.config.app.state.auth_limiter = FailedAuthLimiter(max_failures=10**9)
         for name, op in OPERATIONS.items():
             codes = seen.setdefault(name, set())
             try:
