@@ -13,9 +13,10 @@ from typing import Any
 from torch import nn
 
 from grainctl.model.cnn import CNNConfig, CNNDynamics
+from grainctl.model.ensemble import EnsembleConfig, EnsembleDynamics
 from grainctl.model.vit import ViTConfig, ViTDynamics
 
-ModelConfig = ViTConfig | CNNConfig
+ModelConfig = ViTConfig | CNNConfig | EnsembleConfig
 
 PRESETS: dict[str, ModelConfig] = {
     # The paper's model: 7x128x128, absolute next position.
@@ -28,13 +29,16 @@ PRESETS: dict[str, ModelConfig] = {
         in_channels=6, action_input="vector", target="displacement", out_scale_cm=4.0
     ),
     # The CPU model, chosen on held-out release trials: the action image at the input
-    # (models fusing it later learned to ignore it), the input average-pooled to 64x64
-    # so that a 60-candidate decision fits in 20 ms.
-    "small": CNNConfig(pool=2, channels=(32, 64, 96)),
+    # (models fusing it later learned to ignore it), the input average-pooled to 64x64.
+    # It trains as an ensemble of 3 (TRAIN_OVERRIDES), which a 60-candidate decision
+    # runs well within 20 ms; see docs/MODEL.md for the comparison.
+    "small": CNNConfig(pool=2, channels=(16, 32, 64)),
     "small-absolute": CNNConfig(
-        pool=2, channels=(32, 64, 96), target="absolute", pos_channel=False, out_scale_cm=40.0
+        pool=2, channels=(16, 32, 64), target="absolute", pos_channel=False, out_scale_cm=40.0
     ),
-    "small-vector": CNNConfig(pool=2, channels=(32, 64, 96), in_channels=6, action_input="vector"),
+    "small-vector": CNNConfig(pool=2, channels=(16, 32, 64), in_channels=6, action_input="vector"),
+    # The wider single CNN that the ensemble replaced.
+    "small-wide": CNNConfig(pool=2, channels=(32, 64, 96)),
     # The same CNN at full resolution (slower decisions).
     "small-full": CNNConfig(),
     # A small ViT for comparison with the small CNN.
@@ -70,8 +74,18 @@ TRAIN_DEFAULTS: dict[str, dict[str, Any]] = {
 }
 
 
+# Per preset, over its family's defaults: the shipped small models train as an ensemble
+# of 3 with stronger weight decay (chosen on the release's validation trials).
+TRAIN_OVERRIDES: dict[str, dict[str, Any]] = {
+    name: {"weight_decay": 5e-2, "ensemble": 3}
+    for name in ("small", "small-absolute", "small-vector")
+}
+
+
 def train_defaults(name: str) -> dict[str, Any]:
-    return dict(TRAIN_DEFAULTS["paper" if name.startswith("paper") else "small"])
+    base = dict(TRAIN_DEFAULTS["paper" if name.startswith("paper") else "small"])
+    base.update(TRAIN_OVERRIDES.get(name, {}))
+    return base
 
 
 def preset(name: str) -> ModelConfig:
@@ -85,6 +99,10 @@ def with_formulation(
     cfg: ModelConfig, target: str | None = None, action_input: str | None = None
 ) -> ModelConfig:
     """The config with another target or action input, adjusting what depends on them."""
+    if isinstance(cfg, EnsembleConfig):
+        member = with_formulation(cfg.member, target, action_input)
+        assert not isinstance(member, EnsembleConfig)
+        return dataclasses.replace(cfg, member=member)
     changes: dict[str, Any] = {}
     if action_input is not None and action_input != cfg.action_input:
         changes["action_input"] = action_input
@@ -102,10 +120,14 @@ def build_model(cfg: ModelConfig) -> nn.Module:
         return ViTDynamics(cfg)
     if isinstance(cfg, CNNConfig):
         return CNNDynamics(cfg)
+    if isinstance(cfg, EnsembleConfig):
+        return EnsembleDynamics(cfg)
     raise TypeError(f"not a model config: {type(cfg).__name__}")
 
 
 def config_to_dict(cfg: ModelConfig) -> dict[str, Any]:
+    if isinstance(cfg, EnsembleConfig):
+        return {"arch": cfg.arch, "size": cfg.size, "member": config_to_dict(cfg.member)}
     return {"arch": cfg.arch, **dataclasses.asdict(cfg)}
 
 
@@ -113,9 +135,17 @@ def config_from_dict(data: dict[str, Any]) -> ModelConfig:
     """Inverse of :func:`config_to_dict`; raises ValueError on an unknown arch or field."""
     data = dict(data)
     arch = data.pop("arch", None)
+    if arch == "ensemble":
+        unknown = sorted(set(data) - {"size", "member"})
+        if unknown:
+            raise ValueError(f"unknown ensemble config fields: {unknown}")
+        member = config_from_dict(dict(data.get("member") or {}))
+        if isinstance(member, EnsembleConfig):
+            raise ValueError("an ensemble's member cannot be an ensemble")
+        return EnsembleConfig(member=member, size=int(data.get("size", 0)))
     classes: dict[str, type[ViTConfig] | type[CNNConfig]] = {"vit": ViTConfig, "cnn": CNNConfig}
     if arch not in classes:
-        raise ValueError(f"arch must be one of {sorted(classes)}, not {arch!r}")
+        raise ValueError(f"arch must be one of {sorted([*classes, 'ensemble'])}, not {arch!r}")
     cls = classes[arch]
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - names)
@@ -135,6 +165,8 @@ __all__ = [
     "PRESETS",
     "CNNConfig",
     "CNNDynamics",
+    "EnsembleConfig",
+    "EnsembleDynamics",
     "ModelConfig",
     "ViTConfig",
     "ViTDynamics",

@@ -25,15 +25,20 @@ def _cmd_model_info(args: argparse.Namespace) -> int:
         config_to_dict,
         count_parameters,
         preset,
+        train_defaults,
         with_formulation,
     )
 
     cfg = with_formulation(preset(args.preset), args.target, args.action_input)
     model = build_model(cfg)
-    info = {
+    n = int(train_defaults(args.preset).get("ensemble", 1))
+    info: dict[str, Any] = {
         "preset": args.preset,
         "parameters": count_parameters(model),
         "config": config_to_dict(cfg),
+        # How many of these `grainctl train` averages by default, and their parameters.
+        "ensemble": n,
+        "ensemble_parameters": n * count_parameters(model),
     }
     print(json.dumps(info, indent=None if args.json else 2, sort_keys=True))
     return 0
@@ -65,6 +70,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
             init_from=str(args.init_from or ""),
             progress=not args.no_progress,
             cm_per_unit=args.cm_per_unit,
+            labels=args.labels,
+            ensemble=args.ensemble,
         )
     except ValueError as err:
         raise GrainctlError(f"train: {err}") from None
@@ -101,6 +108,24 @@ def _cmd_eval_model(args: argparse.Namespace) -> int:
         spread=not args.no_action_spread,
     )
     result["checkpoint"] = str(args.checkpoint)
+    cfg = ckpt.config
+    result["model"] = {
+        "preset": ckpt.preset,
+        "arch": cfg.arch,
+        "members": getattr(cfg, "size", 1),
+        "target": cfg.target,
+        "action_input": cfg.action_input,
+        "cm_per_unit": pre.cm_per_unit,
+        "label_to_view": list(pre.label_to_view),
+        "labels": ckpt.provenance.get("labels", "release"),
+        "trained_on": ckpt.provenance.get("source", ""),
+        "fingerprint": ckpt.provenance.get("fingerprint", ""),
+        "n_samples": ckpt.provenance.get("n_samples"),
+    }
+    if ckpt.provenance.get("fingerprint") and ckpt.provenance.get(
+        "fingerprint"
+    ) != data.provenance.get("fingerprint"):
+        result["model"]["note"] = "trained on other data than --data"
     result["data"] = [str(p) for p in args.data]
     result["split"] = args.split
     if args.plot:
@@ -149,6 +174,13 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--schedule", choices=("constant", "onecycle"), default=None)
     p.add_argument("--seed", type=int, default=0, help="initialisation and shuffling seed")
+    p.add_argument(
+        "--ensemble",
+        type=int,
+        default=None,
+        help="train this many models (seeds seed, seed + 1, ...) and average them "
+        "(default: the preset's; small: 3)",
+    )
     p.add_argument("--split-seed", type=int, default=0, help="seed of the 70/15/15 trial split")
     p.add_argument(
         "--all-trials", action="store_true", help="train on every trial (no validation/test split)"
@@ -171,6 +203,13 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument(
         "--cm-per-unit", type=float, default=40.0, help="cm per normalized label unit (release: 40)"
+    )
+    p.add_argument(
+        "--labels",
+        choices=("release", "view"),
+        default="release",
+        help="frame of the positions: 'release' (the release's colour-camera labels) or "
+        "'view' (positions in the depth view: data exported by grainctl collect)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress output")
     p.add_argument("--json", action="store_true", help="compact single-line JSON")

@@ -3,9 +3,10 @@
 On CPU the trunk runs in bfloat16 (AMX/AVX512-BF16 matmuls; autocast over float32
 weights would convert every weight on every call) and the small regression head in
 float32, under ``torch.inference_mode``; attention uses fused SDPA and the ViT's
-linear layers fuse bias, GELU and the residual add. Models that split an
+linear layers fuse bias, GELU and the residual add, their weights kept in oneDNN's
+blocked layout (packed once by :func:`prepare_for_inference`). Models that split an
 observation-only trunk from the action (the CNN with late action fusion) run the
-trunk once per obstacle.
+trunk once per obstacle. An ensemble runs each member this way and averages.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import torch
 from torch import nn
 
 from grainctl.model.cnn import CNNDynamics
+from grainctl.model.ensemble import EnsembleDynamics
 from grainctl.representations import mask_obstacles, stack_uint8
 
 logger = logging.getLogger(__name__)
@@ -25,6 +27,10 @@ logger = logging.getLogger(__name__)
 
 def prepare_for_inference(model: nn.Module, dtype: torch.dtype = torch.bfloat16) -> nn.Module:
     """Eval mode, trunk in ``dtype``, regression head in float32 (in place; returns it)."""
+    if isinstance(model, EnsembleDynamics):
+        for member in model.members:
+            prepare_for_inference(member, dtype)
+        return model.eval()
     model.eval()
     model.to(dtype)
     model.head.float()  # type: ignore[union-attr]
@@ -62,7 +68,11 @@ def decide(
 ) -> torch.Tensor:
     """One decision: ``obs (K, 6, H, W)`` (Δx, x with the other obstacles masked),
     ``pos_cm (K, 2)``, ``action_imgs (A, H, W)``, ``action_xy (A, 2)`` (uint8 images or
-    floats in [0, 1]) -> predicted next centres ``(K, A, 2)`` float32 cm."""
+    floats in [0, 1]) -> predicted next centres ``(K, A, 2)`` float32 cm; an ensemble's
+    is the mean of its members'."""
+    if isinstance(model, EnsembleDynamics):
+        outs = [decide(m, obs, pos_cm, action_imgs, action_xy) for m in model.members]
+        return torch.stack(outs).mean(0)
     dtype = _dtype(model)
     o = _as_input(obs, dtype)  # (K, 6, H, W)
     a = _as_input(action_imgs, dtype)  # (A, H, W)

@@ -9,6 +9,7 @@ import logging
 import math
 import os
 import random
+import statistics
 import sys
 import time
 from dataclasses import dataclass
@@ -27,6 +28,9 @@ from grainctl.data.samples import DynamicsDataset, split_by_trial
 from grainctl.errors import GrainctlError
 from grainctl.model import (
     CNNConfig,
+    EnsembleConfig,
+    EnsembleDynamics,
+    ViTConfig,
     build_model,
     count_parameters,
     preset,
@@ -40,6 +44,10 @@ from grainctl.representations import Preprocessing
 logger = logging.getLogger(__name__)
 
 SCHEDULES = ("constant", "onecycle")
+# "release": positions labelled like the release (its colour camera's frame, offset and
+# scaled against the depth view: the measured Preprocessing.label_to_view); "view":
+# positions are where the obstacle lies in the depth view (grainctl's own exports).
+LABEL_FRAMES = ("release", "view")
 PRECISIONS = ("auto", "bf16", "fp32")
 DEVICES = ("auto", "cpu", "cuda")
 
@@ -72,6 +80,12 @@ class TrainConfig:
     init_from: str = ""
     progress: bool = True
     cm_per_unit: float = 40.0
+    labels: str = "release"
+    # Models averaged (different seeds: seed, seed + 1, ...); 0: the preset's (1 unless
+    # the preset is an ensemble).
+    ensemble: int = 0
+    # Also measure action_spread_cm on the validation and test trials at the end.
+    action_spread: bool = True
 
     def __post_init__(self) -> None:
         preset(self.preset)
@@ -101,6 +115,10 @@ class TrainConfig:
             raise ValueError("time_limit_min must be >= 0")
         if self.cm_per_unit <= 0:
             raise ValueError("cm_per_unit must be > 0")
+        if self.labels not in LABEL_FRAMES:
+            raise ValueError(f"labels must be one of {LABEL_FRAMES}")
+        if self.ensemble < 0:
+            raise ValueError("ensemble must be >= 0")
 
     @classmethod
     def for_preset(cls, name: str, **overrides: Any) -> TrainConfig:
@@ -117,6 +135,30 @@ class TrainError(GrainctlError):
 def last_path(out: Path) -> Path:
     """The resumable checkpoint beside the best one: ``x.pt`` -> ``x.last.pt``."""
     return out.with_name(out.stem + ".last" + out.suffix)
+
+
+def member_path(out: Path, index: int) -> Path:
+    """Where an ensemble's member ``index`` is trained: ``x.pt`` -> ``x.members/m<index>.pt``."""
+    return out.with_name(out.stem + ".members") / f"m{index}{out.suffix}"
+
+
+def view_label_map(pre: Preprocessing) -> tuple[float, float, float, float]:
+    """``label_to_view`` of positions labelled in the depth view itself (grainctl's
+    exports): a unit is the depth pixel's offset in the crop / the crop's size, so
+    ``px = cm * image_size / cm_per_unit`` plus the shift between pixel centres of the
+    crop and of the model image."""
+    x0, y0, x1, y1 = pre.crop
+    scale = pre.image_size / pre.cm_per_unit  # model px per cm
+    ox = 0.5 * pre.image_size / (x1 - x0) - 0.5  # model px
+    oy = 0.5 * pre.image_size / (y1 - y0) - 0.5
+    return (scale, ox, scale, oy)
+
+
+def with_labels(pre: Preprocessing, labels: str) -> Preprocessing:
+    """The preprocessing whose ``label_to_view`` fits positions labelled in ``labels``."""
+    if labels == "view":
+        return dataclasses.replace(pre, label_to_view=view_label_map(pre))
+    return pre
 
 
 def bf16_supported(device: torch.device) -> bool:
@@ -232,40 +274,77 @@ def train(
         torch.set_num_threads(cfg.threads)
     ctx = _Dist(cfg.device)
     try:
-        return _train(cfg, ctx, dataset, provenance, preprocessing)
+        if dataset is None:
+            if not cfg.data:
+                raise TrainError("no data: give at least one dataset folder")
+            loaded = load_dataset(cfg.data, cm_per_unit=cfg.cm_per_unit)
+            dataset, provenance = loaded.dataset, loaded.provenance
+            preprocessing = loaded.preprocessing
+        preprocessing = with_labels(
+            preprocessing or Preprocessing(cm_per_unit=cfg.cm_per_unit), cfg.labels
+        )
+        provenance = dict(provenance or {"source": "<in memory>", "n_samples": len(dataset)})
+        provenance["labels"] = cfg.labels
+        if len(dataset) == 0:
+            raise TrainError("the dataset has no samples")
+        member, size = _model_config(cfg, preprocessing)
+        if size == 1:
+            return _train(cfg, ctx, dataset, provenance, preprocessing, member)
+        return _train_ensemble(cfg, ctx, dataset, provenance, preprocessing, member, size)
     finally:
         ctx.close()
+
+
+def _model_config(cfg: TrainConfig, pre: Preprocessing) -> tuple[CNNConfig | ViTConfig, int]:
+    """The (member) model config in the run's formulation and label frame, and how many."""
+    base = preset(cfg.preset)
+    single = base.member if isinstance(base, EnsembleConfig) else base
+    size = cfg.ensemble or (base.size if isinstance(base, EnsembleConfig) else 1)
+    mcfg = with_formulation(single, cfg.target or None, cfg.action_input or None)
+    assert isinstance(mcfg, CNNConfig | ViTConfig)
+    if isinstance(mcfg, CNNConfig):
+        sx, ox, sy, oy = pre.label_to_view
+        mcfg = dataclasses.replace(mcfg, px_per_cm=(sx, sy), px_offset=(ox, oy))
+    return mcfg, size
+
+
+def _final_metrics(
+    model: nn.Module,
+    cfg: TrainConfig,
+    device: torch.device,
+    parts: dict[str, DynamicsDataset],
+    median_disp: tuple[float, float],
+) -> dict[str, Any]:
+    """Metrics of the kept model on each non-empty part (train, val, test)."""
+    out: dict[str, Any] = {}
+    for name in ("val", "test", "train"):
+        ds = parts[name]
+        if len(ds):
+            spread = cfg.action_spread and name != "train"
+            m = evaluate(model, ds, median_disp, device=device, spread=spread)
+            out[name] = {k: v for k, v in m.items() if k != "per_action"}
+            if name == "test":
+                out[name]["per_action"] = m["per_action"]
+    return out
 
 
 def _train(
     cfg: TrainConfig,
     ctx: _Dist,
-    dataset: DynamicsDataset | None,
-    provenance: dict[str, Any] | None,
-    preprocessing: Preprocessing | None,
+    dataset: DynamicsDataset,
+    provenance: dict[str, Any],
+    preprocessing: Preprocessing,
+    mcfg: CNNConfig | ViTConfig,
+    member_index: int = 0,
 ) -> dict[str, Any]:
     t_start = time.monotonic()
     out = Path(cfg.out)
-    if dataset is None:
-        if not cfg.data:
-            raise TrainError("no data: give at least one dataset folder")
-        loaded = load_dataset(cfg.data, cm_per_unit=cfg.cm_per_unit)
-        dataset, provenance, preprocessing = loaded.dataset, loaded.provenance, loaded.preprocessing
-    preprocessing = preprocessing or Preprocessing(cm_per_unit=cfg.cm_per_unit)
-    provenance = dict(provenance or {"source": "<in memory>", "n_samples": len(dataset)})
-    if len(dataset) == 0:
-        raise TrainError("the dataset has no samples")
-
     train_trials, val_trials, test_trials = _split(dataset, cfg)
     train_ds = dataset.subset(train_trials)
     val_ds = dataset.subset(val_trials)
     test_ds = dataset.subset(test_trials)
     median_disp = _median_displacement(train_ds)
 
-    mcfg = with_formulation(preset(cfg.preset), cfg.target or None, cfg.action_input or None)
-    if isinstance(mcfg, CNNConfig):
-        sx, ox, sy, oy = preprocessing.label_to_view
-        mcfg = dataclasses.replace(mcfg, px_per_cm=(sx, sy), px_offset=(ox, oy))
     random.seed(cfg.seed)
     np.random.seed(cfg.seed % 2**32)
     torch.manual_seed(cfg.seed)
@@ -275,8 +354,13 @@ def _train(
             init = load_checkpoint(cfg.init_from)
         except CheckpointError as err:
             raise TrainError(f"cannot initialise from it: {err}") from None
+        state = init.state_dict
+        if isinstance(init.config, EnsembleConfig):
+            # Member j starts from the initial ensemble's member j (cyclically).
+            prefix = f"members.{member_index % init.config.size}."
+            state = {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
         try:
-            model.load_state_dict(init.state_dict)
+            model.load_state_dict(state)
         except RuntimeError:
             raise TrainError(
                 f"{cfg.init_from}: its weights do not fit preset {cfg.preset!r}"
@@ -426,12 +510,8 @@ def _train(
         "split": split,
         "history": history,
     }
-    for name, ds in (("val", val_ds), ("test", test_ds), ("train", train_ds)):
-        if len(ds):
-            m = evaluate(model, ds, median_disp, device=ctx.device, spread=name != "train")
-            result[name] = {k: v for k, v in m.items() if k != "per_action"}
-            if name == "test":
-                result[name]["per_action"] = m["per_action"]
+    parts = {"train": train_ds, "val": val_ds, "test": test_ds}
+    result.update(_final_metrics(model, cfg, ctx.device, parts, median_disp))
     save_checkpoint(
         out,
         Checkpoint(
@@ -445,6 +525,83 @@ def _train(
         ),
     )
     logger.info("best checkpoint (epoch %d) written to %s", best["epoch"] + 1, out)
+    return result
+
+
+def _train_ensemble(
+    cfg: TrainConfig,
+    ctx: _Dist,
+    dataset: DynamicsDataset,
+    provenance: dict[str, Any],
+    preprocessing: Preprocessing,
+    member: CNNConfig | ViTConfig,
+    size: int,
+) -> dict[str, Any]:
+    """Train ``size`` members (seeds ``seed + j``, each with its own best epoch on the
+    validation trials, under ``<out>.members/``), then write their average to ``out``."""
+    t_start = time.monotonic()
+    out = Path(cfg.out)
+    runs = []
+    for j in range(size):
+        if ctx.main:
+            logger.info("ensemble member %d/%d", j + 1, size)
+        mc = dataclasses.replace(cfg, ensemble=1, seed=cfg.seed + j, out=str(member_path(out, j)))
+        runs.append(_train(mc, ctx, dataset, provenance, preprocessing, member, j))
+    if not ctx.main:
+        return {}
+    ecfg = EnsembleConfig(member=member, size=size)
+    model = EnsembleDynamics(ecfg)
+    for j, m in enumerate(model.members):
+        m.load_state_dict(load_checkpoint(member_path(out, j)).state_dict)
+    train_trials, val_trials, test_trials = _split(dataset, cfg)
+    parts = {
+        "train": dataset.subset(train_trials),
+        "val": dataset.subset(val_trials),
+        "test": dataset.subset(test_trials),
+    }
+    median_disp = _median_displacement(parts["train"])
+    keep = ("seed", "best_epoch", "epochs_run", "wall_s")
+    members = [
+        {
+            "seed": cfg.seed + j,
+            **{k: r[k] for k in keep if k in r},
+            **{
+                p: {k: v for k, v in r[p].items() if k != "per_action"}
+                for p in ("val", "test")
+                if p in r
+            },
+        }
+        for j, r in enumerate(runs)
+    ]
+    result: dict[str, Any] = {
+        "preset": cfg.preset,
+        "ensemble": size,
+        "parameters": count_parameters(model),
+        "best_epochs": [r["best_epoch"] for r in runs],
+        "epochs_run": max(r["epochs_run"] for r in runs),
+        "train_median_displacement_cm": list(median_disp),
+        "train_samples_per_s": statistics.fmean(r["train_samples_per_s"] for r in runs),
+        "wall_s": time.monotonic() - t_start,
+        "device": str(ctx.device),
+        "bf16": runs[0]["bf16"],
+        "world_size": ctx.world,
+        "split": {"train": train_trials, "val": val_trials, "test": test_trials},
+        "members": members,
+    }
+    result.update(_final_metrics(model, cfg, ctx.device, parts, median_disp))
+    save_checkpoint(
+        out,
+        Checkpoint(
+            config=ecfg,
+            state_dict=model.state_dict(),
+            preprocessing=preprocessing,
+            preset=cfg.preset,
+            provenance=provenance,
+            train=dataclasses.asdict(cfg),
+            metrics=result,
+        ),
+    )
+    logger.info("ensemble of %d written to %s", size, out)
     return result
 
 

@@ -12,6 +12,7 @@ import torch
 from grainctl.model import (
     PRESETS,
     CNNConfig,
+    EnsembleConfig,
     ViTConfig,
     build_model,
     config_from_dict,
@@ -188,3 +189,35 @@ def test_decide_equals_one_forward_per_candidate(cfg: CNNConfig | ViTConfig) -> 
     images = torch.cat([obs.repeat_interleave(15, 0), acts.repeat(3, 1, 1)[:, None]], dim=1)
     ref = predict_batch(model, images, pos.repeat_interleave(15, 0), axy.repeat(3, 1))
     torch.testing.assert_close(out.reshape(-1, 2), ref, atol=1e-4, rtol=1e-5)
+
+
+def test_an_ensemble_averages_its_members_everywhere() -> None:
+    torch.manual_seed(0)
+    cfg = EnsembleConfig(member=preset("small"), size=3)
+    assert config_from_dict(json.loads(json.dumps(config_to_dict(cfg)))) == cfg
+    assert (cfg.arch, cfg.action_input, cfg.target) == ("ensemble", "image", "displacement")
+    assert with_formulation(cfg, action_input="vector").member.in_channels == 6
+    model = build_model(cfg).eval()
+    assert count_parameters(model) == 3 * count_parameters(build_model(preset("small")))
+    for m in model.members:
+        torch.nn.init.normal_(m.head.fc2.weight, std=0.1)
+    images, pos, axy = _inputs(4)
+    with torch.no_grad():
+        outs = torch.stack([m(images, pos, axy) for m in model.members])
+        torch.testing.assert_close(model(images, pos, axy), outs.mean(0))
+    assert outs.std(0).max() > 1e-3  # the members differ
+    grid = ActionGrid()
+    obs = (images[:2, :6] * 255).to(torch.uint8)
+    acts = torch.from_numpy(action_images(grid))
+    out = decide(model, obs, pos[:2], acts, torch.from_numpy(grid.centers()))
+    ref = torch.stack(
+        [decide(m, obs, pos[:2], acts, torch.from_numpy(grid.centers())) for m in model.members]
+    ).mean(0)
+    torch.testing.assert_close(out, ref)
+    prepare_for_inference(model)
+    assert all(m.head.fc1.weight.dtype == torch.float32 for m in model.members)
+    assert all(m.stages[0][0][0].weight.dtype == torch.bfloat16 for m in model.members)
+    low = decide(model, obs, pos[:2], acts, torch.from_numpy(grid.centers()))
+    assert (low - out).abs().max().item() < 0.1
+    with pytest.raises(ValueError, match="member"):
+        config_from_dict({"arch": "ensemble", "size": 2, "member": config_to_dict(cfg)})

@@ -29,7 +29,14 @@ def synth(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def trained(synth: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
     out = tmp_path_factory.mktemp("run") / "m.pt"
     cfg = TrainConfig.for_preset(
-        "small", data=(str(synth),), out=str(out), epochs=8, lr=3e-3, progress=False, threads=1
+        "small",
+        data=(str(synth),),
+        out=str(out),
+        epochs=16,
+        lr=3e-3,
+        progress=False,
+        threads=1,
+        ensemble=1,
     )
     return out, train(cfg)
 
@@ -37,22 +44,22 @@ def trained(synth: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path
 def test_tiny_training_run_decreases_the_loss(trained: tuple[Path, dict]) -> None:
     out, result = trained
     hist = [h["train_loss_cm"] for h in result["history"]]
-    assert len(hist) == 8
+    assert len(hist) == 16
     assert min(hist[-3:]) < 0.8 * hist[0]
     assert result["split"]["test"] and not set(result["split"]["test"]) & set(
         result["split"]["train"]
     )
     ckpt = load_checkpoint(out)
-    assert ckpt.preset == "small" and ckpt.train["epochs"] == 8
+    assert ckpt.preset == "small" and ckpt.train["epochs"] == 16
     assert ckpt.provenance["n_samples"] == 35 and ckpt.provenance["fingerprint"]
     assert ckpt.metrics["best_epoch"] == result["best_epoch"]
     assert ckpt.preprocessing.cm_per_unit == 40.0
-    assert last_path(out).is_file() and load_checkpoint(last_path(out)).resume["epoch"] == 8
+    assert last_path(out).is_file() and load_checkpoint(last_path(out)).resume["epoch"] == 16
 
 
 def test_resume_continues_where_the_last_checkpoint_stopped(synth: Path, tmp_path: Path) -> None:
     out = tmp_path / "r.pt"
-    base = dict(data=(str(synth),), out=str(out), progress=False, threads=1, seed=5)
+    base = dict(data=(str(synth),), out=str(out), progress=False, threads=1, seed=5, ensemble=1)
     train(TrainConfig.for_preset("small", epochs=2, **base))
     first = load_checkpoint(last_path(out)).resume["history"]
     result = train(TrainConfig.for_preset("small", epochs=3, resume=True, **base))
@@ -81,6 +88,8 @@ def test_eval_model_reports_model_and_no_motion_errors_and_plots(
     for key in ("n_pairs", "mae_cm", "euclid_cm", "no_motion_mae_cm", "no_motion_euclid_cm"):
         assert isinstance(rep[key], int | float)
     assert rep["n_pairs"] == result["test"]["n_pairs"]
+    assert rep["model"]["arch"] == "cnn" and rep["model"]["labels"] == "release"
+    assert rep["model"]["trained_on"] and "note" not in rep["model"]
     assert rep["mae_cm"] == pytest.approx(result["test"]["mae_cm"], rel=1e-4)
     assert sum(a["n"] for a in rep["per_action"].values()) == rep["n_pairs"]
     # The model's predictions depend on the action (the synthetic motion does).
@@ -111,6 +120,8 @@ def test_two_process_torchrun_on_cpu(synth: Path, tmp_path: Path) -> None:
         "train",
         "--preset",
         "small",
+        "--ensemble",
+        "1",
         "--data",
         str(synth),
         "--epochs",
@@ -133,7 +144,7 @@ def test_fine_tuning_starts_from_a_checkpoint(
     trained: tuple[Path, dict], synth: Path, tmp_path: Path
 ) -> None:
     src, _ = trained
-    base = dict(data=(str(synth),), progress=False, threads=1, epochs=1)
+    base = dict(data=(str(synth),), progress=False, threads=1, epochs=1, ensemble=1)
     result = train(
         TrainConfig.for_preset("small", out=str(tmp_path / "ft.pt"), init_from=str(src), **base)
     )

@@ -75,13 +75,20 @@ def _grid(calib: Calibration) -> tuple[Candidate, ...]:
 
 @pytest.fixture
 def spy(monkeypatch: pytest.MonkeyPatch) -> Iterator[list[tuple[torch.Tensor, ...]]]:
-    """Every call of inference.decide, with its tensors."""
+    """Every outermost call of inference.decide, with its tensors (an ensemble's
+    members are decided inside that one call)."""
     calls: list[tuple[torch.Tensor, ...]] = []
     real = inference.decide
+    depth = [0]
 
     def counting(model: Any, *args: torch.Tensor) -> torch.Tensor:
-        calls.append(tuple(a.clone() for a in args))
-        return real(model, *args)
+        if depth[0] == 0:
+            calls.append(tuple(a.clone() for a in args))
+        depth[0] += 1
+        try:
+            return real(model, *args)
+        finally:
+            depth[0] -= 1
 
     monkeypatch.setattr(inference, "decide", counting)
     yield calls
