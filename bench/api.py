@@ -156,10 +156,12 @@ def _trial_retried(client: Any, seed: int, faults: list[str]) -> list[float]:
     raise RuntimeError(f"seed {seed}: three device faults in a row: {faults[-3:]}")
 
 
-def _start_load(url: str, interval_s: float) -> subprocess.Popen[str]:
+def spawn_load(module: str, call: str) -> subprocess.Popen[str]:
+    """Run ``asyncio.run(<module>.<call>)`` in a child process (the load must not share
+    the server's interpreter); returns once it prints "ready" (every client connected).
+    Writing "stop" to its stdin ends it; its last stdout line is the result's JSON."""
     code = (
-        "import sys, asyncio, json, bench.api as b; "
-        f"print(json.dumps(asyncio.run(b._load({url!r}, {interval_s!r}))), flush=True)"
+        f"import asyncio, json, {module} as b; print(json.dumps(asyncio.run(b.{call})), flush=True)"
     )
     proc = subprocess.Popen(
         [sys.executable, "-c", code],
@@ -169,11 +171,16 @@ def _start_load(url: str, interval_s: float) -> subprocess.Popen[str]:
         cwd=str(Path(__file__).resolve().parent.parent),
     )
     assert proc.stdout is not None
-    line = proc.stdout.readline()  # "ready" once every client is connected
+    line = proc.stdout.readline()
     if line.strip() != "ready":
         proc.kill()
+        proc.wait()
         raise RuntimeError(f"the load process did not start: {line!r}")
     return proc
+
+
+def _start_load(url: str, interval_s: float) -> subprocess.Popen[str]:
+    return spawn_load("bench.api", f"_load({url!r}, {interval_s!r})")
 
 
 def _stop_load(proc: subprocess.Popen[str]) -> dict[str, Any]:

@@ -31,7 +31,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from bench.api import AUTH, TOKEN, ServerThread
+from bench.api import AUTH, TOKEN, ServerThread, spawn_load
 
 logger = logging.getLogger(__name__)
 
@@ -149,25 +149,7 @@ async def _load(url: str, pollers: int, hz: float, subscribers: int) -> dict[str
 
 
 def _start_load(url: str, pollers: int, subscribers: int) -> subprocess.Popen[str]:
-    code = (
-        "import sys, asyncio, json, bench.soak as b; "
-        f"print(json.dumps(asyncio.run(b._load({url!r}, {pollers}, {POLL_HZ!r}, "
-        f"{subscribers}))), flush=True)"
-    )
-    proc = subprocess.Popen(
-        [sys.executable, "-c", code],
-        stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE,
-        text=True,
-        cwd=str(Path(__file__).resolve().parent.parent),
-    )
-    assert proc.stdout is not None
-    line = proc.stdout.readline()
-    if line.strip() != "ready":
-        proc.kill()
-        proc.wait()
-        raise RuntimeError(f"the load process did not start: {line!r}")
-    return proc
+    return spawn_load("bench.soak", f"_load({url!r}, {pollers}, {POLL_HZ!r}, {subscribers})")
 
 
 def _start(client: Any, body: dict[str, Any]) -> int:

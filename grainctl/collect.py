@@ -64,7 +64,7 @@ from grainctl.errors import GrainctlError
 from grainctl.stepping import AT_MM as _AT_MM
 from grainctl.stepping import HOME_MM as HOME_MM
 from grainctl.stepping import FaultLatch as FaultLatch
-from grainctl.stepping import RigSteps
+from grainctl.stepping import RigSteps, end_trial
 from grainctl.stepping import View as _View
 from grainctl.stepping import aside_mm as aside_mm
 from grainctl.stepping import durably as _durably
@@ -434,11 +434,7 @@ class Collector:
             raise
 
     async def _end(self, trial_id: int, status: str, reason: str) -> None:
-        try:
-            await _durably(self.store.set_status, trial_id, status, reason=reason)
-        except GrainctlError as err:
-            logger.error("trial %d: cannot record %s (%s): %s", trial_id, status, reason, err)
-        logger.warning("trial %d %s: %s", trial_id, status, reason)
+        await end_trial(self.store, trial_id, status, reason)
 
     async def _reset(self, trial: TrialRecord, entry: PlanEntry) -> None:
         from grainctl.store import TrialStatus

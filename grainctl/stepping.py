@@ -87,6 +87,18 @@ async def durably(fn: Callable[..., _T], *args: Any, **kwargs: Any) -> _T:
         raise
 
 
+async def end_trial(store: Any, trial_id: int, status: str, reason: str) -> None:
+    """Record how a trial ended; a store that refuses is logged, never raised (the
+    trial is over either way, and the next start reads it ``interrupted``)."""
+    from grainctl.errors import GrainctlError
+
+    try:
+        await durably(store.set_status, trial_id, status, reason=reason)
+    except GrainctlError as err:
+        logger.error("trial %d: cannot record %s (%s): %s", trial_id, status, reason, err)
+    logger.warning("trial %d %s: %s", trial_id, status, reason)
+
+
 def travel_s(dist_mm: float, v_mm_s: float, accel_mm_s2: float = GANTRY_ACCEL_MM_S2) -> float:
     """Duration of a straight move from rest to rest (trapezoidal speed profile)."""
     if dist_mm <= 0:

@@ -55,7 +55,15 @@ import numpy as np
 from drivers.faults import DeviceFault
 from grainctl.errors import GrainctlError
 from grainctl.policy.base import Candidate, Decision, DecisionInput, Policy, StepSummary
-from grainctl.stepping import HOME_MM, FaultLatch, RigSteps, View, durably, fixed_leg_pixel_mask
+from grainctl.stepping import (
+    HOME_MM,
+    FaultLatch,
+    RigSteps,
+    View,
+    durably,
+    end_trial,
+    fixed_leg_pixel_mask,
+)
 from grainctl.trials.tasks import (
     LEG_LANE_HALF_CM,
     MAX_OBSTACLES,
@@ -478,11 +486,7 @@ class TrialRunner:
             raise
 
     async def _end(self, trial_id: int, status: str, reason: str) -> None:
-        try:
-            await durably(self.store.set_status, trial_id, status, reason=reason)
-        except GrainctlError as err:
-            logger.error("trial %d: cannot record %s (%s): %s", trial_id, status, reason, err)
-        logger.warning("trial %d %s: %s", trial_id, status, reason)
+        await end_trial(self.store, trial_id, status, reason)
 
     def _placement(self, request: TrialRequest) -> Placement | None:
         """The simulator's placement (given or drawn); None on hardware."""
