@@ -291,7 +291,9 @@ async def test_encoder_silence_during_motion_is_a_silent_leg(make_rig: Callable[
 
 
 async def test_drop_out_of_closed_loop_is_state_lost(make_rig: Callable[..., Rig]) -> None:
-    rig = make_rig(speedup=1.0)
+    # the heartbeat's state is what is under test: a pause of the test process must not
+    # let the encoder-estimate timeout (0.1 s by default) win the race
+    rig = make_rig(speedup=1.0, encoder_timeout_s=0.5)
     emu = rig.emu
     async with OdriveBus(rig.config) as bus:
         leg = bus.leg(0)
