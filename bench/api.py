@@ -7,7 +7,9 @@ dashboard-like load.
   polling every ``poll_interval_s`` (its own connection, the clients' phases spread over
   the period, as independent dashboards would be), while 4 clients follow
   ``GET /api/events`` and manipulation trials run; the load runs in a separate process
-  for at least 10 s (the whole loaded phase);
+  for at least 10 s (the whole loaded phase), its clients minimal HTTP/1.1 keep-alive
+  connections on asyncio streams (as a browser's requests cost little on the client
+  side; a Python HTTP library's own time and CPU would count in the figures);
 - ``step_time_ratio_under_load``: the median step wall time of the trials run under that
   load over the median of the same trials (same seeds) run without it. A step's wall
   time is the time between two consecutive recorded excavations of a trial (perception,
@@ -119,19 +121,22 @@ class _Faulted(Exception):
 
 
 def _trial(client: Any, seed: int) -> list[float]:
-    """One trial; the wall time of each of its steps after the first, s."""
+    """One trial; the wall time of each of its steps after the first, s. The trial is
+    watched through ``GET /api/status`` (small) and read in full once it has ended."""
     body = {"kind": "manipulate", "task": "single", "method": "grain", "seed": seed}
     r = client.post("/api/trials", json=body, headers=AUTH)
     r.raise_for_status()
     trial_id = r.json()["id"]
     deadline = time.monotonic() + 300.0
     while True:
-        trial = client.get(f"/api/trials/{trial_id}").json()
-        if trial["status"] in _TERMINAL:
+        st = client.get("/api/status").json()
+        seen = [t for t in (st["trial"], st["last_trial"]) if t and t["id"] == trial_id]
+        if seen and seen[0]["status"] in _TERMINAL:
             break
         if time.monotonic() > deadline:
             raise RuntimeError(f"trial {trial_id} did not end")
         time.sleep(0.1)
+    trial = client.get(f"/api/trials/{trial_id}").json()
     if trial["status"] == "fault":
         raise _Faulted(trial["reason"])
     if trial["status"] != "completed":
@@ -189,10 +194,42 @@ def _stop_load(proc: subprocess.Popen[str]) -> dict[str, Any]:
     return result
 
 
+class _Conn:
+    """A minimal HTTP/1.1 keep-alive client on asyncio streams: the load measures the
+    server, not a Python HTTP library (httpx spent more CPU per request than the handler
+    on this 2-core machine, and its latency counted in the figures). Responses must carry
+    a ``Content-Length`` (the API's JSON responses do)."""
+
+    def __init__(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        self.reader, self.writer = reader, writer
+
+    @classmethod
+    async def open(cls, url: str) -> _Conn:
+        host, port = url.removeprefix("http://").split(":")
+        return cls(*await asyncio.open_connection(host, int(port), limit=1 << 22))
+
+    async def head(self, path: str) -> tuple[int, dict[str, str]]:
+        """Send ``GET path``; read the status line and the headers."""
+        self.writer.write(f"GET {path} HTTP/1.1\r\nHost: bench\r\n\r\n".encode())
+        raw = await self.reader.readuntil(b"\r\n\r\n")
+        lines = raw.decode("latin-1").split("\r\n")
+        headers = dict(h.lower().split(": ", 1) for h in lines[1:] if ": " in h)
+        return int(lines[0].split(" ", 2)[1]), headers
+
+    async def get(self, path: str) -> int:
+        """``GET path``; the status code (the body is read and dropped)."""
+        code, headers = await self.head(path)
+        if "content-length" not in headers:
+            raise ConnectionError(f"GET {path}: no Content-Length")
+        await self.reader.readexactly(int(headers["content-length"]))
+        return code
+
+    def close(self) -> None:
+        self.writer.close()
+
+
 async def _load(url: str, interval_s: float) -> dict[str, Any]:
     """The load process: pollers and subscribers until a line arrives on stdin."""
-    import httpx
-
     stop = asyncio.Event()
     latencies: list[float] = []
     errors = 0
@@ -208,7 +245,8 @@ async def _load(url: str, interval_s: float) -> dict[str, Any]:
 
     async def poller(i: int) -> None:
         nonlocal errors
-        async with httpx.AsyncClient(base_url=url, timeout=10.0) as c:
+        c = await _Conn.open(url)
+        try:
             await c.get("/api/health")
             one_connected()
             await all_connected.wait()
@@ -218,34 +256,41 @@ async def _load(url: str, interval_s: float) -> dict[str, Any]:
             while not stop.is_set():
                 t = time.perf_counter()
                 try:
-                    r = await c.get("/api/status")
-                    if r.status_code == 200:
+                    code = await asyncio.wait_for(c.get("/api/status"), 10.0)
+                except (OSError, asyncio.IncompleteReadError, TimeoutError):
+                    errors += 1
+                    c.close()
+                    c = await _Conn.open(url)
+                else:
+                    if code == 200:
                         latencies.append((time.perf_counter() - t) * 1000.0)
                     else:
                         errors += 1
-                except httpx.HTTPError:
-                    errors += 1
                 nxt += interval_s
                 await asyncio.sleep(max(0.0, nxt - time.perf_counter()))
+        finally:
+            c.close()
 
     async def subscriber(i: int) -> None:
-        timeout = httpx.Timeout(10.0, read=None)
-        async with (
-            httpx.AsyncClient(base_url=url, timeout=timeout) as c,
-            c.stream("GET", "/api/events") as r,
-        ):
+        c = await _Conn.open(url)
+        try:
+            code, _ = await c.head("/api/events")
+            if code != 200:
+                raise ConnectionError(f"GET /api/events answered {code}")
             one_connected()
-            lines = r.aiter_lines()
             while not stop.is_set():
-                get = asyncio.ensure_future(anext(lines))
+                get = asyncio.ensure_future(c.reader.readline())
                 halt = asyncio.ensure_future(stop.wait())
                 done, _ = await asyncio.wait({get, halt}, return_when=asyncio.FIRST_COMPLETED)
                 if get not in done:
                     get.cancel()
                     break
                 halt.cancel()
-                if get.result().startswith("event:"):
+                # the stream is chunked: an event's lines arrive inside chunks
+                if b"event:" in get.result():
                     events[i] += 1
+        finally:
+            c.close()
 
     async def stopper() -> None:
         await all_connected.wait()

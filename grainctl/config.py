@@ -61,6 +61,11 @@ class RigSettings(BaseModel):
     # "gantry": one leg on the 2-axis gantry; "quadruped": the front legs, no gantry.
     mode: Literal["gantry", "quadruped"] = "gantry"
     data_dir: str = Field(default="data", min_length=1)
+    # torch's intra-op threads for the dynamics model's decisions. 1 leaves the other
+    # cores to the control loop, the drivers and the HTTP server: with 2 threads on a
+    # 2-core machine a decision took both cores and the API's tail latency grew with it
+    # (`grainctl bench api`).
+    model_threads: int = Field(default=1, ge=1, le=256)
 
 
 class ApiSettings(BaseModel):

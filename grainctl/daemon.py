@@ -107,12 +107,12 @@ class RigState(enum.StrEnum):
     ESTOPPED = "estopped"
 
 
-def _load_predictor(checkpoint: Path | str, calib: Calibration) -> Any:
+def _load_predictor(checkpoint: Path | str, calib: Calibration, threads: int) -> Any:
     """The model predictor, imported and loaded off the event loop (importing torch
     there would stall the legs' watchdog feed)."""
     from grainctl.policy.predictor import ModelPredictor
 
-    return ModelPredictor(checkpoint, calib)
+    return ModelPredictor(checkpoint, calib, threads=threads)
 
 
 class Conflict(GrainctlError):
@@ -974,7 +974,7 @@ class Daemon:
             if self._predictor is None:
                 try:
                     self._predictor = await asyncio.to_thread(
-                        _load_predictor, self.checkpoint, calib
+                        _load_predictor, self.checkpoint, calib, self.settings.rig.model_threads
                     )
                 except GrainctlError as err:  # a missing or corrupt checkpoint
                     raise Conflict(f"cannot start a {method} trial: {err}") from None

@@ -71,7 +71,10 @@ class ModelPredictor:
         position_frame: str = "release",
         dtype: torch.dtype = torch.bfloat16,
         grid_tolerance_px: float = 3.0,
+        threads: int | None = None,
     ) -> None:
+        if threads is not None and threads < 1:
+            raise ValueError("threads must be >= 1")
         if position_frame not in POSITION_FRAMES:
             raise ValueError(f"position_frame must be one of {POSITION_FRAMES}")
         if not grid_tolerance_px >= 0:
@@ -100,6 +103,9 @@ class ModelPredictor:
         self._cache: OrderedDict[tuple[Candidate, ...], tuple[torch.Tensor, torch.Tensor]] = (
             OrderedDict()
         )
+        # torch's intra-op threads in the thread that predicts (None: torch's own count);
+        # torch keeps the count per thread, so it is set where the model runs
+        self.threads = threads
         self.calls = 0  # model calls made (one per predict)
         self.last_timing_ms: dict[str, float] = {}
         logger.info(
@@ -254,6 +260,8 @@ class ModelPredictor:
         s_cm = np.array([positions[i] for i in ids], dtype=np.float64)  # (K, 2)
         pos = torch.from_numpy(self.to_model_frame(s_cm).astype(np.float32))  # (K, 2)
         act, axy = self.action_tensors(candidates)
+        if self.threads is not None and torch.get_num_threads() != self.threads:
+            torch.set_num_threads(self.threads)
         t1 = time.perf_counter()
         out = inference.decide(self._model, torch.from_numpy(x), pos, act, axy)  # (K, A, 2)
         self.calls += 1

@@ -295,3 +295,27 @@ def test_an_obstacle_perception_lost_is_still_predicted_and_masked(
     bx, by = (round(c) for c in obs2.obstacles[1].model_xy)
     patch = x[0, 3:, by - 2 : by + 3, bx - 2 : bx + 3].reshape(3, -1)
     assert (patch == patch[:, :1]).all()
+
+
+def test_the_model_runs_on_the_configured_threads_in_the_thread_that_predicts(
+    calib: Calibration, obs2: Observation
+) -> None:
+    import threading
+
+    main_threads = torch.get_num_threads()
+    want = 1 if main_threads != 1 else 2
+    pred = ModelPredictor(SMALL, calib, threads=want)
+    seen: list[int] = []
+    worker = threading.Thread(
+        target=lambda: (
+            pred.predict(obs2, obs2.centres_cm(), _grid(calib)),
+            seen.append(torch.get_num_threads()),
+        )
+    )
+    worker.start()
+    worker.join()
+    assert seen == [want]
+    assert torch.get_num_threads() == main_threads  # torch counts threads per thread
+    torch.set_num_threads(main_threads)  # and keeps the last count for new threads
+    with pytest.raises(ValueError, match="threads"):
+        ModelPredictor(SMALL, calib, threads=0)
