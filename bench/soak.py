@@ -12,6 +12,9 @@ manipulation trials (method ``baseline``) run back to back for the given time. P
 - ``rss_mb_start``, ``rss_mb_end``, ``rss_growth_mb``: the server process's resident
   memory (VmRSS) after ``WARMUP_TRIALS`` trials and at the end, MB (and per trial after
   the warm-up)
+- ``rss_growth_mb_per_trial_first_half``, ``..._second_half``: the growth per trial over
+  the first and the second half of the trials after the warm-up (None with fewer than 2
+  such trials); a plateau shows as a second half near 0
 - ``rss_mb_after_each_trial``: VmRSS after each trial, MB
 - ``status_p99_ms``: the 99th percentile of ``GET /api/status`` latency under the load
 - ``trials_run``, ``trials_faulted``, ``steps_recorded``, ``poll_errors``, ``seconds``
@@ -53,6 +56,20 @@ def vm_rss_mb() -> float:
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024.0  # kB
     raise RuntimeError("VmRSS not in /proc/self/status")
+
+
+def rss_growth_halves(
+    samples: list[float], warmup: int = WARMUP_TRIALS
+) -> tuple[float | None, float | None]:
+    """MB per trial over the first and the second half of the trials after the first
+    ``warmup``, from ``samples`` (the RSS after each trial); None for a half without a
+    trial."""
+    points = samples[max(0, warmup - 1) :]
+    n = len(points) - 1  # trials after the warm-up (the first point ends the warm-up)
+    mid = n // 2
+    first = (points[mid] - points[0]) / mid if mid > 0 else None
+    second = (points[-1] - points[mid]) / (n - mid) if n - mid > 0 else None
+    return first, second
 
 
 def _settings() -> Any:
@@ -167,7 +184,8 @@ def _start(client: Any, body: dict[str, Any]) -> int:
 
 
 def _run_trial(client: Any, seed: int) -> dict[str, Any]:
-    """One simulated trial to its end; after a fault, the daemon is reset."""
+    """One simulated trial to its end, until the daemon has let go of it (it then gives
+    the allocator's free memory back); after a fault, the daemon is reset."""
     body = {"kind": "manipulate", "task": "single", "method": "baseline", "seed": seed}
     trial_id = _start(client, {**body, "max_steps": MAX_STEPS})
     deadline = time.monotonic() + 120.0
@@ -178,12 +196,12 @@ def _run_trial(client: Any, seed: int) -> dict[str, Any]:
         if time.monotonic() > deadline:
             raise RuntimeError(f"trial {trial_id} did not end in 120 s")
         time.sleep(0.05)
+    deadline = time.monotonic() + 10.0
+    while client.get("/api/status").json()["trial"] is not None:
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"trial {trial_id} did not leave the daemon")
+        time.sleep(0.05)
     if trial["status"] != "completed":
-        deadline = time.monotonic() + 10.0
-        while client.get("/api/status").json()["trial"] is not None:
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"trial {trial_id} did not leave the daemon")
-            time.sleep(0.05)
         client.post("/api/reset", headers=AUTH)  # a refusal is retried by _start
     return trial
 
@@ -216,7 +234,8 @@ def run(
                 rss_samples: list[float] = []
                 while len(trials) < WARMUP_TRIALS + 1 or time.monotonic() < t_end:
                     trial = _run_trial(client, seed)
-                    trials.append(trial)
+                    # only what the summary needs: this process's memory is measured
+                    trials.append({"id": trial["id"], "status": trial["status"]})
                     if trial["status"] == "fault":
                         faults = client.get("/api/status").json().get("last_fault", {})
                         legs_faulted += any("leg" in d for d in faults)
@@ -233,6 +252,7 @@ def run(
                 out, _ = load.communicate("stop\n", timeout=60.0)
         result = json.loads(out.strip().splitlines()[-1])
     dropped = sum(len(recorded ^ {tuple(p) for p in seen}) for seen in result["announced"])
+    first_half, second_half = rss_growth_halves(rss_samples)
     return {
         "seconds": duration,
         "pollers": pollers,
@@ -253,8 +273,14 @@ def run(
         "rss_growth_mb_per_trial": round(
             (rss_end - rss_start) / max(1, len(trials) - WARMUP_TRIALS), 2
         ),
+        "rss_growth_mb_per_trial_first_half": _round(first_half),
+        "rss_growth_mb_per_trial_second_half": _round(second_half),
         "rss_mb_after_each_trial": rss_samples,
     }
+
+
+def _round(value: float | None, digits: int = 2) -> float | None:
+    return None if value is None else round(value, digits)
 
 
 def parse_options(argv: list[str]) -> dict[str, Any]:

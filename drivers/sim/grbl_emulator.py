@@ -59,6 +59,8 @@ VERSION = "1.1h"
 BUILD_DATE = "20190830"
 _BUSY_TICK_S = 0.004
 _IDLE_TICK_S = 0.05
+# wire events kept (lines, realtime bytes, replies): about 15 minutes of a trial's traffic
+_WIRE_LOG_LENGTH = 100_000
 _COLLINEAR = 0.9999
 _EPS_MM = 1e-6
 # Refresh counts of GRBL's report.c: WCO and Ov appear every N reports.
@@ -211,7 +213,7 @@ class GrblEmulator:
         self._wake_r = -1
         self._wake_w = -1
         self.path = ""
-        self._wire: list[WireEvent] = []
+        self._wire: deque[WireEvent] = deque(maxlen=_WIRE_LOG_LENGTH)
         self._out: deque[tuple[float, bytes]] = deque()
         self._rx_line_log = bytearray()
 
@@ -321,7 +323,8 @@ class GrblEmulator:
             return list(self._wire)
 
     def received_lines(self) -> list[str]:
-        """Every line read off the pty so far (without terminator), in order."""
+        """The lines read off the pty (without terminator), in order: every one, up to
+        the wire log's last ``_WIRE_LOG_LENGTH`` events."""
         with self._lock:
             return [
                 e.data.decode("ascii", "replace")

@@ -43,7 +43,7 @@ from firmware_protocol import cansimple as cs
 
 log = logging.getLogger(__name__)
 
-_LOG_LENGTH = 200_000
+_LOG_LENGTH = 50_000  # received frames kept, about 9 MB
 _INT32_MAX = 2**31 - 1
 
 
