@@ -184,8 +184,8 @@ def _start(client: Any, body: dict[str, Any]) -> int:
 
 
 def _run_trial(client: Any, seed: int) -> dict[str, Any]:
-    """One simulated trial to its end, until the daemon has let go of it (it then gives
-    the allocator's free memory back); after a fault, the daemon is reset."""
+    """One simulated trial to its end, until the daemon has let go of it (so that the
+    memory sample follows the trial's clean-up); after a fault, the daemon is reset."""
     body = {"kind": "manipulate", "task": "single", "method": "baseline", "seed": seed}
     trial_id = _start(client, {**body, "max_steps": MAX_STEPS})
     deadline = time.monotonic() + 120.0

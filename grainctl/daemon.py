@@ -34,14 +34,13 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import ctypes
 import dataclasses
 import enum
 import logging
 import math
 import sys
 import time
-from collections.abc import Callable, Coroutine, Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -106,34 +105,6 @@ class RigState(enum.StrEnum):
     AWAITING_RESET = "awaiting_reset"
     FAULT = "fault"
     ESTOPPED = "estopped"
-
-
-def _find_malloc_trim() -> Callable[[int], int] | None:
-    """The C library's ``malloc_trim`` (glibc); None where there is none (musl, macOS)."""
-    try:
-        fn = ctypes.CDLL(None).malloc_trim
-    except (OSError, AttributeError, TypeError):
-        return None
-    fn.argtypes = [ctypes.c_size_t]
-    fn.restype = ctypes.c_int
-    return fn
-
-
-_MALLOC_TRIM = _find_malloc_trim()
-
-
-def release_free_memory() -> bool:
-    """Give the C allocator's free pages back to the system (glibc ``malloc_trim(0)``);
-    True when some were released.
-
-    glibc keeps what is freed inside its arenas (up to 8 per core, one per thread that
-    allocates) for reuse, and free() returns memory to the system only from an arena's
-    top; with the daemon's threads (request and store workers, the emulators, the
-    camera) tens of MB of such free memory build up over trials. Blocking (milliseconds):
-    run it in a worker thread."""
-    if _MALLOC_TRIM is None:
-        return False
-    return bool(_MALLOC_TRIM(0))
 
 
 def _load_predictor(checkpoint: Path | str, calib: Calibration, threads: int) -> Any:
@@ -488,9 +459,7 @@ class Daemon:
     folder) holds the trial store and ``calibration.json``; ``checkpoint`` is the dynamics
     model of the learned policies (default: the shipped one). ``preload_model`` imports
     the model's libraries (torch) at start, before the devices open: imported during a
-    trial, they would take the CPU from the drivers' keep-alive traffic. When a trial
-    ends, the C allocator's free memory is given back to the system
-    (:func:`release_free_memory`, in a worker thread).
+    trial, they would take the CPU from the drivers' keep-alive traffic.
     """
 
     def __init__(
@@ -528,7 +497,7 @@ class Daemon:
         self._png: tuple[tuple[int, int], asyncio.Future[bytes]] | None = None
         self._idle_obs: Observation | None = None
         self._idle_observed_at = -math.inf
-        self._background: set[asyncio.Task[Any]] = set()
+        self._background: set[asyncio.Task[None]] = set()
         self._shutdown_done = False
         self._switch_interval: float | None = None
 
@@ -1105,13 +1074,6 @@ class Daemon:
             self._set_state(RigState.IDLE, "")
         if not live.created.done():
             live.created.cancel()
-        self._spawn(asyncio.to_thread(release_free_memory), "release-memory")
-
-    def _spawn(self, coro: Coroutine[Any, Any, Any], name: str) -> None:
-        """Run ``coro`` in the background (shutdown cancels and awaits it)."""
-        task = asyncio.get_running_loop().create_task(coro, name=name)
-        self._background.add(task)
-        task.add_done_callback(self._background.discard)
 
     def _on_record(self, live: LiveTrial, record: TrialRecord) -> None:
         """A status write of the live trial committed (called on the event loop)."""
@@ -1193,7 +1155,9 @@ class Daemon:
             self.trial.faults(fault)
         self._latch_fault(fault)
         if self.rig is not None:
-            self._spawn(self.rig.stop(), "stop-on-fault")
+            task = asyncio.get_running_loop().create_task(self.rig.stop(), name="stop-on-fault")
+            self._background.add(task)
+            task.add_done_callback(self._background.discard)
 
 
 def _preload_model() -> None:

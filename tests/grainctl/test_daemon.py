@@ -2,7 +2,6 @@ from __future__ import annotations
 
 import asyncio
 import math
-import threading
 from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any
@@ -11,7 +10,6 @@ import cv2
 import numpy as np
 import pytest
 
-import grainctl.daemon
 from firmware_protocol import cansimple as cs
 from grainctl.daemon import (
     CALIBRATION_FILE,
@@ -200,32 +198,3 @@ def test_predicted_points_of_the_runners_record() -> None:
         {"id": 2, "x_cm": 1.5, "y_cm": 2.5}
     ]
     assert predicted_points(None, 3) == [] and predicted_points({"stop": "reached"}, None) == []
-
-
-async def test_every_trial_end_releases_free_memory(
-    daemon: Daemon, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    calls: list[str] = []
-    released = threading.Semaphore(0)
-
-    def fake_release() -> bool:
-        calls.append(threading.current_thread().name)
-        released.release()
-        return True
-
-    monkeypatch.setattr(grainctl.daemon, "release_free_memory", fake_release)
-
-    async def wait_release() -> None:
-        assert await asyncio.to_thread(released.acquire, True, 10.0), "no release after a trial"
-
-    completed = await daemon.start_trial(CollectRequest(max_steps=1, seed=1))
-    await wait_release()
-    assert (await daemon.get_trial(completed))["status"] == "completed"
-
-    aborted = await daemon.start_trial(CollectRequest(max_steps=1, confirm_reset=True))
-    assert (await daemon.abort(aborted))["status"] == "aborted"
-    await wait_release()
-    assert len(calls) == 2
-    # off the event loop
-    assert threading.main_thread().name not in calls
-    assert daemon.state is RigState.IDLE and daemon.trial is None
