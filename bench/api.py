@@ -194,6 +194,19 @@ def _stop_load(proc: subprocess.Popen[str]) -> dict[str, Any]:
     return result
 
 
+class Countdown:
+    """Set once ``count`` clients have called :meth:`one` (every load client connected)."""
+
+    def __init__(self, count: int) -> None:
+        self.left = count
+        self.done = asyncio.Event()
+
+    def one(self) -> None:
+        self.left -= 1
+        if self.left <= 0:
+            self.done.set()
+
+
 class _Conn:
     """A minimal HTTP/1.1 keep-alive client on asyncio streams: the load measures the
     server, not a Python HTTP library (httpx spent more CPU per request than the handler
@@ -234,22 +247,15 @@ async def _load(url: str, interval_s: float) -> dict[str, Any]:
     latencies: list[float] = []
     errors = 0
     events = [0] * SUBSCRIBERS
-    connected = 0
-    all_connected = asyncio.Event()
-
-    def one_connected() -> None:
-        nonlocal connected
-        connected += 1
-        if connected == POLLERS + SUBSCRIBERS:
-            all_connected.set()
+    connected = Countdown(POLLERS + SUBSCRIBERS)
 
     async def poller(i: int) -> None:
         nonlocal errors
         c = await _Conn.open(url)
         try:
             await c.get("/api/health")
-            one_connected()
-            await all_connected.wait()
+            connected.one()
+            await connected.done.wait()
             # independent clients: each polls at its own phase of the period
             nxt = time.perf_counter() + interval_s * i / POLLERS
             await asyncio.sleep(interval_s * i / POLLERS)
@@ -277,7 +283,7 @@ async def _load(url: str, interval_s: float) -> dict[str, Any]:
             code, _ = await c.head("/api/events")
             if code != 200:
                 raise ConnectionError(f"GET /api/events answered {code}")
-            one_connected()
+            connected.one()
             while not stop.is_set():
                 get = asyncio.ensure_future(c.reader.readline())
                 halt = asyncio.ensure_future(stop.wait())
@@ -293,7 +299,7 @@ async def _load(url: str, interval_s: float) -> dict[str, Any]:
             c.close()
 
     async def stopper() -> None:
-        await all_connected.wait()
+        await connected.done.wait()
         print("ready", flush=True)
         await asyncio.to_thread(sys.stdin.readline)
         stop.set()

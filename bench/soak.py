@@ -34,7 +34,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from bench.api import AUTH, TOKEN, ServerThread, spawn_load
+from bench.api import AUTH, TOKEN, Countdown, ServerThread, spawn_load
 
 logger = logging.getLogger(__name__)
 
@@ -98,18 +98,11 @@ async def _load(url: str, pollers: int, hz: float, subscribers: int) -> dict[str
     errors = 0
     leg_faults: set[str] = set()
     announced: list[set[tuple[int, int]]] = [set() for _ in range(subscribers)]
-    connected = 0
-    ready = asyncio.Event()
-
-    def one_connected() -> None:
-        nonlocal connected
-        connected += 1
-        if connected == pollers + subscribers:
-            ready.set()
+    connected = Countdown(pollers + subscribers)
 
     async def poller(client: httpx.AsyncClient) -> None:
         nonlocal errors
-        one_connected()
+        connected.one()
         period = 1.0 / hz
         while not stop.is_set():
             t0 = time.perf_counter()
@@ -129,7 +122,7 @@ async def _load(url: str, pollers: int, hz: float, subscribers: int) -> dict[str
         nonlocal errors
         try:
             async with client.stream("GET", "/api/events") as r:
-                one_connected()
+                connected.one()
                 kind = ""
                 async for line in r.aiter_lines():
                     if line.startswith("event: "):
@@ -150,7 +143,7 @@ async def _load(url: str, pollers: int, hz: float, subscribers: int) -> dict[str
     async with httpx.AsyncClient(base_url=url, timeout=timeout) as client:
         subs = [asyncio.create_task(subscriber(client, s)) for s in announced]
         polls = [asyncio.create_task(poller(client)) for _ in range(pollers)]
-        await ready.wait()
+        await connected.done.wait()
         print("ready", flush=True)
         await wait_stdin()
         await asyncio.gather(*polls)
