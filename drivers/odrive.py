@@ -201,6 +201,9 @@ class OdriveLeg:
         self._pos: float | None = None
         self._vel = 0.0
         self._last_estimate: float | None = None
+        # host stall time (s) since the last heartbeat / estimate: see OdriveBus._tick_loop
+        self._hb_stall_s = 0.0
+        self._est_stall_s = 0.0
         self._setpoint: cs.CanFrame | None = None  # resent to feed the watchdog
         self._last_sent = 0.0
         self._hold_target: float | None = None
@@ -544,6 +547,7 @@ class OdriveLeg:
             self._pos = message.pos_rev
             self._vel = message.vel_rev_s
             self._last_estimate = now
+            self._est_stall_s = 0.0
             for watcher in self._est_watchers:
                 if not watcher.done():
                     watcher.set_result(None)
@@ -558,6 +562,7 @@ class OdriveLeg:
     def _on_heartbeat(self, hb: cs.Heartbeat, now: float) -> None:
         self._heartbeat = hb
         self._last_heartbeat = now
+        self._hb_stall_s = 0.0
         for predicate, fut in list(self._hb_watchers):
             if not fut.done() and predicate(hb):
                 fut.set_result(None)
@@ -579,24 +584,24 @@ class OdriveLeg:
                     LegAxisError(self.name, int(hb.axis_error), _describe(unexpected))
                 )
 
-    def _on_tick(self, now: float) -> None:
+    def _on_tick(self, now: float, stall_s: float) -> None:
         cfg = self._cfg
         if self._mode in (_Mode.OPENING, _Mode.CLOSED):
             return
-        if self._last_heartbeat is not None and now - self._last_heartbeat > cfg.stale_after_s:
+        self._hb_stall_s += stall_s
+        self._est_stall_s += stall_s
+        if self._last_heartbeat is not None:
             age = now - self._last_heartbeat
-            self._owner._latch(LegSilent(self.name, f"last heartbeat {age * 1000:.0f} ms ago"))
-            return
-        if (
-            self._motion is not None
-            and self._last_estimate is not None
-            and now - self._last_estimate > cfg.encoder_timeout_s
-        ):
+            if age - self._hb_stall_s > cfg.stale_after_s:
+                self._owner._latch(LegSilent(self.name, f"last heartbeat {age * 1000:.0f} ms ago"))
+                return
+        if self._motion is not None and self._last_estimate is not None:
             age = now - self._last_estimate
-            self._owner._latch(
-                LegSilent(self.name, f"last encoder estimate {age * 1000:.0f} ms ago")
-            )
-            return
+            if age - self._est_stall_s > cfg.encoder_timeout_s:
+                self._owner._latch(
+                    LegSilent(self.name, f"last encoder estimate {age * 1000:.0f} ms ago")
+                )
+                return
         if (
             self._mode in (_Mode.ARMING, _Mode.ARMED)
             and self._setpoint is not None
@@ -663,6 +668,8 @@ class OdriveBus:
         self._is_open = False
         self._closed = False
         self.bad_frames = 0
+        self.host_stalls = 0  # supervision ticks late by more than a feed period
+        self.host_stall_s = 0.0  # their total lateness, s
         self.device = f"{self.config.device_prefix}bus"
 
     # --- public -----------------------------------------------------------------------
@@ -886,12 +893,31 @@ class OdriveBus:
         self._latch(LegTransportLost(self.device, f"receive failed: {exc}"))
 
     async def _tick_loop(self) -> None:
+        # A tick later than its period by more than a feed period means the host did not
+        # run the loop (the scheduler, another thread holding the interpreter): frames may
+        # be waiting unread. That stall is the host's silence, not a leg's, and is left
+        # out of the heartbeat and encoder ages (so a deadline is one of the host's
+        # running time); each is logged and counted.
         period = min(0.01, self.config.feed_period_s / 4.0)
+        last = time.monotonic()
         while True:
             await asyncio.sleep(period)
             now = time.monotonic()
+            late = now - last - period
+            last = now
+            stall_s = 0.0
+            if late > self.config.feed_period_s:
+                stall_s = late
+                self.host_stalls += 1
+                self.host_stall_s += late
+                log.warning(
+                    "%s: control loop stalled %.0f ms (watchdog %.0f ms)",
+                    self.device,
+                    late * 1000,
+                    self.config.watchdog_timeout_s * 1000,
+                )
             for leg in self._legs.values():
-                leg._on_tick(now)
+                leg._on_tick(now, stall_s)
 
 
 __all__ = ["Excavation", "OdriveBus", "OdriveConfig", "OdriveLeg"]

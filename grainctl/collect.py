@@ -441,6 +441,7 @@ class Collector:
 
         t = time.monotonic()
         if self.ask:
+            await self.rig.release_legs()  # a technician's hands are in the tank
             await _durably(self.store.set_status, trial.id, TrialStatus.AWAITING_RESET)
             assert self.confirm_reset is not None
             go = await self.confirm_reset(entry.index, entry)

@@ -523,6 +523,7 @@ class Daemon:
         self.rig = Rig(self.settings, on_fault=self._on_device_fault)
         try:
             await self.rig.open()
+            await self.rig.release_legs()
         except DeviceFault as fault:
             self._latch_fault(fault)
         except OSError as err:
@@ -1033,6 +1034,8 @@ class Daemon:
             try:
                 await self._settle_record(live)
             finally:
+                if self.rig is not None:
+                    await self.rig.release_legs()
                 self._trial_ended(live)
 
     async def _settle_record(self, live: LiveTrial) -> None:

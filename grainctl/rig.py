@@ -145,6 +145,19 @@ class Rig:
             if isinstance(result, BaseException):
                 logger.error("stop: %s", result)
 
+    async def release_legs(self) -> None:
+        """Legs to IDLE (no torque) while nothing needs them: between trials and while a
+        technician works in the tank. The next excavation arms a leg again. An idle leg
+        is not held by the control path's watchdog feed, so a stall of the host while the
+        rig waits latches nothing. A leg that cannot be reached is left to its fault."""
+        if self.legs is None or self.legs.fault is not None:
+            return
+        for result in await asyncio.gather(
+            *(leg.stop() for leg in self.legs.legs), return_exceptions=True
+        ):
+            if isinstance(result, BaseException):
+                logger.warning("releasing the legs: %s", result)
+
     async def close(self) -> None:
         """The one shutdown path: actuators stopped, devices closed, simulator down.
         Runs once; later calls return at once."""

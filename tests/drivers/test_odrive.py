@@ -8,6 +8,7 @@ and node 1 for the two-leg tests); tests that inject faults skip there.
 from __future__ import annotations
 
 import asyncio
+import ctypes
 import itertools
 import os
 import statistics
@@ -236,6 +237,28 @@ async def test_watchdog_trips_when_the_control_path_freezes(make_rig: Callable[.
             await leg.excavate()
 
 
+def pause_the_process(seconds: float) -> None:
+    """Stop every thread of the interpreter, as the scheduler descheduling the host would:
+    a foreign call made with the interpreter lock held (``ctypes.PyDLL``)."""
+    ctypes.PyDLL(None).usleep(int(seconds * 1e6))
+
+
+async def test_a_host_pause_is_not_a_silent_leg(make_rig: Callable[..., Rig]) -> None:
+    rig = make_rig(speedup=10.0)
+    async with OdriveBus(rig.config) as bus:
+        leg = bus.leg(0)
+        await leg.stop()  # idle: the board's watchdog is not armed, only the host pauses
+        await asyncio.sleep(0.05)
+        pause_the_process(2.0 * rig.config.stale_after_s)
+        await asyncio.sleep(3.0 * rig.config.heartbeat_period_s)  # heartbeats come again
+        assert bus.fault is None, bus.fault
+        assert bus.host_stalls >= 1  # counted (and logged)
+        # the leg is still supervised: heartbeats that really stop are a silent leg
+        rig.emu.stop_heartbeats(0)
+        await until(lambda: bus.fault is not None, 2.0 * rig.config.stale_after_s, "LegSilent")
+        assert isinstance(bus.fault, LegSilent)
+
+
 async def test_cancelled_excavation_leaves_the_leg_idle(make_rig: Callable[..., Rig]) -> None:
     rig = make_rig(speedup=1.0)
     async with OdriveBus(rig.config) as bus:
@@ -271,7 +294,9 @@ async def test_stale_heartbeats_are_a_silent_leg(make_rig: Callable[..., Rig]) -
         t_fault, fault = faults[0]
         assert fault is info.value
         assert leg.last_heartbeat is not None
-        assert rig.config.stale_after_s < t_fault - leg.last_heartbeat <= 0.35
+        # the deadline counts the host's running time: its logged stalls are left out
+        age = t_fault - leg.last_heartbeat
+        assert rig.config.stale_after_s < age <= 0.35 + bus.host_stall_s, age
         await until(lambda: emu.axis(0).state is IDLE, 0.2, "the leg idled")
 
 

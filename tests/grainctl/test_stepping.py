@@ -98,14 +98,16 @@ def test_fixed_legs_are_blanked_out_of_the_frame() -> None:
 
 
 async def test_rig_seconds_count_motion_at_the_rigs_pace(tmp_path: Path) -> None:
-    settings = parse_settings(SIM)
+    # 10x: a dig is 0.3 s of wall time, so a pause of the host (0.1 s is seen on a loaded
+    # machine) cannot pass for the leg's pace
+    settings = parse_settings({**SIM, "sim": {"speedup": 10.0, "deadline_slack": 3.0}})
     async with Rig(settings) as rig:
         assert rig.gantry is not None
         frame = await rig.camera.next_frame()  # type: ignore[union-attr]
         calib = await asyncio.to_thread(calibrate, frame, settings.perception)
         ops = RigSteps(rig, calib)
         await ops.move((100.0, 0.0))
-        await ops.settle(2.0)  # 2 s of the rig's time: 20 ms of wall time at 100x
+        await ops.settle(2.0)  # 2 s of the rig's time: 0.2 s of wall time at 10x
         await ops.excavate(rig.leg())
         assert ops.motion_s["move"] == pytest.approx(travel_s(100.0, 100.0), rel=1e-6)
         assert ops.motion_s["wait"] == pytest.approx(2.0, rel=0.5)

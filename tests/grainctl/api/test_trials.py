@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -7,6 +8,7 @@ import cv2
 import numpy as np
 from fastapi.testclient import TestClient
 
+from firmware_protocol import cansimple as cs
 from tests.grainctl.api.support import AUTH, sim_settings, wait_for, wait_trial_end
 
 JSON = {**AUTH, "Content-Type": "application/json"}
@@ -122,6 +124,10 @@ def test_collect_trial_runs_through_the_api(client: TestClient) -> None:
     assert client.post(f"/api/trials/{trial_id}/continue", headers=AUTH).status_code == 409
 
 
+def _leg_idle(status: dict[str, Any]) -> bool:
+    return bool(status["devices"]["leg0"]["state"] == "idle")
+
+
 def test_collect_trial_waits_for_the_reset_until_continued(client: TestClient) -> None:
     body = {
         "kind": "collect",
@@ -130,19 +136,33 @@ def test_collect_trial_waits_for_the_reset_until_continued(client: TestClient) -
         "confirm_reset": True,
         "obstacles": [{"x_cm": 31.0, "y_cm": 20.0}],
     }
+    emulator = client.app.state.daemon.rig.sim.odrive  # type: ignore[attr-defined]
+    wait_for(client, "/api/status", _leg_idle)  # no torque while the rig waits
     r = client.post("/api/trials", json=body, headers=AUTH)
     assert r.status_code == 201, r.text
     trial_id = r.json()["id"]
     st = wait_for(client, "/api/status", lambda s: s["state"] == "awaiting_reset")
     assert st["trial"]["awaiting_reset"] is True and st["trial"]["id"] == trial_id
+    wait_for(client, "/api/status", _leg_idle)  # nor while a technician resets the tank
+    assert emulator.axis(0).state is cs.AxisState.IDLE
     assert client.get(f"/api/trials/{trial_id}").json()["status"] == "awaiting_reset"
     assert client.post("/api/trials", json={"kind": "collect"}, headers=AUTH).status_code == 409
     assert client.post(f"/api/trials/{trial_id}/continue").status_code == 401
 
+    t_continue = time.monotonic()
     r = client.post(f"/api/trials/{trial_id}/continue", headers=AUTH)
     assert r.status_code == 200
     trial = wait_trial_end(client, trial_id)
     assert trial["status"] == "completed" and trial["success"] is True
+    # the excavation armed the leg; the end of the trial let it go again
+    states = [
+        int.from_bytes(f.data[:4], "little")
+        for f in emulator.received(since=t_continue)
+        if f.cmd_id == cs.CmdId.SET_AXIS_STATE and not f.is_remote
+    ]
+    assert cs.AxisState.CLOSED_LOOP_CONTROL in states, states
+    assert states[-1] == cs.AxisState.IDLE, states
+    wait_for(client, "/api/status", _leg_idle)
     # the obstacle was placed where the request said
     first = trial["steps"][0]["obstacles_before"][0]
     assert abs(first["x_cm"] - 31.0) < 1.0 and abs(first["y_cm"] - 20.0) < 1.5
