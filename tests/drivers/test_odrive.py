@@ -8,13 +8,14 @@ and node 1 for the two-leg tests); tests that inject faults skip there.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import ctypes
 import itertools
 import os
 import statistics
 import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import AsyncIterator, Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -94,6 +95,30 @@ async def moving(*legs: OdriveLeg, by_rev: float = 0.02) -> None:
         ),
         what="legs moving",
     )
+
+
+@contextlib.asynccontextmanager
+async def loop_stalls(over_s: float = 0.02) -> AsyncIterator[list[float]]:
+    """Stalls of this event loop while inside (s each, those over ``over_s``), seen by
+    a 5 ms ticker: a deadline is the host's running time, and a loaded CI box pauses."""
+    stalls: list[float] = []
+
+    async def watch() -> None:
+        period = 0.005
+        last = time.monotonic()
+        while True:
+            await asyncio.sleep(period)
+            now = time.monotonic()
+            if now - last - period > over_s:
+                stalls.append(now - last - period)
+            last = now
+
+    task = asyncio.create_task(watch())
+    try:
+        yield stalls
+    finally:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
 
 
 def freeze_event_loop(seconds: float) -> None:
@@ -287,16 +312,16 @@ async def test_stale_heartbeats_are_a_silent_leg(make_rig: Callable[..., Rig]) -
         leg = bus.leg(0)
         task = asyncio.create_task(leg.excavate())
         await moving(leg)
-        emu.stop_heartbeats(0)
-        with pytest.raises(LegSilent) as info:
-            await task
+        async with loop_stalls() as stalls:
+            emu.stop_heartbeats(0)
+            with pytest.raises(LegSilent) as info:
+                await task
         assert info.value.device == "leg0"
         t_fault, fault = faults[0]
         assert fault is info.value
         assert leg.last_heartbeat is not None
-        # the deadline counts the host's running time: its logged stalls are left out
         age = t_fault - leg.last_heartbeat
-        assert rig.config.stale_after_s < age <= 0.35 + bus.host_stall_s, age
+        assert rig.config.stale_after_s < age <= 0.35 + sum(stalls), (age, stalls)
         await until(lambda: emu.axis(0).state is IDLE, 0.2, "the leg idled")
 
 
@@ -307,11 +332,13 @@ async def test_encoder_silence_during_motion_is_a_silent_leg(make_rig: Callable[
         leg = bus.leg(0)
         task = asyncio.create_task(leg.excavate())
         await moving(leg)
-        emu.stop_estimates(0)
-        t0 = time.monotonic()
-        with pytest.raises(LegSilent, match="encoder"):
-            await task
-        assert time.monotonic() - t0 <= rig.config.encoder_timeout_s + 0.1
+        async with loop_stalls() as stalls:
+            emu.stop_estimates(0)
+            t0 = time.monotonic()
+            with pytest.raises(LegSilent, match="encoder"):
+                await task
+            took = time.monotonic() - t0
+        assert took <= rig.config.encoder_timeout_s + 0.1 + sum(stalls), (took, stalls)
         await until(lambda: emu.axis(0).state is IDLE, 0.2, "the leg idled")
 
 
