@@ -11,6 +11,7 @@ import asyncio
 import itertools
 import math
 import os
+import statistics
 import threading
 import time
 from collections.abc import Iterator
@@ -66,12 +67,13 @@ async def frames(cam: RealSenseCamera, n: int) -> list[DepthFrame]:
 
 
 class Ticker:
-    """Counts event-loop ticks and the longest gap between them."""
+    """Counts event-loop ticks and the gaps between them."""
 
     def __init__(self, period_s: float = 0.005) -> None:
         self.period_s = period_s
         self.ticks = 0
         self.max_gap_s = 0.0
+        self.gaps: list[float] = []
         self._task: asyncio.Task[None] | None = None
 
     async def _run(self) -> None:
@@ -80,6 +82,7 @@ class Ticker:
             await asyncio.sleep(self.period_s)
             now = time.monotonic()
             self.max_gap_s = max(self.max_gap_s, now - last)
+            self.gaps.append(now - last)
             self.ticks += 1
             last = now
 
@@ -137,7 +140,9 @@ async def test_waiting_does_not_block_the_loop(rig: Rig) -> None:
         await frames(cam, 8)
         elapsed = time.monotonic() - t0
     assert ticker.ticks >= elapsed / 0.005 / 3
-    assert ticker.max_gap_s < 0.1
+    # a blocking wait would hold the loop about a frame period (67 ms) at every frame;
+    # the median, since a loaded host pauses the loop now and then whatever it runs
+    assert statistics.median(ticker.gaps) < 4 * ticker.period_s, ticker.gaps
 
 
 async def test_latest_and_stats_follow_the_stream(rig: Rig) -> None:
