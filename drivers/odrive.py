@@ -289,7 +289,8 @@ class OdriveLeg:
         waiters.append(fut)
         try:
             self._owner._send(self, frame)
-            return await asyncio.wait_for(fut, wait)
+            async with asyncio.timeout(wait):
+                return await fut
         except TimeoutError:
             raise LegSilent(
                 self.name, f"no reply to {cs.CmdId(cmd).name} within {wait * 1000:.0f} ms"
@@ -335,7 +336,8 @@ class OdriveLeg:
             fut = asyncio.get_running_loop().create_future()
             self._est_watchers.append(fut)
             try:
-                await asyncio.wait_for(fut, first_wait)
+                async with asyncio.timeout(first_wait):
+                    await fut
             except TimeoutError:
                 raise LegSilent(
                     self.name, f"no encoder estimate within {first_wait:.2f} s"
@@ -405,7 +407,8 @@ class OdriveLeg:
         entry = (predicate, fut)
         self._hb_watchers.append(entry)
         try:
-            await asyncio.wait_for(fut, within_s)
+            async with asyncio.timeout(within_s):
+                await fut
         except TimeoutError:
             fault = on_timeout()
             self._owner._latch(fault)
@@ -442,9 +445,8 @@ class OdriveLeg:
             self._owner._send(self, run)
             self._setpoint = run
             try:
-                t_end = await asyncio.wait_for(
-                    asyncio.shield(motion.done), cfg.excavation_timeout_s
-                )
+                async with asyncio.timeout(cfg.excavation_timeout_s):
+                    t_end = await asyncio.shield(motion.done)
             except TimeoutError:
                 fault = LegFault(
                     self.name,

@@ -523,7 +523,6 @@ class Daemon:
         self.rig = Rig(self.settings, on_fault=self._on_device_fault)
         try:
             await self.rig.open()
-            await self.rig.release_legs()
         except DeviceFault as fault:
             self._latch_fault(fault)
         except OSError as err:

@@ -115,7 +115,8 @@ class Rig:
             self.camera = RealSenseCamera(s.camera, source=source)
             await self.camera.open()
             self.legs = OdriveBus(legs_cfg, on_fault=self._on_fault)
-            await self.legs.open()
+            await self.legs.open()  # each leg checked and armed once, then let go
+            await self.release_legs()
             if gantry_cfg is not None:
                 self.gantry = GrblGantry(gantry_cfg)
                 await self.gantry.open()
@@ -146,10 +147,11 @@ class Rig:
                 logger.error("stop: %s", result)
 
     async def release_legs(self) -> None:
-        """Legs to IDLE (no torque) while nothing needs them: between trials and while a
-        technician works in the tank. The next excavation arms a leg again. An idle leg
-        is not held by the control path's watchdog feed, so a stall of the host while the
-        rig waits latches nothing. A leg that cannot be reached is left to its fault."""
+        """Legs to IDLE (no torque) while nothing needs them: from the rig's opening (the
+        gantry homes with the legs idle), between trials and while a technician works in
+        the tank. The next excavation arms a leg again. An idle leg is not held by the
+        control path's watchdog feed, so a stall of the host while the rig waits latches
+        nothing. A leg that cannot be reached is left to its fault."""
         if self.legs is None or self.legs.fault is not None:
             return
         for result in await asyncio.gather(

@@ -290,7 +290,8 @@ class RigSteps:
         self.check()
         if remaining > 0:
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self.faults.event.wait(), remaining)
+                async with asyncio.timeout(remaining):
+                    await self.faults.event.wait()
             self.check()
         self.phase("wait", t)
 

@@ -284,6 +284,23 @@ async def test_a_host_pause_is_not_a_silent_leg(make_rig: Callable[..., Rig]) ->
         assert isinstance(bus.fault, LegSilent)
 
 
+async def test_a_cancel_that_comes_with_the_reply_is_not_lost(
+    make_rig: Callable[..., Rig],
+) -> None:
+    # Python 3.11's asyncio.wait_for returned the result when both came in the same
+    # pass of the loop, and an aborted trial went on.
+    rig = make_rig()
+    async with OdriveBus(rig.config) as bus:
+        leg = bus.leg(0)
+        await leg.stop()  # requests are refused while the leg moves
+        task = asyncio.create_task(leg.request(cs.CmdId.GET_ENCODER_ESTIMATES))
+        await asyncio.sleep(0)  # sent; the reply is awaited
+        leg._on_message(cs.GetEncoderEstimates(0.5, 0.0), time.monotonic())  # the reply
+        task.cancel()  # and the cancel, in the same pass
+        with pytest.raises(asyncio.CancelledError):
+            await task
+
+
 async def test_cancelled_excavation_leaves_the_leg_idle(make_rig: Callable[..., Rig]) -> None:
     rig = make_rig(speedup=1.0)
     async with OdriveBus(rig.config) as bus:
