@@ -40,6 +40,7 @@ HOME_MM = (0.0, 0.0)
 AT_MM = 0.05  # the gantry counts as at a target this close to it
 GANTRY_ACCEL_MM_S2 = 500.0  # GRBL's $120/$121 on the rig (and the emulator's default)
 MOTION_PHASES = ("move", "dig", "wait")
+_SETTLE_SLICE_S = 0.05  # avalanche work per hold of the simulated world's lock
 _T = TypeVar("_T")
 
 # A leg standing on the slope seen from above, relative to its axis (u0, u1, v0, v1 cm),
@@ -321,8 +322,10 @@ class RigSteps:
         world = self.rig.sim.world
 
         def reset() -> None:
+            # the slope is relaxed outside the world's lock: the camera renders meanwhile
+            slope = world.inner.prepare_slope(seed)  # type: ignore[attr-defined]
             with world.lock:
-                world.inner.reset(seed, obstacles=list(obstacles))  # type: ignore[attr-defined]
+                world.inner.reset(seed, obstacles=list(obstacles), slope=slope)  # type: ignore[attr-defined]
 
         t = time.monotonic()
         await asyncio.to_thread(reset)
@@ -356,6 +359,14 @@ class RigSteps:
     def _truth_and_frame_count(self) -> tuple[list[Any], int]:
         assert self.rig.sim is not None and self.rig.sim.camera is not None
         world = self.rig.sim.world
+        # An avalanche still running settles in slices with the lock let go between them,
+        # so the camera goes on streaming (it can take seconds on a loaded machine, past
+        # the camera's timeout); those frames are numbered below the count read below.
+        settled = not hasattr(world.inner, "advance_avalanche")  # a flat world has none
+        while not settled:
+            with world.lock:
+                settled = world.inner.advance_avalanche(_SETTLE_SLICE_S)  # type: ignore[attr-defined]
+            time.sleep(0.001)  # a lock is not handed over: let a waiting camera take it
         with world.lock:
             poses = list(world.inner.obstacle_poses())  # type: ignore[attr-defined]
             return poses, self.rig.sim.camera.frames_numbered

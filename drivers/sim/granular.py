@@ -495,6 +495,20 @@ class _Leg:
     rev: float = 0.0
 
 
+@dataclass
+class Slope:
+    """A smoothed slope ready for :meth:`GranularWorld.reset`: per-cell stopping angles
+    (rad), the relaxer over them, heights (cm, relaxed) and the generator after their
+    draws (the obstacles' yaws come next)."""
+
+    seed: int
+    phi_stop: np.ndarray
+    relaxer: _Relaxer
+    h: np.ndarray
+    rng: np.random.Generator
+    used: bool = False
+
+
 class GranularWorld:
     """The granular slope as a :class:`drivers.sim.world.World`.
 
@@ -549,36 +563,54 @@ class GranularWorld:
 
     # --- trials ----------------------------------------------------------------------
 
+    def prepare_slope(self, seed: int) -> Slope:
+        """The slope of ``seed`` smoothed by hand (new roughness, new per-cell angles,
+        relaxed), for one :meth:`reset`. Built from the configuration alone, so it may
+        run without the world's lock while the camera goes on rendering: the relaxation
+        is the slow part of a reset (seconds on a loaded machine)."""
+        cfg = self.config
+        rng = np.random.default_rng(int(seed))
+        n = self._n
+        stop = math.radians(cfg.stop_angle_deg())
+        phi = stop + math.radians(cfg.repose_std_deg) * self._field(cfg.repose_corr_cm, rng)
+        phi = np.maximum(phi, self._tilt + math.radians(min(cfg.min_margin_deg, 0.1)))
+        relaxer = _Relaxer(phi, math.radians(cfg.hysteresis_deg), self._tilt, self._dx, cfg)
+        h = ((cfg.roughness_mm / 10.0) * self._field(cfg.roughness_corr_cm, rng)).astype(np.float32)
+        _run(relaxer.relax(h, (0, n, 0, n)))
+        relaxer.clear_flux()
+        return Slope(int(seed), phi, relaxer, h, rng)
+
     def reset(
-        self, seed: int | None = None, obstacles: Sequence[tuple[str, float, float]] = ()
+        self,
+        seed: int | None = None,
+        obstacles: Sequence[tuple[str, float, float]] = (),
+        slope: Slope | None = None,
     ) -> None:
         """Smooth the slope by hand (new roughness, new per-cell angles) and place obstacles.
 
         ``obstacles`` are ``(kind, u_cm, v_cm)``; star and cuboid get a random yaw.
+        ``slope``: made by :meth:`prepare_slope` for this ``seed`` beforehand (else now).
         """
         for kind, _, _ in obstacles:
             shape_of(kind)  # refuse an unknown kind before touching the slope
-        cfg = self.config
+        if slope is not None and seed is not None and slope.seed != seed:
+            raise ValueError(f"the slope was prepared for seed {slope.seed}, not {seed}")
+        if slope is None:
+            slope = self.prepare_slope(
+                int(self._rng.integers(0, 2**31)) if seed is None else int(seed)
+            )
+        if slope.used:
+            raise ValueError("a prepared slope serves one reset")
+        slope.used = True
         self._job = None  # a new trial: an avalanche still running is of the old one
         self._frozen = None
-        if seed is None:
-            seed = int(self._rng.integers(0, 2**31))
-        self.seed = int(seed)
-        self._rng = np.random.default_rng(self.seed)
+        self.seed = slope.seed
+        self._rng = slope.rng  # goes on from the slope's draws: the obstacles' yaws
         self._render_rng = np.random.default_rng([self.seed, 1])
-        n = self._n
-        stop = math.radians(cfg.stop_angle_deg())
-        phi = stop + math.radians(cfg.repose_std_deg) * self._field(cfg.repose_corr_cm)
-        phi = np.maximum(phi, self._tilt + math.radians(min(cfg.min_margin_deg, 0.1)))
-        hyst = math.radians(cfg.hysteresis_deg)
-        self._phi_stop = phi
-        self._phi_start = phi + hyst
-        self._relaxer = _Relaxer(phi, hyst, self._tilt, self._dx, cfg)
-        self._h = ((cfg.roughness_mm / 10.0) * self._field(cfg.roughness_corr_cm)).astype(
-            np.float32
-        )
-        _run(self._relaxer.relax(self._h, (0, n, 0, n)))
-        self._relaxer.clear_flux()
+        self._phi_stop = slope.phi_stop
+        self._phi_start = slope.phi_stop + math.radians(self.config.hysteresis_deg)
+        self._relaxer = slope.relaxer
+        self._h = slope.h
         self._obstacles: list[Obstacle] = []
         for kind, u, v in obstacles:
             self.add_obstacle(kind, u, v)
@@ -586,9 +618,9 @@ class GranularWorld:
         self.digs = 0
         logger.debug("slope reset: seed %d, %d obstacles", self.seed, len(self._obstacles))
 
-    def _field(self, corr_cm: float) -> np.ndarray:
+    def _field(self, corr_cm: float, rng: np.random.Generator) -> np.ndarray:
         """Zero-mean, unit-variance Gaussian random field with correlation ``corr_cm``."""
-        a: np.ndarray = self._rng.standard_normal((self._n, self._n))
+        a: np.ndarray = rng.standard_normal((self._n, self._n))
         sigma = corr_cm / self._dx
         if sigma > 0.3:
             a = np.asarray(cv2.GaussianBlur(a, (0, 0), sigma, borderType=cv2.BORDER_REFLECT))
@@ -653,6 +685,13 @@ class GranularWorld:
     def avalanche_pending(self) -> bool:
         """A dig reached through ``turn_leg`` whose avalanche is still running."""
         return self._job is not None
+
+    def advance_avalanche(self, budget_s: float) -> bool:
+        """Run the pending avalanche for about ``budget_s`` of CPU; True once none is left.
+        Lets a caller settle the slope in slices, the world's lock let go between them
+        (the camera streams the slope as it was before the dig meanwhile)."""
+        self._advance(budget_s)
+        return self._job is None
 
     def leg_position(self, node_id: int) -> tuple[float, float]:
         """Slope position (u, v cm) of leg ``node_id``'s axis centre."""

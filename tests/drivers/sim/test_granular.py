@@ -306,6 +306,30 @@ def test_same_seed_reproduces_a_trial_and_other_seeds_differ() -> None:
     assert float(np.abs(h_a - h_c).max()) > 0.05
 
 
+def test_a_slope_prepared_beforehand_resets_as_a_reset_does() -> None:
+    obstacles = [("star", 30.0, 24.0), ("hemisphere", 20.0, 30.0)]
+
+    def trial(w: GranularWorld) -> tuple[np.ndarray, list[tuple[float, float, float]]]:
+        for _ in range(2):
+            w.excavate_at(*LEG)
+        return w.height_map(), [(p.u_cm, p.v_cm, p.yaw) for p in w.obstacle_poses()]
+
+    a = _world(1)
+    a.reset(7, obstacles)
+    b = _world(1)
+    before = b.height_map()
+    slope = b.prepare_slope(7)
+    assert np.array_equal(b.height_map(), before)  # preparing touches nothing (no lock)
+    b.reset(7, obstacles, slope=slope)
+    h_a, p_a = trial(a)
+    h_b, p_b = trial(b)
+    assert np.array_equal(h_a, h_b) and p_a == p_b
+    with pytest.raises(ValueError, match="one reset"):
+        b.reset(7, slope=slope)
+    with pytest.raises(ValueError, match="seed 8"):
+        b.reset(9, slope=b.prepare_slope(8))
+
+
 def test_turn_leg_in_small_steps_equals_one_excavation() -> None:
     u, v = LEG
     a = _world(43)
@@ -346,8 +370,12 @@ def test_an_avalanche_reached_through_turn_leg_runs_in_slices() -> None:
     x, y = (round(c) for c in w.renderer.slope_to_pixel(u, v - 12))
     upslope = (slice(y - 40, y + 20), slice(x - 40, x + 40))
     assert np.array_equal(before[upslope], during[upslope])
-    poses = w.obstacle_poses()  # a query finishes the avalanche
-    assert not w.avalanche_pending
+    slices = 1
+    while not w.advance_avalanche(0.001):  # settled in slices, as a caller may
+        slices += 1
+        assert w.avalanche_pending
+    assert slices > 1 and not w.avalanche_pending
+    poses = w.obstacle_poses()
     assert not np.array_equal(before[upslope], w.render_depth()[upslope])
     ref = GranularWorld(GranularConfig(), seed=59, render=quiet)
     ref.reset(59, [("hemisphere", u, v - 12)])
