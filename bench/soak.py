@@ -16,6 +16,10 @@ manipulation trials (method ``baseline``) run back to back for the given time. P
   the first and the second half of the trials after the warm-up (None with fewer than 2
   such trials); a plateau shows as a second half near 0
 - ``rss_mb_after_each_trial``: VmRSS after each trial, MB
+- ``camera_max_gap_s``: the longest time without a depth frame reaching the daemon, s
+  (a gap over the camera's 2 s timeout is a ``CameraSilent`` fault during a trial)
+- ``control_loop_stalls``: supervision ticks of the legs' bus late by more than a
+  watchdog feed period (``OdriveBus.host_stalls``)
 - ``status_p99_ms``: the 99th percentile of ``GET /api/status`` latency under the load
 - ``trials_run``, ``trials_faulted``, ``steps_recorded``, ``poll_errors``, ``seconds``
 """
@@ -237,6 +241,9 @@ def run(
                     rss_samples.append(round(vm_rss_mb(), 1))
                     seed += 1
                 rss_end = vm_rss_mb()
+                rig = app.state.daemon.rig
+                camera_gap = rig.camera.stats.max_gap_s if rig.camera is not None else None
+                stalls = rig.legs.host_stalls if rig.legs is not None else None
                 recorded: set[tuple[int, int]] = set()
                 for t in trials:
                     full = client.get(f"/api/trials/{t['id']}").json()
@@ -256,6 +263,8 @@ def run(
         "steps_recorded": len(recorded),
         "dropped_steps": dropped,
         "missed_heartbeats": legs_faulted + len(result["leg_faults"]),
+        "camera_max_gap_s": _round(camera_gap, 3),
+        "control_loop_stalls": stalls,
         "leg_faults": result["leg_faults"],
         "poll_errors": result["errors"],
         "status_requests": len(result["latencies"]),

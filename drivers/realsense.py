@@ -163,6 +163,7 @@ class CameraStats:
     frames_received: int  # every frame the reader got, bad ones included
     bad_frames: int
     last_frame_monotonic: float | None  # host time.monotonic() of the last frame, s
+    max_gap_s: float  # the longest time between two frames since the camera opened, s
 
 
 class DepthSource(Protocol):
@@ -237,6 +238,7 @@ class RealSenseCamera:
         self._frames_received = 0
         self._bad_frames = 0
         self._last_rx: float | None = None
+        self._max_gap_s = 0.0
         self._opened_at = 0.0
         self._silence_reported = 0.0
         self._in_bad_streak = False
@@ -352,7 +354,7 @@ class RealSenseCamera:
 
     @property
     def stats(self) -> CameraStats:
-        return CameraStats(self._frames_received, self._bad_frames, self._last_rx)
+        return CameraStats(self._frames_received, self._bad_frames, self._last_rx, self._max_gap_s)
 
     @property
     def fault(self) -> CameraFault | None:
@@ -385,6 +387,8 @@ class RealSenseCamera:
 
     def _on_item(self, item: DepthFrame | _BadFrame) -> None:
         self._frames_received += 1
+        if self._last_rx is not None:
+            self._max_gap_s = max(self._max_gap_s, item.received_monotonic - self._last_rx)
         self._last_rx = item.received_monotonic
         if isinstance(item, _BadFrame):
             self._bad_frames += 1

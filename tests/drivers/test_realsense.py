@@ -280,9 +280,11 @@ async def test_pause_is_silent_within_default_timeout_then_recovers(twin: RealSe
         assert 1.8 <= elapsed <= 2.2
         assert isinstance(info.value, DeviceFault) and info.value.device == "camera"
         assert ticker.ticks > 100 and ticker.max_gap_s < 0.25
+        assert cam.stats.max_gap_s < 0.5  # the silence is not over yet
         twin.resume()
         after = await cam.next_frame()
     assert after.frame_number > before.frame_number
+    assert cam.stats.max_gap_s >= 1.8  # the pause, once a frame came after it
 
 
 async def test_silent_from_the_start(twin: RealSenseTwin) -> None:

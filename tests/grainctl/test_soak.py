@@ -22,6 +22,8 @@ def test_soak_drops_no_step_and_memory_stays_bounded() -> None:
     # every poller got answers throughout (16 pollers at 10 Hz, minus slow answers)
     assert out["status_requests"] >= 0.25 * soak.POLLERS * soak.POLL_HZ * SECONDS, out
     assert out["rss_growth_mb"] < MAX_RSS_GROWTH_MB, out
+    # the camera's longest gap is measured (tests/drivers/test_realsense.py for its sense)
+    assert out["camera_max_gap_s"] > 0 and isinstance(out["control_loop_stalls"], int), out
 
 
 def test_growth_halves_show_a_plateau() -> None:
