@@ -899,8 +899,9 @@ class OdriveBus:
         # run the loop (the scheduler, another thread holding the interpreter): frames may
         # be waiting unread. That stall is the host's silence, not a leg's, and is left
         # out of the heartbeat and encoder ages (so a deadline is one of the host's
-        # running time); each is logged and counted.
+        # running time); each is counted, and logged.
         period = min(0.01, self.config.feed_period_s / 4.0)
+        watchdog = self.config.watchdog_timeout_s
         last = time.monotonic()
         while True:
             await asyncio.sleep(period)
@@ -912,11 +913,14 @@ class OdriveBus:
                 stall_s = late
                 self.host_stalls += 1
                 self.host_stall_s += late
-                log.warning(
+                # a warning once the stall eats half the watchdog's margin
+                level = logging.WARNING if late > watchdog / 2 else logging.DEBUG
+                log.log(
+                    level,
                     "%s: control loop stalled %.0f ms (watchdog %.0f ms)",
                     self.device,
                     late * 1000,
-                    self.config.watchdog_timeout_s * 1000,
+                    watchdog * 1000,
                 )
             for leg in self._legs.values():
                 leg._on_tick(now, stall_s)
