@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import asyncio
 import gc
+import sys
 import threading
 import time
+import traceback
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -18,7 +20,9 @@ SHARED = Path(__file__).resolve().parents[2] / "shared"
 def no_leaked_threads() -> Iterator[None]:
     before = set(threading.enumerate())
     yield
-    deadline = time.monotonic() + 2.0
+    # The shutdown path joins each simulator thread for up to 5 s: one still ending
+    # within that is slow, not leaked.
+    deadline = time.monotonic() + 6.0
     while True:
         # asyncio_N threads are an event loop's default executor, shut down with the loop.
         leaked = [
@@ -37,7 +41,13 @@ def no_leaked_threads() -> Iterator[None]:
         if not leaked or time.monotonic() > deadline:
             break
         time.sleep(0.02)
-    assert not leaked, f"test leaked threads: {[t.name for t in leaked]}"
+    frames = sys._current_frames()
+    stacks = {
+        t.name: "".join(traceback.format_stack(frames[t.ident])[-4:])
+        for t in leaked
+        if t.ident in frames
+    }
+    assert not leaked, f"test leaked threads: {[t.name for t in leaked]}; where: {stacks}"
 
 
 @pytest.fixture(autouse=True)
