@@ -662,11 +662,10 @@ async def calibration_frame(rig: Rig, *, ask: bool = True) -> DepthFrame:
 
         def reset_empty() -> int:
             granular = hasattr(world.inner, "reset")  # a flat world is empty already
-            # relaxed outside the world's lock: the camera renders meanwhile
-            slope = world.inner.prepare_slope(seed) if granular else None  # type: ignore[attr-defined]
+            if granular:
+                world.reset(seed, obstacles=[])
             with world.lock:
                 if granular:
-                    world.inner.reset(seed, obstacles=[], slope=slope)  # type: ignore[attr-defined]
                     world.inner.obstacle_poses()  # type: ignore[attr-defined]
                 assert camera is not None
                 return camera.frames_numbered

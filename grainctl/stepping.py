@@ -321,14 +321,8 @@ class RigSteps:
         assert self.rig.sim is not None
         world = self.rig.sim.world
 
-        def reset() -> None:
-            # the slope is relaxed outside the world's lock: the camera renders meanwhile
-            slope = world.inner.prepare_slope(seed)  # type: ignore[attr-defined]
-            with world.lock:
-                world.inner.reset(seed, obstacles=list(obstacles), slope=slope)  # type: ignore[attr-defined]
-
         t = time.monotonic()
-        await asyncio.to_thread(reset)
+        await asyncio.to_thread(world.reset, seed, obstacles)
         self.last_dig = None
         self.phase("reset", t)
 

@@ -16,8 +16,9 @@ from __future__ import annotations
 
 import queue
 import threading
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -110,6 +111,14 @@ class LockedWorld:
     def render_depth(self) -> np.ndarray:
         with self.lock:
             return self.inner.render_depth()
+
+    def reset(self, seed: int, obstacles: Sequence[tuple[str, float, float]]) -> None:
+        """Reset the granular slope (``GranularWorld.reset``); its slope is relaxed before
+        the lock is taken, so the camera goes on rendering meanwhile."""
+        inner: Any = self.inner
+        slope = inner.prepare_slope(seed)
+        with self.lock:
+            inner.reset(seed, obstacles=list(obstacles), slope=slope)
 
     def _report(self, item: tuple[str, float, float]) -> None:
         if self._deferred:
