@@ -3,8 +3,8 @@
 Each case starts a daemon behind its API on the simulated rig, starts a trial through
 ``POST /api/trials``, injects one fault into an emulator (or the trial store) once a
 step is recorded, and checks the whole reaction: the daemon latches ``fault`` within
-the fault's deadline (DESIGN.md section 8; a leg's fault with the emulated boards at
-their real deadlines, ``deadline_slack`` 1, any other at ``LEGS_SLACK``: the slack
+the fault's deadline (DESIGN.md section 8; a leg's silence with the emulated boards at
+their real deadlines, ``deadline_slack`` 1, any other fault at ``LEGS_SLACK``: the slack
 scales only the legs' silence deadlines, which a pause of this shared host can reach
 while the fault under test is elsewhere), every actuator was commanded to stop, the
 trial is recorded ``fault`` with the reason, its steps are intact and readable, the API
@@ -126,11 +126,12 @@ _ROOT_CAUSE = "the trial's reason is the interrupted move, not the root cause"
 PARAMS = [pytest.param(f, id=f.id) for f in FAULTS]
 
 
-LEGS_SLACK = 3.0  # the legs' deadlines where the fault under test is not a leg's
+LEGS_SLACK = 3.0  # the legs' silence deadlines where the fault under test is not one
 
 
 def _slack(fault: Fault) -> float:
-    return 1.0 if fault.id.startswith(("leg-", "quadruped-")) else LEGS_SLACK
+    # silence (heartbeats, the board's watchdog after failed sends) at the real deadlines
+    return 1.0 if "heartbeats-stop" in fault.id or "-send-" in fault.id else LEGS_SLACK
 
 
 @pytest.mark.timeout(90)
