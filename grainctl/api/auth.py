@@ -98,23 +98,18 @@ class FailedAuthLimiter:
             self._clients.popitem(last=False)
 
 
-_limiter_lock = threading.Lock()
-
-
 def limiter_of(request: Request) -> FailedAuthLimiter:
-    """The app's limiter (``app.state.auth_limiter``), made on first use."""
+    """The app's limiter (``app.state.auth_limiter``), made on first use (on the event
+    loop: no other thread makes one)."""
     state = request.app.state
     limiter: FailedAuthLimiter | None = getattr(state, "auth_limiter", None)
     if limiter is None:
-        with _limiter_lock:
-            limiter = getattr(state, "auth_limiter", None)
-            if limiter is None:
-                limiter = FailedAuthLimiter()
-                state.auth_limiter = limiter
+        limiter = FailedAuthLimiter()
+        state.auth_limiter = limiter
     return limiter
 
 
-def require_token(
+async def require_token(
     request: Request,
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
 ) -> None:

@@ -9,7 +9,9 @@ from fastapi import Depends, Request
 from grainctl.daemon import Daemon
 
 
-def get_daemon(request: Request) -> Daemon:
+async def get_daemon(request: Request) -> Daemon:
+    # async: FastAPI runs a plain-def dependency in its thread pool, a thread hop for
+    # every request
     daemon: Daemon = request.app.state.daemon
     return daemon
 

@@ -24,6 +24,28 @@ def test_health_and_status(client: TestClient) -> None:
     assert st["devices"]["gantry"]["homed"] is True
 
 
+def test_requests_are_answered_on_the_event_loop(
+    client: TestClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # a plain-def handler or dependency runs in the thread pool: a thread hop (and a
+    # wait for the interpreter lock) in every request
+    import anyio.to_thread
+
+    hops: list[object] = []
+    run_sync = anyio.to_thread.run_sync
+
+    async def counted(func: Callable[..., object], *args: object, **kw: object) -> object:
+        hops.append(func)
+        return await run_sync(func, *args, **kw)
+
+    monkeypatch.setattr(anyio.to_thread, "run_sync", counted)
+    assert client.get("/api/status").status_code == 200
+    assert client.get("/api/trials").status_code == 200
+    assert client.post("/api/estop", headers=AUTH).status_code == 200
+    assert client.post("/api/estop").status_code == 401
+    assert hops == []
+
+
 def test_every_mutating_route_needs_the_token(client: TestClient) -> None:
     paths = client.get("/openapi.json").json()["paths"]
     mutating = [
