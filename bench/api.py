@@ -10,6 +10,10 @@ dashboard-like load.
   for at least 10 s (the whole loaded phase), its clients minimal HTTP/1.1 keep-alive
   connections on asyncio streams (as a browser's requests cost little on the client
   side; a Python HTTP library's own time and CPU would count in the figures);
+- ``status_p99_floor_ms`` (and ``_p50``): the same load, for as long, against a minimal
+  app in the same kind of server thread that answers ``/api/status`` with a stored copy
+  of the daemon's last status document and streams it to the subscribers: what this
+  machine, uvicorn and FastAPI give with no daemon and no simulator behind them;
 - ``step_time_ratio_under_load``: the median step wall time of the trials run under that
   load over the median of the same trials (same seeds) run without it. A step's wall
   time is the time between two consecutive recorded excavations of a trial (perception,
@@ -318,6 +322,46 @@ async def _load(url: str, interval_s: float) -> dict[str, Any]:
     }
 
 
+def _floor_app(doc: dict[str, Any]) -> Any:
+    """A minimal app with the routes the load uses; ``/api/status`` answers ``doc``."""
+    from fastapi import FastAPI
+    from fastapi.responses import JSONResponse, StreamingResponse
+
+    app = FastAPI()
+    body = json.dumps(doc)
+
+    @app.get("/api/health")
+    async def health() -> dict[str, str]:
+        return {"status": "ok"}
+
+    @app.get("/api/status")
+    async def status() -> JSONResponse:
+        return JSONResponse(doc)
+
+    @app.get("/api/events")
+    async def events() -> StreamingResponse:
+        async def stream() -> Any:
+            while True:
+                yield f"event: status\ndata: {body}\n\n"
+                await asyncio.sleep(0.5)
+
+        return StreamingResponse(stream(), media_type="text/event-stream")
+
+    return app
+
+
+def _floor(doc: dict[str, Any], seconds: float, interval_s: float) -> list[float]:
+    """Status latencies (ms) of the load against :func:`_floor_app` for ``seconds``."""
+    with ServerThread(_floor_app(doc), name="bench-floor") as server:
+        proc = _start_load(server.url, interval_s)
+        try:
+            time.sleep(seconds)
+        finally:
+            load = _stop_load(proc)
+    latencies: list[float] = load["latencies_ms"]
+    return latencies
+
+
 def measure(
     *, min_load_s: float = MIN_LOAD_S, poll_interval_s: float = POLL_INTERVAL_S
 ) -> dict[str, Any]:
@@ -352,6 +396,8 @@ def measure(
                 loaded_s = time.monotonic() - t1
             finally:
                 load = _stop_load(proc)
+            doc = client.get("/api/status").json()
+    floor = _floor(doc, load["duration_s"], poll_interval_s)
     lat = load["latencies_ms"]
     med_base, med_loaded = statistics.median(base), statistics.median(loaded)
     return {
@@ -359,6 +405,8 @@ def measure(
         "status_p50_ms": _pct(lat, 50),
         "status_max_ms": max(lat),
         "status_requests": len(lat),
+        "status_p99_floor_ms": _pct(floor, 99),
+        "status_p50_floor_ms": _pct(floor, 50),
         "status_errors": load["errors"],
         "status_requests_per_s": len(lat) / load["duration_s"],
         "sse_events_min": min(load["events"]),
