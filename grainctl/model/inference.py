@@ -7,10 +7,13 @@ linear layers fuse bias, GELU and the residual add, their weights kept in oneDNN
 blocked layout (packed once by :func:`prepare_for_inference`). Models that split an
 observation-only trunk from the action (the CNN with late action fusion) run the
 trunk once per obstacle. An ensemble runs each member this way and averages.
+:func:`prepare_for_inference` also keeps the activations' freed memory mapped
+(:func:`keep_freed_memory`).
 """
 
 from __future__ import annotations
 
+import ctypes
 import logging
 from collections.abc import Sequence
 
@@ -24,9 +27,39 @@ from grainctl.representations import mask_obstacles, stack_uint8
 
 logger = logging.getLogger(__name__)
 
+# glibc mallopt parameters (malloc.h)
+_M_TRIM_THRESHOLD = -1
+_M_MMAP_THRESHOLD = -3
+_MMAP_THRESHOLD_B = 32 << 20  # the most glibc allows on 64-bit
+_TRIM_THRESHOLD_B = 1 << 30
+_kept = False
+
+
+def keep_freed_memory() -> bool:
+    """Have glibc's malloc serve blocks up to 32 MB from its heaps and keep what is
+    freed there, for this process. By default a block over its (adaptive) threshold is
+    mapped fresh and unmapped when freed, so every decision faulted in and zeroed its
+    activations again: about 12,300 minor page faults (50 MB) per 60-candidate paper
+    decision on the development machine, none after this. Freed memory stays with the
+    process, so its resident size holds at the peak of one decision. Returns whether
+    it applied (not on other C libraries)."""
+    global _kept
+    if not _kept:
+        try:
+            mallopt = ctypes.CDLL("libc.so.6").mallopt
+        except (OSError, AttributeError):
+            return False
+        _kept = (
+            mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD_B) == 1
+            and mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD_B) == 1
+        )
+    return _kept
+
 
 def prepare_for_inference(model: nn.Module, dtype: torch.dtype = torch.bfloat16) -> nn.Module:
-    """Eval mode, trunk in ``dtype``, regression head in float32 (in place; returns it)."""
+    """Eval mode, trunk in ``dtype``, regression head in float32 (in place; returns it);
+    the process's allocator keeps freed memory (:func:`keep_freed_memory`)."""
+    keep_freed_memory()
     if isinstance(model, EnsembleDynamics):
         for member in model.members:
             prepare_for_inference(member, dtype)

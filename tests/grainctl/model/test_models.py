@@ -153,6 +153,26 @@ def test_bf16_inference_path_agrees_with_float32() -> None:
     assert (predict_batch(small, images, pos, axy) - ref).abs().max().item() < 0.1
 
 
+def test_repeated_decisions_reuse_their_memory() -> None:
+    import resource
+
+    torch.manual_seed(0)
+    model = prepare_for_inference(build_model(preset("small")))
+    grid = ActionGrid()
+    obs = torch.randint(0, 255, (4, 6, 128, 128), dtype=torch.uint8)
+    acts = torch.from_numpy(action_images(grid))  # (15, H, W)
+    axy = torch.from_numpy(grid.centers())
+    pos = torch.full((4, 2), 20.0)
+    faults = []
+    for i in range(8):
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        decide(model, obs, pos, acts, axy)
+        if i >= 3:  # after the first decisions have sized the heap
+            faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+    # glibc's default maps each large activation afresh: about 4000 page faults here
+    assert sorted(faults)[len(faults) // 2] < 400, faults
+
+
 def test_decision_inputs_mask_the_other_obstacles() -> None:
     x = torch.randint(0, 255, (128, 128, 3), dtype=torch.uint8).numpy()
     dx = torch.randint(0, 255, (128, 128, 3), dtype=torch.uint8).numpy()
