@@ -16,6 +16,8 @@ manipulation trials (method ``baseline``) run back to back for the given time. P
   the first and the second half of the trials after the warm-up (None with fewer than 2
   such trials); a plateau shows as a second half near 0
 - ``rss_mb_after_each_trial``: VmRSS after each trial, MB
+- ``trial_wall_s``: each trial's wall time from its start to the daemon letting go of it,
+  s (a daemon that slows down over the hours shows here)
 - ``camera_max_gap_s``: the longest time without a depth frame reaching the daemon, s
   (a gap over the camera's 2 s timeout is a ``CameraSilent`` fault during a trial)
 - ``control_loop_stalls``: supervision ticks of the legs' bus late by more than a
@@ -229,8 +231,11 @@ def run(
                 seed = 0
                 rss_start = 0.0
                 rss_samples: list[float] = []
+                trial_wall_s: list[float] = []
                 while len(trials) < WARMUP_TRIALS + 1 or time.monotonic() < t_end:
+                    t0 = time.monotonic()
                     trial = _run_trial(client, seed)
+                    trial_wall_s.append(round(time.monotonic() - t0, 2))
                     # only what the summary needs: this process's memory is measured
                     trials.append({"id": trial["id"], "status": trial["status"]})
                     if trial["status"] == "fault":
@@ -278,6 +283,7 @@ def run(
         "rss_growth_mb_per_trial_first_half": _round(first_half),
         "rss_growth_mb_per_trial_second_half": _round(second_half),
         "rss_mb_after_each_trial": rss_samples,
+        "trial_wall_s": trial_wall_s,
     }
 
 

@@ -36,6 +36,7 @@ import asyncio
 import contextlib
 import dataclasses
 import enum
+import json
 import logging
 import math
 import sys
@@ -495,6 +496,7 @@ class Daemon:
         self._predictor: Any = None
         self.preload_model = preload_model
         self._png: tuple[tuple[int, int], asyncio.Future[bytes]] | None = None
+        self._trials_page: tuple[tuple[int, int, int], bytes] | None = None
         self._idle_obs: Observation | None = None
         self._idle_observed_at = -math.inf
         self._background: set[asyncio.Task[None]] = set()
@@ -697,19 +699,27 @@ class Daemon:
 
     # --- queries ----------------------------------------------------------------------
 
-    async def list_trials(self, limit: int = 50, offset: int = 0) -> dict[str, Any]:
+    async def trials_page(self, limit: int = 50, offset: int = 0) -> bytes:
+        """Trials newest first, ``{trials: [...], total, limit, offset}`` as JSON. A page
+        is read and encoded once per version of the store: dashboards poll it."""
         store = self._store()
+        key = (limit, offset, store.version)  # the version read before the page
+        if self._trials_page is not None and self._trials_page[0] == key:
+            return self._trials_page[1]
 
-        def read() -> tuple[list[TrialRecord], int]:
-            return store.list_trials(offset=offset, limit=limit), store.count_trials()
+        def read() -> bytes:
+            trials = store.list_trials(offset=offset, limit=limit)
+            doc = {
+                "trials": [_trial_summary(t) for t in trials],
+                "total": store.count_trials(),
+                "limit": limit,
+                "offset": offset,
+            }
+            return json.dumps(doc, allow_nan=False, separators=(",", ":")).encode()
 
-        trials, total = await asyncio.to_thread(read)
-        return {
-            "trials": [_trial_summary(t) for t in trials],
-            "total": total,
-            "limit": limit,
-            "offset": offset,
-        }
+        body = await asyncio.to_thread(read)
+        self._trials_page = (key, body)
+        return body
 
     async def get_trial(self, trial_id: int) -> dict[str, Any]:
         """The trial as stored, with its steps; :class:`NotFound` when there is none."""

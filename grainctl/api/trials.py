@@ -174,7 +174,8 @@ async def list_trials(
     offset: Annotated[int, Query(ge=0, le=_MAX_ID)] = 0,
 ) -> Response:
     """Trials newest first: ``{trials: [...], total, limit, offset}``."""
-    return await json_response(await daemon.list_trials(limit=limit, offset=offset))
+    body = await daemon.trials_page(limit=limit, offset=offset)
+    return Response(body, media_type="application/json")
 
 
 @router.get("/trials/{trial_id}")

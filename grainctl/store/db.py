@@ -241,6 +241,9 @@ class TrialStore:
         self._closed = False
         self._default_max_pages = 0
         self.recovered: tuple[int, ...] = ()
+        # committed write transactions so far: equal versions, equal contents (a
+        # reader's cache key; this process is the store's only writer)
+        self.version = 0
         try:
             if readonly:
                 if not self.db_path.is_file():
@@ -396,6 +399,7 @@ class TrialStore:
                 conn.execute("BEGIN IMMEDIATE")
                 yield conn
                 conn.execute("COMMIT")
+                self.version += 1
             except sqlite3.Error as err:
                 self._rollback(conn)
                 raise from_sqlite_error(err, what) from None

@@ -6,6 +6,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+import pytest
 from fastapi.testclient import TestClient
 
 from firmware_protocol import cansimple as cs
@@ -249,6 +250,29 @@ def test_depth_view_is_a_png_and_503_without_a_frame(
     for g in geo["grid"]:
         u, v, w = h @ np.array([g["px"], g["py"], 1.0])
         assert abs(u / w - g["x_cm"]) < 0.05 and abs(v / w - g["y_cm"]) < 0.05
+
+
+def test_the_trial_list_is_read_once_per_change(
+    client: TestClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    store = client.app.state.daemon.store  # type: ignore[attr-defined]
+    reads: list[int] = []
+    list_trials = store.list_trials
+
+    def counted(*args: Any, **kw: Any) -> Any:
+        reads.append(1)
+        return list_trials(*args, **kw)
+
+    monkeypatch.setattr(store, "list_trials", counted)
+    first = client.get("/api/trials").json()
+    assert client.get("/api/trials").json() == first and len(reads) == 1
+    assert client.get("/api/trials?limit=5").json()["limit"] == 5 and len(reads) == 2
+    tid = store.create_trial("collect", "random").id
+    page = client.get("/api/trials").json()
+    assert page["total"] == first["total"] + 1 and page["trials"][0]["id"] == tid
+    store.set_status(tid, "aborted", reason="test")
+    assert client.get("/api/trials").json()["trials"][0]["status"] == "aborted"
+    assert len(reads) == 4
 
 
 def test_read_only_endpoints_need_no_token(client: TestClient) -> None:

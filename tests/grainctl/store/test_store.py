@@ -192,6 +192,19 @@ def test_list_trials_pages_newest_first(store: TrialStore) -> None:
         store.list_trials(-1, 3)
 
 
+def test_version_counts_committed_writes_only(store: TrialStore) -> None:
+    v0 = store.version
+    tid = store.create_trial("collect", "random").id
+    store.set_status(tid, "aborted")
+    assert store.version == v0 + 2
+    store.list_trials()
+    store.count_trials()
+    assert store.version == v0 + 2  # reads change nothing
+    with pytest.raises(StoreError):
+        store.set_status(tid + 100, "aborted")  # no such trial: rolled back
+    assert store.version == v0 + 2
+
+
 def test_second_writer_is_refused(store: TrialStore) -> None:
     with pytest.raises(StoreLocked, match="another process"):
         TrialStore(store.root)
