@@ -97,6 +97,7 @@ OBSTACLE_RADIUS_CM = 2.5
 TARGET_HALF_CM = 2.5
 SWITCH_INTERVAL_S = 0.001  # the interpreter's GIL switch interval while the daemon runs
 _IDLE_OBSERVE_S = 1.0  # at most one idle observation (for the depth view) this often
+_TRIALS_PAGES_KEPT = 8  # trial-history pages (limit, offset) kept encoded
 _WIND_DOWN_S = 10.0  # an abort waits this long for the trial to record its end
 
 
@@ -496,7 +497,8 @@ class Daemon:
         self._predictor: Any = None
         self.preload_model = preload_model
         self._png: tuple[tuple[int, int], asyncio.Future[bytes]] | None = None
-        self._trials_page: tuple[tuple[int, int, int], bytes] | None = None
+        # (limit, offset) -> (store version, the page's JSON)
+        self._trials_pages: dict[tuple[int, int], tuple[int, asyncio.Future[bytes]]] = {}
         self._idle_obs: Observation | None = None
         self._idle_observed_at = -math.inf
         self._background: set[asyncio.Task[None]] = set()
@@ -690,6 +692,7 @@ class Daemon:
         await asyncio.gather(*self._background, return_exceptions=True)
         if self._png is not None:
             await asyncio.gather(self._png[1], return_exceptions=True)
+        await asyncio.gather(*(f for _, f in self._trials_pages.values()), return_exceptions=True)
         if self.rig is not None:
             await self.rig.close()
         if self.store is not None:
@@ -701,25 +704,25 @@ class Daemon:
 
     async def trials_page(self, limit: int = 50, offset: int = 0) -> bytes:
         """Trials newest first, ``{trials: [...], total, limit, offset}`` as JSON. A page
-        is read and encoded once per version of the store: dashboards poll it."""
+        is read and encoded once per version of the store, and requests that come while
+        it is being read share that read: every open dashboard polls it."""
         store = self._store()
-        key = (limit, offset, store.version)  # the version read before the page
-        if self._trials_page is not None and self._trials_page[0] == key:
-            return self._trials_page[1]
+        version = store.version  # read before the page, so a later write re-reads it
+        slot = self._trials_pages.get((limit, offset))
+        if slot is None or slot[0] != version:
+            fut = asyncio.ensure_future(asyncio.to_thread(_trials_page, store, limit, offset))
+            fut.add_done_callback(self._forget_failed_page)
+            self._trials_pages.pop((limit, offset), None)
+            self._trials_pages[(limit, offset)] = slot = (version, fut)
+            while len(self._trials_pages) > _TRIALS_PAGES_KEPT:
+                del self._trials_pages[next(iter(self._trials_pages))]
+        return await asyncio.shield(slot[1])
 
-        def read() -> bytes:
-            trials = store.list_trials(offset=offset, limit=limit)
-            doc = {
-                "trials": [_trial_summary(t) for t in trials],
-                "total": store.count_trials(),
-                "limit": limit,
-                "offset": offset,
-            }
-            return json.dumps(doc, allow_nan=False, separators=(",", ":")).encode()
-
-        body = await asyncio.to_thread(read)
-        self._trials_page = (key, body)
-        return body
+    def _forget_failed_page(self, fut: asyncio.Future[bytes]) -> None:
+        if fut.cancelled() or fut.exception() is not None:  # read again next time
+            for key, (_, f) in list(self._trials_pages.items()):
+                if f is fut:
+                    del self._trials_pages[key]
 
     async def get_trial(self, trial_id: int) -> dict[str, Any]:
         """The trial as stored, with its steps; :class:`NotFound` when there is none."""
@@ -1204,6 +1207,17 @@ def _device_fault(err: BaseException | None) -> DeviceFault | None:
         err = err.__cause__ or err.__context__
         seen += 1
     return None
+
+
+def _trials_page(store: TrialStore, limit: int, offset: int) -> bytes:
+    trials = store.list_trials(offset=offset, limit=limit)
+    doc = {
+        "trials": [_trial_summary(t) for t in trials],
+        "total": store.count_trials(),
+        "limit": limit,
+        "offset": offset,
+    }
+    return json.dumps(doc, allow_nan=False, separators=(",", ":")).encode()
 
 
 def _trial_summary(t: TrialRecord) -> dict[str, Any]:

@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import asyncio
+import json
 import math
 from collections.abc import AsyncIterator
 from pathlib import Path
@@ -198,3 +199,37 @@ def test_predicted_points_of_the_runners_record() -> None:
         {"id": 2, "x_cm": 1.5, "y_cm": 2.5}
     ]
     assert predicted_points(None, 3) == [] and predicted_points({"stop": "reached"}, None) == []
+
+
+async def test_concurrent_trial_list_requests_share_one_read(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    d = Daemon(sim_settings(), data_dir=tmp_path, preload_model=False)
+    d.store = TrialStore(tmp_path)
+    try:
+        for seed in range(3):
+            d.store.create_trial("collect", "random", seed=seed)
+        reads: list[int] = []
+        list_trials = d.store.list_trials
+
+        def counted(*args: Any, **kw: Any) -> Any:
+            reads.append(1)
+            return list_trials(*args, **kw)
+
+        monkeypatch.setattr(d.store, "list_trials", counted)
+        pages = await asyncio.gather(*(d.trials_page(limit=2) for _ in range(6)))
+        assert len(set(pages)) == 1 and len(reads) == 1
+        assert [t["seed"] for t in json.loads(pages[0])["trials"]] == [2, 1]
+
+        def failing(*args: Any, **kw: Any) -> Any:
+            raise OSError("disk gone")
+
+        d.store.create_trial("collect", "random", seed=3)
+        monkeypatch.setattr(d.store, "list_trials", failing)
+        with pytest.raises(OSError):
+            await d.trials_page(limit=2)
+        monkeypatch.setattr(d.store, "list_trials", counted)
+        page = json.loads(await d.trials_page(limit=2))  # a failed read is not kept
+        assert page["total"] == 4 and [t["seed"] for t in page["trials"]] == [3, 2]
+    finally:
+        d.store.close()
