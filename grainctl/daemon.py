@@ -36,6 +36,7 @@ import asyncio
 import contextlib
 import dataclasses
 import enum
+import functools
 import json
 import logging
 import math
@@ -711,18 +712,18 @@ class Daemon:
         slot = self._trials_pages.get((limit, offset))
         if slot is None or slot[0] != version:
             fut = asyncio.ensure_future(asyncio.to_thread(_trials_page, store, limit, offset))
-            fut.add_done_callback(self._forget_failed_page)
+            fut.add_done_callback(functools.partial(self._forget_failed_page, (limit, offset)))
             self._trials_pages.pop((limit, offset), None)
             self._trials_pages[(limit, offset)] = slot = (version, fut)
             while len(self._trials_pages) > _TRIALS_PAGES_KEPT:
                 del self._trials_pages[next(iter(self._trials_pages))]
         return await asyncio.shield(slot[1])
 
-    def _forget_failed_page(self, fut: asyncio.Future[bytes]) -> None:
-        if fut.cancelled() or fut.exception() is not None:  # read again next time
-            for key, (_, f) in list(self._trials_pages.items()):
-                if f is fut:
-                    del self._trials_pages[key]
+    def _forget_failed_page(self, key: tuple[int, int], fut: asyncio.Future[bytes]) -> None:
+        failed = fut.cancelled() or fut.exception() is not None
+        slot = self._trials_pages.get(key)
+        if failed and slot is not None and slot[1] is fut:  # read again next time
+            del self._trials_pages[key]
 
     async def get_trial(self, trial_id: int) -> dict[str, Any]:
         """The trial as stored, with its steps; :class:`NotFound` when there is none."""
@@ -1217,6 +1218,11 @@ def _trials_page(store: TrialStore, limit: int, offset: int) -> bytes:
         "limit": limit,
         "offset": offset,
     }
+    return encode_json(doc)
+
+
+def encode_json(doc: Any) -> bytes:
+    """A response body: compact JSON, NaN refused."""
     return json.dumps(doc, allow_nan=False, separators=(",", ":")).encode()
 
 

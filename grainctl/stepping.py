@@ -360,7 +360,8 @@ class RigSteps:
         while not settled:
             with world.lock:
                 settled = world.inner.advance_avalanche(_SETTLE_SLICE_S)  # type: ignore[attr-defined]
-            time.sleep(0.001)  # a lock is not handed over: let a waiting camera take it
+            if not settled:
+                time.sleep(0.001)  # a lock is not handed over: let a waiting camera take it
         with world.lock:
             poses = list(world.inner.obstacle_poses())  # type: ignore[attr-defined]
             return poses, self.rig.sim.camera.frames_numbered

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import json
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Path, Query, status
@@ -13,7 +12,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from grainctl.api.auth import Authorized
 from grainctl.api.deps import DaemonDep
-from grainctl.daemon import CollectRequest, InvalidRequest
+from grainctl.daemon import CollectRequest, InvalidRequest, encode_json
 from grainctl.trials.runner import TrialRequest
 from grainctl.trials.tasks import spec_of
 
@@ -149,7 +148,7 @@ def manipulate_request(body: TrialBody) -> TrialRequest:
 
 async def json_response(doc: Any) -> Response:
     """A JSON response encoded off the event loop (a trial with its steps is large)."""
-    body = await asyncio.to_thread(json.dumps, doc, allow_nan=False, separators=(",", ":"))
+    body = await asyncio.to_thread(encode_json, doc)
     return Response(body, media_type="application/json")
 
 
