@@ -61,6 +61,8 @@ class ServerThread:
     def __init__(self, app: Any, *, name: str = "api-server") -> None:
         import uvicorn
 
+        from grainctl.serve import server_config
+
         # IPPROTO_TCP named: asyncio sets TCP_NODELAY only on sockets whose proto says TCP,
         # and without it each response waits ~40 ms for the client's delayed ACK (Nagle)
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM, socket.IPPROTO_TCP)
@@ -69,9 +71,8 @@ class ServerThread:
         self.port = int(self._sock.getsockname()[1])
         self.url = f"http://127.0.0.1:{self.port}"
         # open event streams would hold a graceful shutdown forever
-        config = uvicorn.Config(
+        config = server_config(
             app,
-            lifespan="on",
             log_level="warning",
             access_log=False,
             timeout_graceful_shutdown=1,

@@ -3,11 +3,75 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import uvicorn
+from uvicorn.protocols.http.httptools_impl import STATUS_LINE, HttpToolsProtocol
 
 from grainctl.api import create_app
 from grainctl.config import DEFAULT_CONFIG, Settings
+
+# A request's line and headers, bytes: h11's default bound (httptools has none)
+MAX_HEAD_BYTES = 16 * 1024
+
+
+class _HeadTooLarge(Exception):
+    pass
+
+
+class BoundedHttpToolsProtocol(HttpToolsProtocol):
+    """uvicorn's httptools protocol that refuses, 431, and closes a connection whose request
+    line and headers pass ``MAX_HEAD_BYTES``. httptools buffers a header however long it
+    is, so without this one request could grow the daemon by any size: a head that ends
+    within one read is measured when it ends, one still open after a read is measured by
+    the bytes read since it began."""
+
+    _head_open = False
+    _head_bytes = 0
+    _too_large = False
+
+    def on_message_begin(self) -> None:
+        super().on_message_begin()
+        self._head_open, self._head_bytes, self._too_large = True, 0, False
+
+    def on_headers_complete(self) -> None:
+        self._head_open = False
+        size = len(self.url) + sum(len(k) + len(v) + 4 for k, v in self.headers)  # "k: v\r\n"
+        if size > MAX_HEAD_BYTES:
+            self._too_large = True
+            raise _HeadTooLarge  # httptools raises it on as a parser error: send_400_response
+        super().on_headers_complete()
+
+    def data_received(self, data: bytes) -> None:
+        super().data_received(data)
+        if self._head_open and not self.transport.is_closing():
+            self._head_bytes += len(data)
+            if self._head_bytes > MAX_HEAD_BYTES:
+                self._too_large = True
+                self.send_400_response("")
+
+    def send_400_response(self, msg: str) -> None:
+        if not self._too_large:
+            super().send_400_response(msg)
+            return
+        body = b"request line and headers over %d bytes" % MAX_HEAD_BYTES
+        self.transport.write(
+            STATUS_LINE[431]
+            + b"content-type: text/plain; charset=utf-8\r\n"
+            + b"content-length: %d\r\nconnection: close\r\n\r\n" % len(body)
+            + body
+        )
+        self.transport.close()
+
+
+def server_config(app: Any, **options: Any) -> uvicorn.Config:
+    """uvicorn's settings for the daemon's app, ``options`` added: the plain asyncio event
+    loop, and HTTP parsed by httptools (C) with a bounded head
+    (:class:`BoundedHttpToolsProtocol`), which costs each request less of the interpreter
+    the control loop shares than the pure-Python h11 does (``grainctl bench api``)."""
+    return uvicorn.Config(
+        app, http=BoundedHttpToolsProtocol, loop="asyncio", lifespan="on", **options
+    )
 
 
 def serve(
@@ -21,11 +85,10 @@ def serve(
     base = (config_path or DEFAULT_CONFIG).resolve().parent
     app = create_app(settings, data_dir=settings.data_dir(base))
     server = uvicorn.Server(
-        uvicorn.Config(
+        server_config(
             app,
             host=host or settings.api.host,
             port=port if port is not None else settings.api.port,
-            lifespan="on",
             log_level="info",
             # One process owns the devices: no reload, no workers.
             workers=1,
