@@ -413,8 +413,9 @@ class Collector:
                 await self._move(self.options.reset_position_mm)
             await _durably(self.store.set_status, trial.id, TrialStatus.COMPLETED, success=True)
             self.result.completed.append(trial.id)
-        except DeviceFault as fault:
+        except DeviceFault as err:
             await self.rig.emergency_stop()
+            fault = self.faults.cause(err)
             await self._end(trial.id, TrialStatus.FAULT, f"{type(fault).__name__}: {fault}")
             raise CollectError(
                 f"collection stopped: trial {trial.id} (plan entry {entry.index}) ended in a "

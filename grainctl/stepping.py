@@ -75,6 +75,13 @@ class FaultLatch:
         if self.fault is not None:
             raise self.fault
 
+    def cause(self, fault: DeviceFault) -> DeviceFault:
+        """The fault a trial ends with, given the one that reached it: the first fault
+        latched here when there is one. Stopping everything after a fault makes other
+        devices fail their commands (a gantry move "interrupted by stop()"), and one of
+        those can reach the trial first; the first fault is the cause."""
+        return self.fault if self.fault is not None else fault
+
 
 async def durably(fn: Callable[..., _T], *args: Any, **kwargs: Any) -> _T:
     """Run a store write in a worker thread; if the caller is cancelled meanwhile, the

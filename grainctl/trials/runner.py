@@ -471,8 +471,9 @@ class TrialRunner:
                 reason=run.stop,
             )
             return self._outcome(run, str(TrialStatus.COMPLETED), success, run.stop)
-        except DeviceFault as fault:
+        except DeviceFault as err:
             await self.rig.emergency_stop()
+            fault = self.faults.cause(err)
             reason = f"{type(fault).__name__}: {fault}"
             await self._end(trial.id, TrialStatus.FAULT, reason)
             return self._outcome(run, str(TrialStatus.FAULT), None, reason)

@@ -120,9 +120,6 @@ def _steps_intact(lab: Lab, trial_id: int) -> int:
     return len(steps)
 
 
-# Not right yet (docs/RELIABILITY.md, "Known gaps"): when a fault comes while the gantry
-# moves, the trial's recorded reason can be the stop's "move interrupted by stop()".
-_ROOT_CAUSE = "the trial's reason is the interrupted move, not the root cause"
 PARAMS = [pytest.param(f, id=f.id) for f in FAULTS]
 
 
@@ -137,7 +134,6 @@ def _slack(fault: Fault) -> float:
 @pytest.mark.timeout(90)
 @pytest.mark.parametrize("fault", PARAMS)
 def test_fault_stops_everything_and_the_daemon_recovers(tmp_path: Path, fault: Fault) -> None:
-    gaps: list[str] = []  # a known gap seen: checked to the end, then reported as xfail
     with lab(
         tmp_path, quadruped=fault.quadruped, sim={"deadline_slack": _slack(fault)}, **fault.settings
     ) as rig:
@@ -155,10 +151,9 @@ def test_fault_stops_everything_and_the_daemon_recovers(tmp_path: Path, fault: F
 
         trial, _ = rig.wait(f"/api/trials/{trial_id}", lambda t: t["status"] in TERMINAL)
         assert trial["status"] == "fault" and trial["success"] is None, trial
-        assert fault.reason in status["reason"], status["reason"]  # the first fault, the cause
-        if fault.reason not in trial["reason"]:
-            assert "interrupted by stop()" in trial["reason"], trial["reason"]
-            gaps.append(f"trial reason {trial['reason']!r}: {_ROOT_CAUSE}")
+        # the first fault, the cause, not what stopping everything made fail after it
+        assert fault.reason in status["reason"], status["reason"]
+        assert fault.reason in trial["reason"], trial["reason"]
 
         # every actuator was commanded to stop (or stopped itself, its commands lost)
         time.sleep(0.3)  # the board's own watchdog, where the host's frames are lost
@@ -196,8 +191,6 @@ def test_fault_stops_everything_and_the_daemon_recovers(tmp_path: Path, fault: F
             trial, _ = rig.wait(f"/api/trials/{again}", lambda t: t["status"] in TERMINAL, 30.0)
             assert trial["status"] == "completed", trial
             _steps_intact(rig, again)
-    if gaps:
-        pytest.xfail("; ".join(gaps))
 
 
 @pytest.mark.timeout(60)

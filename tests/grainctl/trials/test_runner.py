@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from drivers.faults import LegAxisError
+from drivers.faults import GantryFault, LegAxisError
 from firmware_protocol import cansimple as cs
 from grainctl.config import Settings, parse_settings
 from grainctl.policy.base import Decision, DecisionInput
@@ -272,6 +272,45 @@ async def test_a_fault_mid_trial_ends_it_fault_with_its_steps(tmp_path: Path) ->
         assert store.steps(out.trial_id)[0].action_index == 2
         assert store.check_integrity().ok
     assert ran.estopped  # everything was stopped
+
+
+async def test_a_trial_records_the_first_fault_not_what_stopping_made_fail(
+    tmp_path: Path,
+) -> None:
+    """A leg fault latched while the gantry moves stops everything, and the stop makes the
+    move fail too; that failure can reach the trial first. The trial records the leg's
+    fault, the cause."""
+
+    def make(rig: Rig, store: TrialStore, calib: Any) -> TrialRunner:
+        gantry = rig.gantry
+        assert gantry is not None
+        move_to = gantry.move_to
+        armed: list[bool] = []
+        runner: TrialRunner
+
+        async def failing_move_to(x: float, y: float) -> None:
+            if armed:  # the fault comes mid-move: latched first, then the move is stopped
+                runner.faults(LegAxisError("leg0", int(cs.AxisError.MOTOR_FAILED), "MOTOR_FAILED"))
+                raise GantryFault(gantry.device, "move interrupted by stop()")
+            await move_to(x, y)
+
+        def arm(trial: Any, step: Any, decision: Any, obs: Any) -> None:
+            armed.append(True)
+
+        gantry.move_to = failing_move_to  # type: ignore[method-assign]
+        runner = TrialRunner(rig, store, calib, RestPoint(), on_step=arm)
+        return runner
+
+    req = TrialRequest(
+        obstacles=[("hemisphere", 29.7, 15.0)],
+        targets=[[(29.7, 35.0)]],
+        method="baseline",
+        max_steps=6,
+    )
+    out = (await _run_trial(tmp_path, make, req)).out
+    assert out.status == "fault"
+    assert out.reason is not None and out.reason.startswith(LegAxisError.__name__), out.reason
+    assert "MOTOR_FAILED" in out.reason and "interrupted" not in out.reason
 
 
 async def _cancelled_trial(store_dir: Path) -> bool:
