@@ -22,33 +22,43 @@ class _HeadTooLarge(Exception):
 class BoundedHttpToolsProtocol(HttpToolsProtocol):
     """uvicorn's httptools protocol that refuses, 431, and closes a connection whose request
     line and headers pass ``MAX_HEAD_BYTES``. httptools buffers a header however long it
-    is, so without this one request could grow the daemon by any size: a head that ends
-    within one read is measured when it ends, one still open after a read is measured by
-    the bytes read since it began."""
+    is, so without this one request could grow the daemon by any size. A head is measured
+    by what httptools has handed over of it (the line, the complete headers) and, while it
+    stays open, by every byte read after the read it began in (that read may also carry
+    the end of the request before it, a pipelined body say, so it does not count)."""
 
     _head_open = False
+    _head_began = False  # in the read being parsed
     _head_bytes = 0
     _too_large = False
 
     def on_message_begin(self) -> None:
         super().on_message_begin()
-        self._head_open, self._head_bytes, self._too_large = True, 0, False
+        self._head_open, self._head_began, self._head_bytes = True, True, 0
+        self._too_large = False
+
+    def _head_size(self) -> int:
+        parsed = len(self.url) + sum(len(k) + len(v) + 4 for k, v in self.headers)  # "k: v\r\n"
+        return max(parsed, self._head_bytes)
 
     def on_headers_complete(self) -> None:
         self._head_open = False
-        size = len(self.url) + sum(len(k) + len(v) + 4 for k, v in self.headers)  # "k: v\r\n"
-        if size > MAX_HEAD_BYTES:
+        if self._head_size() > MAX_HEAD_BYTES:
             self._too_large = True
             raise _HeadTooLarge  # httptools raises it on as a parser error: send_400_response
         super().on_headers_complete()
 
     def data_received(self, data: bytes) -> None:
+        self._head_began = False
+        open_before = self._head_open
         super().data_received(data)
-        if self._head_open and not self.transport.is_closing():
+        if not self._head_open or self.transport.is_closing():
+            return
+        if open_before and not self._head_began:
             self._head_bytes += len(data)
-            if self._head_bytes > MAX_HEAD_BYTES:
-                self._too_large = True
-                self.send_400_response("")
+        if self._head_size() > MAX_HEAD_BYTES:
+            self._too_large = True
+            self.send_400_response("")
 
     def send_400_response(self, msg: str) -> None:
         if not self._too_large:
