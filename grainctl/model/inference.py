@@ -3,8 +3,8 @@
 On CPU the trunk runs in bfloat16 (AMX/AVX512-BF16 matmuls; autocast over float32
 weights would convert every weight on every call) and the small regression head in
 float32, under ``torch.inference_mode``; attention uses fused SDPA and the ViT's
-linear layers fuse bias, GELU and the residual add, their weights kept in oneDNN's
-blocked layout (packed once by :func:`prepare_for_inference`). Models that split an
+linear layers fuse bias, GELU and the residual add into oneDNN's GEMMs (weights in
+their plain layout: prepacking them was no faster here). Models that split an
 observation-only trunk from the action (the CNN with late action fusion) run the
 trunk once per obstacle. An ensemble runs each member this way and averages.
 :func:`prepare_for_inference` also keeps the activations' freed memory mapped
