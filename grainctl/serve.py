@@ -57,13 +57,15 @@ class BoundedHttpToolsProtocol(HttpToolsProtocol):
         if open_before and not self._head_began:
             self._head_bytes += len(data)
         if self._head_size() > MAX_HEAD_BYTES:
-            self._too_large = True
-            self.send_400_response("")
+            self._refuse_head()
 
     def send_400_response(self, msg: str) -> None:
-        if not self._too_large:
+        if self._too_large:  # the parser stopped at on_headers_complete's raise
+            self._refuse_head()
+        else:
             super().send_400_response(msg)
-            return
+
+    def _refuse_head(self) -> None:
         body = b"request line and headers over %d bytes" % MAX_HEAD_BYTES
         self.transport.write(
             STATUS_LINE[431]
