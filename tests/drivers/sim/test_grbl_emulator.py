@@ -197,8 +197,12 @@ def test_soft_limits_need_homing(host: Client) -> None:
 
 def test_feed_hold_and_resume(emu: GrblEmulator, host: Client) -> None:
     _unlocked(host)
-    assert host.ask(b"G1 X300 F6000\n") == [Ok()]
-    time.sleep(0.05)
+    # a slow $120 (mm/s^2): at speedup 10 the hold's deceleration from 20 mm/s lasts 0.5 s,
+    # longer than a pause of this machine between "!" and "?" (at the default 500 mm/s^2
+    # and 100 mm/s it lasted 20 ms)
+    assert host.ask(b"$120=4\n") == [Ok()]
+    assert host.ask(b"G1 X300 F1200\n") == [Ok()]
+    time.sleep(0.5)
     host.send(b"!")
     st = host.status()
     assert (st.state, st.substate) == ("Hold", 1)
@@ -209,7 +213,7 @@ def test_feed_hold_and_resume(emu: GrblEmulator, host: Client) -> None:
     host.send(b"~")
     time.sleep(0.02)
     assert host.status().state == "Run"
-    host.wait_status(lambda st: st.state == "Idle")
+    host.wait_status(lambda st: st.state == "Idle", within_s=5.0)
     assert emu.position_mm == pytest.approx((300.0, 0.0))
 
 
