@@ -395,8 +395,8 @@ def predicted_points(predictions: Any, action: int | None) -> list[dict[str, Any
     return out
 
 
-def _pursued_targets(predictions: Any) -> list[dict[str, Any]] | None:
-    """The targets a manipulation step pursued, ``{track id: [x, y]}`` in its record."""
+def _step_targets(predictions: Any) -> list[dict[str, Any]] | None:
+    """The current targets of a manipulation step, ``{track id: [x, y]}`` in its record."""
     doc = predictions.get("targets") if isinstance(predictions, Mapping) else None
     if not isinstance(doc, Mapping):
         return None
@@ -1120,9 +1120,9 @@ class Daemon:
         self.obstacles = [o.to_json() for o in seen]
         event = step_event(step)
         self.predictions = event["predicted"]
-        pursued = _pursued_targets(step.predictions)
-        if pursued:
-            self.targets = pursued
+        targets = _step_targets(step.predictions)
+        if targets:
+            self.targets = targets
         self._touch_view()
         self.events.publish("step", event)
 

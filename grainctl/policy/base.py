@@ -3,8 +3,8 @@
 All positions are slope coordinates in cm (``u`` across the slope, ``v`` downhill), as
 perception reports them; a predictor converts to and from its model's own frame.
 
-A decision takes the current obstacle centres, the targets still to reach, the
-available excavations (the 15 grid locations of the gantry rig, or the two front legs
+A decision takes the current obstacle centres, their targets (those of obstacles
+already placed too), the available excavations (the 15 grid locations of the gantry rig, or the two front legs
 of the quadruped) and the trial's history, and answers one excavation or ``None``
 (stop: no excavation is expected to bring the obstacles closer), with the score and,
 for learned policies, the predicted next centre of every obstacle for every candidate.
@@ -44,7 +44,9 @@ class StepSummary:
 @dataclass(frozen=True, eq=False)
 class DecisionInput:
     positions: dict[int, XY]  # every tracked obstacle, by id
-    targets: dict[int, XY]  # the targets still being pursued, by obstacle id
+    # each obstacle's current target, by id: also of obstacles already placed on theirs
+    # (a sequential obstacle's p until it is reached, then q)
+    targets: dict[int, XY]
     candidates: tuple[Candidate, ...]
     history: tuple[StepSummary, ...] = ()
     obs: Observation | None = None  # the perceived frame, for policies with a model

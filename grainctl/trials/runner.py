@@ -10,9 +10,10 @@
    scene is as the technician left it; targets not given are drawn for the obstacles
    seen in a first frame taken where the gantry stands, before the trial is recorded.
 3. Each step: the frame is perceived (off the event loop); the policy gets the obstacle
-   centres (slope cm, by track id), the targets still pursued, the candidates (the 15
-   grid locations, or the quadruped's two front legs by CAN node id) and the history,
-   and decides (in a worker thread: the model call must not stall the loop that feeds
+   centres (slope cm, by track id), every obstacle's current target (placed obstacles
+   included, so that a policy can keep them placed), the candidates (the 15 grid
+   locations, or the quadruped's two front legs by CAN node id) and the history, and
+   decides (in a worker thread: the model call must not stall the loop that feeds
    the legs' watchdog). ``None`` ends the trial (the paper's rule i). Otherwise the
    gantry moves to the location and the leg digs (quadruped: the chosen leg digs where
    it stands), the slope settles, and a new frame is observed with the gantry where it
@@ -592,8 +593,8 @@ class TrialRunner:
         run.truth = view.truth
         while True:
             positions = self._positions(run, view)
-            pursued = self._pursued(run, positions)
-            if not pursued:
+            targets = self._targets(run, positions)
+            if self._success(run):
                 run.stop = "reached"
                 break
             if len(run.history) >= req.max_steps:
@@ -606,7 +607,7 @@ class TrialRunner:
             t = time.monotonic()
             inp = DecisionInput(
                 positions=positions,
-                targets=pursued,
+                targets=targets,
                 candidates=self.candidates,
                 history=tuple(run.history),
                 obs=view.obs,
@@ -625,7 +626,7 @@ class TrialRunner:
             run.truth = after.truth
             after_pos = self._positions(run, after)
             step = await self._record(
-                run, view, after, decision, cand, dig_mm, positions, pursued, started
+                run, view, after, decision, cand, dig_mm, positions, targets, started
             )
             run.history.append(StepSummary(cand.index, positions, after_pos))
             run.timing.append(_since(mark, self.ops.phase_s))
@@ -707,7 +708,9 @@ class TrialRunner:
                 run.last_pos[ident] = (float(now[ident][0]), float(now[ident][1]))
         return {ident: run.last_pos[ident] for ident in run.ids if ident in run.last_pos}
 
-    def _pursued(self, run: _Run, positions: dict[int, XY]) -> dict[int, XY]:
+    def _targets(self, run: _Run, positions: dict[int, XY]) -> dict[int, XY]:
+        """The target every tracked obstacle has now, placed ones included: a sequential
+        obstacle within ``success_cm`` of ``p`` goes on to ``q``."""
         tol = self.options.success_cm
         out: dict[int, XY] = {}
         for i, ident in enumerate(run.ids):
@@ -720,9 +723,7 @@ class TrialRunner:
                 logger.info(
                     "trial %d: obstacle %d reached target %d", run.trial.id, i, run.stage[i]
                 )
-            target = ts[run.stage[i]]
-            if math.dist(p, target) >= tol or run.stage[i] < len(ts) - 1:
-                out[ident] = target
+            out[ident] = ts[run.stage[i]]
         return out
 
     def _still(self, run: _Run) -> bool:
@@ -760,7 +761,7 @@ class TrialRunner:
         cand: Candidate | None,
         dig_mm: tuple[float, float] | None,
         positions: dict[int, XY],
-        pursued: dict[int, XY],
+        targets: dict[int, XY],
         started: float,
     ) -> StepRecord:
         from grainctl.stepping import seen
@@ -774,7 +775,7 @@ class TrialRunner:
         doc: dict[str, Any] = {
             "obstacle_ids": list(run.ids),
             "positions": {str(k): list(v) for k, v in positions.items()},
-            "targets": {str(k): list(v) for k, v in pursued.items()},
+            "targets": {str(k): list(v) for k, v in targets.items()},
             "stage": list(run.stage),
         }
         if decision is not None and cand is not None:

@@ -114,17 +114,19 @@ class RestPoint:
 
 
 class Always:
-    """Always digs candidate ``index``."""
+    """Always digs candidate ``index``; keeps what it was asked."""
 
     name = "always"
 
     def __init__(self, index: int) -> None:
         self.index = index
+        self.seen: list[DecisionInput] = []
 
     def reset(self, seed: int) -> None:
         pass
 
     def decide(self, inp: DecisionInput) -> Decision:
+        self.seen.append(inp)
         cand = next(c for c in inp.candidates if c.index == self.index)
         return Decision(cand, (), None, "always")
 
@@ -212,6 +214,31 @@ async def test_rule_ii_stops_when_nothing_moves(tmp_path: Path) -> None:
     out = ran.out
     assert out.status == "completed" and out.stop == "still" and out.steps == 3
     assert out.success is False
+
+
+async def test_the_policy_sees_the_targets_of_placed_obstacles_too(tmp_path: Path) -> None:
+    # obstacle A starts on its target, B far from its own: the trial is not reached, and
+    # the policy is asked with both targets, so that it can keep A placed
+    policy = Always(14)
+    on_target, far = (26.0, 31.0), (34.0, 37.0)
+    req = TrialRequest(
+        task="multi",
+        method="baseline",
+        obstacles=[("hemisphere", *on_target), ("hemisphere", 34.0, 20.0)],
+        targets=[[on_target], [far]],
+        max_steps=1,
+    )
+    ran = await _run_trial(
+        tmp_path, lambda rig, store, calib: TrialRunner(rig, store, calib, policy), req
+    )
+    assert ran.out.status == "completed" and ran.out.stop == "step_cap"
+    inp = policy.seen[0]
+    assert sorted(inp.targets.values()) == [on_target, far]
+    placed = next(i for i, t in inp.targets.items() if t == on_target)
+    assert math.dist(inp.positions[placed], on_target) < 2.5
+    with TrialStore(ran.store_dir) as store:
+        (step, _final) = store.steps(ran.out.trial_id)
+    assert sorted(map(tuple, step.predictions["targets"].values())) == [on_target, far]
 
 
 async def test_sequential_target_switches_to_q(tmp_path: Path) -> None:
