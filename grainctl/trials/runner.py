@@ -591,6 +591,7 @@ class TrialRunner:
         run.ids = self._identify(view, placement, k)
         run.stage = [0] * k
         run.truth = view.truth
+        stop: Decision | None = None  # the policy's, when it ends the trial
         while True:
             positions = self._positions(run, view)
             targets = self._targets(run, positions)
@@ -617,6 +618,7 @@ class TrialRunner:
             self.ops.phase("decide", t)
             if decision.action is None:
                 run.stop = "no_action"
+                stop = decision
                 break
             started = time.time()
             cand = decision.action
@@ -632,7 +634,9 @@ class TrialRunner:
             run.timing.append(_since(mark, self.ops.phase_s))
             await self._hook(run.trial, step, decision, after.obs)
             view = after
-        final = await self._record(run, view, None, None, None, None, positions, {}, time.time())
+        final = await self._record(
+            run, view, None, stop, None, None, positions, targets, time.time()
+        )
         await self._hook(run.trial, final, None, view.obs)
 
     async def _excavate(self, cand: Candidate) -> tuple[float, float] | None:
@@ -778,10 +782,11 @@ class TrialRunner:
             "targets": {str(k): list(v) for k, v in targets.items()},
             "stage": list(run.stage),
         }
-        if decision is not None and cand is not None:
+        if decision is not None:  # the one that chose ``cand``, or the policy's stop
             doc["decision"] = decision.to_json()
-            doc["chosen"] = self.candidates.index(cand)
             doc["candidates"] = [[c.index, *c.at_cm] for c in self.candidates]
+        if cand is not None:
+            doc["chosen"] = self.candidates.index(cand)
         else:
             doc["stop"] = run.stop
         step = await durably(

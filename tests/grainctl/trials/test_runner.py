@@ -241,6 +241,37 @@ async def test_the_policy_sees_the_targets_of_placed_obstacles_too(tmp_path: Pat
     assert sorted(map(tuple, step.predictions["targets"].values())) == [on_target, far]
 
 
+class Stops:
+    """Stops at once, with its scores and a reason."""
+
+    name = "stops"
+
+    def reset(self, seed: int) -> None:
+        pass
+
+    def decide(self, inp: DecisionInput) -> Decision:
+        scores = tuple(-0.5 for _ in inp.candidates)
+        return Decision(None, scores, None, "stop: nothing is predicted to help")
+
+
+async def test_the_policy_s_stop_is_recorded_with_its_reason(tmp_path: Path) -> None:
+    req = TrialRequest(
+        obstacles=[("hemisphere", 29.7, 22.0)], targets=[[(29.7, 30.0)]], method="baseline"
+    )
+    ran = await _run_trial(
+        tmp_path, lambda rig, store, calib: TrialRunner(rig, store, calib, Stops()), req
+    )
+    assert ran.out.status == "completed" and ran.out.stop == "no_action" and ran.out.steps == 0
+    with TrialStore(ran.store_dir) as store:
+        (final,) = store.steps(ran.out.trial_id)
+    doc = final.predictions
+    assert final.action_index is None and doc["stop"] == "no_action" and "chosen" not in doc
+    assert doc["decision"]["action"] is None
+    assert doc["decision"]["reason"] == "stop: nothing is predicted to help"
+    assert doc["decision"]["scores"] == [-0.5] * 15 and len(doc["candidates"]) == 15
+    assert list(doc["targets"].values()) == [[29.7, 30.0]]
+
+
 async def test_sequential_target_switches_to_q(tmp_path: Path) -> None:
     policy = RestPoint()
     p, q = (29.7, 29.0), (29.7, 34.0)
