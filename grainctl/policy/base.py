@@ -4,10 +4,11 @@ All positions are slope coordinates in cm (``u`` across the slope, ``v`` downhil
 perception reports them; a predictor converts to and from its model's own frame.
 
 A decision takes the current obstacle centres, their targets (those of obstacles
-already placed too), the available excavations (the 15 grid locations of the gantry rig, or the two front legs
-of the quadruped) and the trial's history, and answers one excavation or ``None``
-(stop: no excavation is expected to bring the obstacles closer), with the score and,
-for learned policies, the predicted next centre of every obstacle for every candidate.
+already placed too), the available excavations (the 15 grid locations of the gantry
+rig, or the two front legs of the quadruped) and the trial's history, and answers one
+excavation or ``None`` (stop: no excavation is expected to bring the obstacles
+closer), with the score and, for learned policies, the predicted next centre of every
+obstacle for every candidate.
 """
 
 from __future__ import annotations
