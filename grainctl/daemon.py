@@ -89,8 +89,18 @@ if TYPE_CHECKING:
 logger = logging.getLogger(__name__)
 
 CALIBRATION_FILE = "calibration.json"
-# the dynamics model of the learned policies (``grain``, ``grain-plus``)
-DEFAULT_CHECKPOINT = DEFAULT_CONFIG.parent / "models" / "grain-release-small.pt"
+# the dynamics models of the learned policies, by the action input they take:
+# ``grain`` and ``grain-plus`` the image-action model (trained on the simulated rig's
+# data for the simulated rig, fine-tuned on the release for hardware), ``vector`` the
+# vector-action ablation (trained on simulated data only)
+_MODELS = DEFAULT_CONFIG.parent / "models"
+DEFAULT_CHECKPOINTS: dict[str, dict[str, Path]] = {
+    "sim": {"image": _MODELS / "grain-sim-small.pt", "vector": _MODELS / "grain-sim-vector.pt"},
+    "hardware": {
+        "image": _MODELS / "grain-release-small.pt",
+        "vector": _MODELS / "grain-sim-vector.pt",
+    },
+}
 MAX_OBSTACLES = 4  # K: obstacles in one trial
 # the depth view: an obstacle's circle (the hemisphere's radius), a target's square (half
 # its side: the paper's success distance)
@@ -459,8 +469,10 @@ class Daemon:
     """The rig, the trial store, the calibration and the one trial under way.
 
     ``data_dir`` (default: the settings' data directory, relative to the default config's
-    folder) holds the trial store and ``calibration.json``; ``checkpoint`` is the dynamics
-    model of the learned policies (default: the shipped one). ``preload_model`` imports
+    folder) holds the trial store and ``calibration.json``; ``checkpoint`` and
+    ``vector_checkpoint`` are the dynamics models of the learned policies, image-action
+    and vector-action (default: the shipped ones for the backend,
+    :data:`DEFAULT_CHECKPOINTS`). ``preload_model`` imports
     the model's libraries (torch) at start, before the devices open: imported during a
     trial, they would take the CPU from the drivers' keep-alive traffic.
     """
@@ -471,6 +483,7 @@ class Daemon:
         *,
         data_dir: Path | str | None = None,
         checkpoint: Path | str | None = None,
+        vector_checkpoint: Path | str | None = None,
         preload_model: bool = True,
     ) -> None:
         self.settings = settings
@@ -494,8 +507,12 @@ class Daemon:
         self.predictions: list[dict[str, Any]] = []
         self._view_version = 0
         self._geometry: dict[str, Any] | None = None
-        self.checkpoint = checkpoint if checkpoint is not None else DEFAULT_CHECKPOINT
-        self._predictor: Any = None
+        shipped = DEFAULT_CHECKPOINTS[settings.rig.backend]
+        self.checkpoint = checkpoint if checkpoint is not None else shipped["image"]
+        self.vector_checkpoint = (
+            vector_checkpoint if vector_checkpoint is not None else shipped["vector"]
+        )
+        self._predictors: dict[Path | str, Any] = {}  # by checkpoint, loaded on first use
         self.preload_model = preload_model
         self._png: tuple[tuple[int, int], asyncio.Future[bytes]] | None = None
         # (limit, offset) -> (store version, the page's JSON)
@@ -981,18 +998,21 @@ class Daemon:
         return run
 
     async def _policy(self, method: str, calib: Calibration) -> Any:
-        """The policy of ``method``; learned ones share one predictor of the shipped
+        """The policy of ``method``; learned ones share the predictor of their model's
         checkpoint, loaded (off the event loop) on first use."""
         predictor = None
         if method in MODEL_ACTION_INPUT:
-            if self._predictor is None:
+            vector = MODEL_ACTION_INPUT[method] == "vector"
+            checkpoint = self.vector_checkpoint if vector else self.checkpoint
+            predictor = self._predictors.get(checkpoint)
+            if predictor is None:
                 try:
-                    self._predictor = await asyncio.to_thread(
-                        _load_predictor, self.checkpoint, calib, self.settings.rig.model_threads
+                    predictor = await asyncio.to_thread(
+                        _load_predictor, checkpoint, calib, self.settings.rig.model_threads
                     )
                 except GrainctlError as err:  # a missing or corrupt checkpoint
                     raise Conflict(f"cannot start a {method} trial: {err}") from None
-            predictor = self._predictor
+                self._predictors[checkpoint] = predictor
         try:
             return make_policy(method, predictor)
         except ValueError as err:

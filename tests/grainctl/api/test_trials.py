@@ -217,6 +217,19 @@ def test_manipulation_trial_reports_targets_and_outcome(client: TestClient) -> N
     assert all(0 <= a < 15 for a in actions[:-1])
 
 
+@pytest.mark.parametrize("method", ["grain", "vector", "grain-plus"])
+def test_learned_methods_run_with_their_shipped_models(client: TestClient, method: str) -> None:
+    body = {"task": "single", "method": method, "max_steps": 1, "seed": 2}
+    r = client.post("/api/trials", json=body, headers=AUTH)
+    assert r.status_code == 201, r.text
+    trial = wait_trial_end(client, r.json()["id"])
+    assert trial["status"] == "completed" and trial["method"] == method
+    first = trial["steps"][0]
+    assert first["predictions"]["decision"]["reason"]  # a model decided (or stopped)
+    scores = first["predictions"]["decision"]["scores"]
+    assert len(scores) == 15 and all(np.isfinite(scores))
+
+
 # --- the depth view --------------------------------------------------------------------
 
 
