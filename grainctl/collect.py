@@ -64,7 +64,7 @@ from grainctl.errors import GrainctlError
 from grainctl.stepping import AT_MM as _AT_MM
 from grainctl.stepping import HOME_MM as HOME_MM
 from grainctl.stepping import FaultLatch as FaultLatch
-from grainctl.stepping import RigSteps, end_trial
+from grainctl.stepping import RigSteps, end_trial, fixed_leg_pixel_mask
 from grainctl.stepping import View as _View
 from grainctl.stepping import aside_mm as aside_mm
 from grainctl.stepping import durably as _durably
@@ -84,6 +84,7 @@ logger = logging.getLogger(__name__)
 COLLECT_SIM_SPEEDUP = 50.0  # the collection's default on the simulated rig
 COLLECT_SIM_ENCODER_TIMEOUT_S = 0.5  # see sim_settings
 PAPER_INTERVAL_S = 12.0  # between consecutive excavations on the paper's rig
+_LEG_AT_LOCATION_CM = 0.5  # a quadruped leg this close to a grid location digs there
 
 ConfirmReset = Callable[[int, "PlanEntry"], Awaitable[bool | None]]
 StepHook = Callable[["TrialRecord", "StepRecord"], None]
@@ -303,8 +304,6 @@ class Collector:
         on_step: StepHook | None = None,
         faults: FaultLatch | None = None,
     ) -> None:
-        if rig.gantry is None:
-            raise CollectError("collect needs the gantry rig (rig.mode = 'gantry')")
         self.rig = rig
         self.store = store
         self.plan = plan
@@ -345,6 +344,40 @@ class Collector:
             radius_cm=shape_of(plan.config.obstacle).radius_cm,
             phase_s=self.result.phase_s,
         )
+        # the quadruped: the leg node standing at each of the plan's locations
+        self.leg_at: dict[int, int] = {}
+        if rig.gantry is None:
+            self.leg_at = self._legs_at_locations()
+            from grainctl.trials.runner import leg_positions
+
+            legs = list(leg_positions(rig.settings).values())
+            self.ops.pixel_mask = fixed_leg_pixel_mask(calib, legs)
+
+    def _legs_at_locations(self) -> dict[int, int]:
+        from grainctl.trials.runner import TrialError, leg_positions
+
+        locations = self.plan.config.locations
+        if not locations:
+            raise CollectError(
+                "collect on the quadruped needs a plan that digs only where its legs stand "
+                "(grainctl collect --quadruped)"
+            )
+        try:
+            legs = leg_positions(self.rig.settings)
+        except TrialError as err:
+            raise CollectError(str(err)) from None
+        grid = self.calib.grid_slope_cm()
+        out = {}
+        for loc in locations:
+            node = min(legs, key=lambda n: math.dist(legs[n], grid[loc]))
+            if math.dist(legs[node], grid[loc]) > _LEG_AT_LOCATION_CM:
+                raise CollectError(
+                    f"no front leg stands at grid location {loc} "
+                    f"({grid[loc][0]:.1f}, {grid[loc][1]:.1f}) cm: the legs stand at "
+                    + ", ".join(f"node {n} ({u:.1f}, {v:.1f})" for n, (u, v) in legs.items())
+                )
+            out[loc] = node
+        return out
 
     # --- running -------------------------------------------------------------------
 
@@ -408,8 +441,8 @@ class Collector:
         try:
             await self._reset(trial, entry)
             trial = await _durably(self.store.set_status, trial.id, TrialStatus.RUNNING)
-            await self._steps(trial, entry)
-            if self.ask:
+            await (self._leg_steps(trial, entry) if self.leg_at else self._steps(trial, entry))
+            if self.ask and self.rig.gantry is not None:
                 await self._move(self.options.reset_position_mm)
             await _durably(self.store.set_status, trial.id, TrialStatus.COMPLETED, success=True)
             self.result.completed.append(trial.id)
@@ -492,8 +525,29 @@ class Collector:
         assert view is not None
         await self._record(trial, view, action=None, dig_at=None, after=None, started=time.time())
 
+    async def _leg_steps(self, trial: TrialRecord, entry: PlanEntry) -> None:
+        """The quadruped's excavations: each by the leg standing at its location, every
+        frame taken from where the camera stands (no gantry to move)."""
+        k = len(entry.obstacles)
+        self.ops.expected = k
+        self.ops.last_dig = None
+        view = await self._look(None, None, expected=k)
+        for action in entry.actions:
+            started = time.time()
+            before = view
+            await self.ops.pace(self.options.interval_s)
+            await self.ops.excavate(self.rig.leg(self.leg_at[action]), self.plan.config.direction)
+            await self.ops.settle(self.options.settle_s)
+            view = await self._look(before, None)
+            await self._record(
+                trial, before, action=action, dig_at=None, after=view, started=started
+            )
+            if self.progress is not None:
+                self.progress.step_done()
+        await self._record(trial, view, action=None, dig_at=None, after=None, started=time.time())
+
     def _look(
-        self, prev: _View | None, at_mm: tuple[float, float], expected: int | None = None
+        self, prev: _View | None, at_mm: tuple[float, float] | None, expected: int | None = None
     ) -> Awaitable[_View]:
         """A frame of the scene as it is now, observed with the gantry at ``at_mm``; when
         the gantry hides (or is about to hide) an obstacle there, it first moves aside."""
@@ -757,6 +811,11 @@ async def collect(
                         progress.close()
         if export is not None:
             assert calib is not None
+            blank = None
+            if settings.rig.mode == "quadruped":
+                from grainctl.trials.runner import leg_positions
+
+                blank = fixed_leg_pixel_mask(calib, list(leg_positions(settings).values()))
             ids = sorted(completed_entries(store, plan).values())
             rep = export_release(
                 store,
@@ -768,6 +827,7 @@ async def collect(
                     crop=calib.config.crop,
                 ),
                 to_release=calib.to_release,
+                blank=blank,
             )
             result.export = {
                 "out_dir": rep.out_dir,
@@ -831,8 +891,11 @@ def _run_main(coro: Awaitable[Any]) -> Any:
 
 def _cmd_collect(args: argparse.Namespace) -> int:
     from grainctl.collect_plan import PlanConfig
+    from grainctl.trials.profiles import QUADRUPED_LEG_LOCATIONS, quadruped_settings
 
     settings, base = _load(args)
+    if args.quadruped:
+        settings = quadruped_settings(settings)
     settings = sim_settings(settings, args.speedup)
     if args.speedup is not None and settings.rig.backend != "sim":
         raise CollectError("--speedup applies to the simulated rig only")
@@ -843,6 +906,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
             seed=args.seed,
             obstacle=args.obstacle,
             obstacles=args.obstacles,
+            locations=QUADRUPED_LEG_LOCATIONS if settings.rig.mode == "quadruped" else (),
         )
         options = CollectOptions(interval_s=args.interval, settle_s=args.settle, park_mm=args.park)
     except ValueError as err:
@@ -935,6 +999,12 @@ def register(subparsers: Any) -> None:
     p.add_argument("--settle", type=float, default=2.0, help="s to settle before a frame")
     p.add_argument("--obstacle", default="hemisphere", help="obstacle kind (default hemisphere)")
     p.add_argument("--obstacles", type=int, default=1, help="obstacles per trial (default 1)")
+    p.add_argument(
+        "--quadruped",
+        action="store_true",
+        help="the config's rig as the quadruped (its two front legs dig where they stand; "
+        "a config with rig.mode = 'quadruped' needs no flag)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_collect)
 

@@ -16,6 +16,12 @@ across the grid's columns (plus a margin) and ``start_upslope_cm`` above its fir
 Slope frame as everywhere: ``u`` across, ``v`` downhill, cm; locations are indices into
 the grid (``row * cols + col``, row 0 uphill) at gantry mm.
 
+``locations`` restricts the excavations to some grid locations, as on the quadruped,
+whose two front legs stand at two of them: every excavation digs at one of these (a
+``same_location`` trial at one drawn per trial, ``same_start`` trials at each in turn),
+and the starts lie in a lane upslope of each (``lane_half_cm`` across of its column,
+``start_upslope_cm`` above its own row), the fixed start in the first one's lane.
+
 A plan is identified by its :attr:`Plan.digest`, a hash of everything it contains
 (version, seed, counts, grid, entries): the collector stores it in every trial and, on
 restart, skips the entries whose trial completed.
@@ -55,6 +61,8 @@ class PlanConfig:
     start_margin_cm: float = 2.0  # starts reach this far across beyond the outer columns
     start_upslope_cm: tuple[float, float] = (8.0, 22.0)  # above the grid's first row
     fixed_start_upslope_cm: float = 16.0  # ``same_start``: on the centre column, this far up
+    locations: tuple[int, ...] = ()  # the only locations dug at (empty: every one)
+    lane_half_cm: float = 3.0  # with ``locations``: starts this far across of their columns
 
     def __post_init__(self) -> None:
         if not 1 <= self.trials <= 100_000:
@@ -82,6 +90,10 @@ class PlanConfig:
             raise ValueError("start_upslope_cm must be (near, far) with 0 <= near < far")
         if not (math.isfinite(self.fixed_start_upslope_cm) and self.fixed_start_upslope_cm >= 0):
             raise ValueError("fixed_start_upslope_cm must be >= 0")
+        if len(set(self.locations)) != len(self.locations) or min(self.locations, default=0) < 0:
+            raise ValueError("locations must be distinct grid locations (>= 0)")
+        if not (math.isfinite(self.lane_half_cm) and self.lane_half_cm > 0):
+            raise ValueError("lane_half_cm must be > 0")
 
 
 @dataclass(frozen=True)
@@ -113,6 +125,8 @@ class Plan:
 
     def to_json(self) -> dict[str, Any]:
         cfg = asdict(self.config)
+        if not self.config.locations:  # plans over the whole grid keep their digests
+            del cfg["locations"], cfg["lane_half_cm"]
         return {
             "version": PLAN_VERSION,
             "config": {k: list(v) if isinstance(v, tuple) else v for k, v in cfg.items()},
@@ -175,16 +189,26 @@ def build_plan(config: PlanConfig, perception: PerceptionConfig | None = None) -
     n_loc = len(grid)
     if config.fixed_location >= n_loc:
         raise ValueError(f"fixed_location must be below the grid's {n_loc} locations")
+    if any(a >= n_loc for a in config.locations):
+        raise ValueError(f"locations must be below the grid's {n_loc} locations")
     ou, ov = pc.gantry_origin_cm
     us = [ou + x / 10.0 for x, _ in grid]
     vs = [ov + y / 10.0 for _, y in grid]
     top_v = min(vs)
-    u_lo, u_hi = min(us) - config.start_margin_cm, max(us) + config.start_margin_cm
-    v_lo, v_hi = top_v - config.start_upslope_cm[1], top_v - config.start_upslope_cm[0]
+    near, far = config.start_upslope_cm
+    if config.locations:
+        lane = config.lane_half_cm
+        regions = [
+            (us[a] - lane, vs[a] - far, us[a] + lane, vs[a] - near) for a in config.locations
+        ]
+    else:
+        m = config.start_margin_cm
+        regions = [(min(us) - m, top_v - far, max(us) + m, top_v - near)]
     tank_u, tank_v = pc.tank_cm
     radius = shape_of(config.obstacle).radius_cm
-    if not (radius <= u_lo and u_hi <= tank_u - radius and radius <= v_lo and v_hi <= tank_v):
-        raise ValueError("the start region upslope of the grid does not fit in the tank")
+    for u_lo, v_lo, u_hi, v_hi in regions:
+        if not (radius <= u_lo and u_hi <= tank_u - radius and radius <= v_lo and v_hi <= tank_v):
+            raise ValueError("the start region upslope of the grid does not fit in the tank")
 
     rng = np.random.default_rng([config.seed, PLAN_VERSION])
     counts = apportion(config.trials, config.group_weights)
@@ -197,6 +221,8 @@ def build_plan(config: PlanConfig, perception: PerceptionConfig | None = None) -
         for _ in range(200_000):
             if len(placed) == config.obstacles:
                 break
+            j = int(rng.integers(len(regions))) if len(regions) > 1 else 0
+            u_lo, v_lo, u_hi, v_hi = regions[j]
             u = float(rng.uniform(u_lo, u_hi))
             v = float(rng.uniform(v_lo, v_hi))
             if all(math.hypot(u - a, v - b) >= 2 * radius + _GAP_CM for a, b in placed):
@@ -205,23 +231,31 @@ def build_plan(config: PlanConfig, perception: PerceptionConfig | None = None) -
             raise ValueError("cannot place the obstacles apart in the start region")
         return tuple((config.obstacle, round(u, 2), round(v, 2)) for u, v in placed)
 
-    centre_u = us[(pc.grid_cols - 1) // 2]
-    fixed = starts((centre_u, top_v - config.fixed_start_upslope_cm))
+    if config.locations:
+        allowed = list(config.locations)
+        first = allowed[0]
+        fixed = starts((us[first], vs[first] - config.fixed_start_upslope_cm))
+    else:
+        allowed = list(range(n_loc))
+        centre_u = us[(pc.grid_cols - 1) // 2]
+        fixed = starts((centre_u, top_v - config.fixed_start_upslope_cm))
     # same_start trials: each location in turn, in one shuffled order
-    location_order = [int(i) for i in rng.permutation(n_loc)]
+    location_order = [allowed[int(i)] for i in rng.permutation(len(allowed))]
     entries: list[PlanEntry] = []
     n_same_start = 0
     for index, group in enumerate(groups):
         if group == "same_location":
             obstacles = starts(None)
-            actions = (config.fixed_location,) * config.steps
+            loc = allowed[int(rng.integers(len(allowed)))] if config.locations else None
+            actions = (config.fixed_location if loc is None else loc,) * config.steps
         elif group == "same_start":
             obstacles = fixed
-            loc = location_order[n_same_start % n_loc]
+            loc = location_order[n_same_start % len(allowed)]
             n_same_start += 1
             actions = (loc,) * config.steps
         else:
             obstacles = starts(None)
-            actions = tuple(int(a) for a in rng.integers(0, n_loc, size=config.steps))
+            picks = rng.integers(0, len(allowed), size=config.steps)
+            actions = tuple(allowed[int(a)] for a in picks)
         entries.append(PlanEntry(index, group, obstacles, actions, _seed_of(config.seed, index)))
     return Plan(config, grid, (float(ou), float(ov)), tuple(entries))

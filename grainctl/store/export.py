@@ -175,12 +175,15 @@ def export_release(
     config: ExportConfig | None = None,
     to_release: CentreMap | None = None,
     grid: ActionGrid | None = None,
+    blank: np.ndarray | None = None,
 ) -> ExportReport:
     """Write trials (default: all, by id) of ``store`` to ``out_dir`` in the release format.
 
     A step is exported when it has an action, a readable frame and the chosen obstacle;
     ``Δx`` needs the frame of the previous step (black at step 0). Steps that cannot be
-    exported are listed in the report and logged; they are not fatal.
+    exported are listed in the report and logged; they are not fatal. ``blank``, an
+    ``(H, W)`` bool mask of the frames' pixels, has them rendered without depth (the
+    quadruped's fixed legs, as the trials blank them before perception and the model).
     """
     cfg = config or ExportConfig()
     grid = grid or ActionGrid()
@@ -220,6 +223,8 @@ def export_release(
             except StoreError as err:
                 skipped.append(f"{where}: {err}")
                 continue
+            if blank is not None:
+                depth = np.where(blank, 0, depth).astype(depth.dtype)
             this_prev = prev_x if prev_index == st.index - 1 else None
             has_prev = st.index == 0 or this_prev is not None
             ob = _centre(st.obstacles_before, ident)

@@ -111,6 +111,26 @@ def test_plan_places_several_obstacles_apart() -> None:
         assert min(math.dist(a, b) for i, a in enumerate(pts) for b in pts[i + 1 :]) >= 5.0
 
 
+def test_a_plan_over_some_locations_digs_only_there_from_their_lanes() -> None:
+    whole = build_plan(PlanConfig(trials=30, seed=2))
+    assert "locations" not in whole.to_json()["config"]  # whole-grid plans keep their digests
+    plan = build_plan(PlanConfig(trials=30, seed=2, locations=(5, 9)))
+    assert plan.to_json()["config"]["locations"] == [5, 9] and plan.digest != whole.digest
+    pc = PerceptionConfig()
+    ou, ov = pc.gantry_origin_cm
+    at = {a: (ou + x / 10.0, ov + y / 10.0) for a, (x, y) in enumerate(pc.grid_locations_mm())}
+    dug = [a for e in plan.entries for a in e.actions]
+    assert set(dug) == {5, 9}
+    for e in plan.entries:
+        for _, u, v in e.obstacles:
+            # in a lane: within 3 cm across of a location's column, 8-22 cm above its row
+            assert any(abs(u - at[a][0]) <= 3.0 and 8.0 <= at[a][1] - v <= 22.0 for a in (5, 9))
+    with pytest.raises(ValueError, match="locations"):
+        build_plan(PlanConfig(locations=(5, 15)))
+    with pytest.raises(ValueError, match="locations"):
+        PlanConfig(locations=(5, 5))
+
+
 def test_plan_config_rejects_bad_values() -> None:
     with pytest.raises(ValueError, match="trials"):
         PlanConfig(trials=0)
@@ -236,6 +256,31 @@ def test_small_collection_exports_for_the_release_reader(small: Small) -> None:
     for s in data.samples:
         assert s.x_rgb.shape == (128, 128, 3) and 0 <= s.action < 15
         assert 0 < s.pos_cm[0] < 40 and 0 < s.pos_cm[1] < 40
+
+
+async def test_the_quadruped_collects_with_its_legs_where_they_stand(tmp_path: Path) -> None:
+    from grainctl.trials.profiles import QUADRUPED_LEG_LOCATIONS, quadruped_settings
+
+    settings = quadruped_settings(_settings())
+    cfg = PlanConfig(trials=2, steps=2, seed=6, locations=QUADRUPED_LEG_LOCATIONS)
+    result = await collect(settings, cfg, tmp_path / "store", export=tmp_path / "export")
+    assert result.steps == 4 and len(result.completed) == 2 and result.undetected == 0
+    plan = build_plan(cfg)
+    with TrialStore(tmp_path / "store", readonly=True) as store:
+        trials = sorted(store.list_trials(), key=lambda t: t.id)
+        for trial, entry in zip(trials, plan.entries, strict=True):
+            steps = store.steps(trial.id)
+            assert [s.action_index for s in steps] == [*entry.actions, None]
+            assert all(s.action_pos_mm is None for s in steps)  # no gantry
+            for s in steps:  # one obstacle seen, where the world has it: no leg taken for one
+                (seen,) = s.obstacles_before
+                (truth,) = s.ground_truth["before"]
+                assert math.hypot(seen.x_cm - truth["u_cm"], seen.y_cm - truth["v_cm"]) < 0.5
+    data = read_release(tmp_path / "export")
+    assert data.report.n_rows == 4 and {s.action for s in data.samples} <= {5, 9}
+    # a plan over the whole grid cannot run on the legs
+    with pytest.raises(CollectError, match="only where its legs stand"):
+        await collect(settings, PlanConfig(trials=1, steps=1), tmp_path / "other")
 
 
 async def test_resumption_skips_completed_trials(tmp_path: Path) -> None:

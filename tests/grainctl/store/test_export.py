@@ -117,6 +117,23 @@ def test_export_images_have_the_release_geometry_and_colours(
     assert (xs.min(), xs.max(), ys.min(), ys.max()) == (86, 106, 78, 98)
 
 
+def test_export_blanks_the_masked_pixels_of_every_frame(store: TrialStore, tmp_path: Path) -> None:
+    far = np.full((480, 640), 650, np.uint16)
+    tid = store.create_trial("collect", "random").id
+    store.add_step(tid, far, action_index=0, obstacles_before=[(0, 20.0, 20.0)])
+    blank = np.zeros((480, 640), bool)
+    blank[:, 330:] = True  # view columns 267 on (crop x 130-430 -> 400 px)
+    export_release(store, tmp_path / "plain", [tid])
+    export_release(store, tmp_path / "blanked", [tid], blank=blank)
+    name = f"grainctl_{tid}_0.png"
+    plain = cv2.imread(str(tmp_path / "plain" / RAW_DIR / name))[:, :, ::-1]
+    blanked = cv2.imread(str(tmp_path / "blanked" / RAW_DIR / name))[:, :, ::-1]
+    assert (blanked[:, :260] == plain[:, :260]).all()
+    no_depth = plain[0, 0].tolist() != blanked[0, 399].tolist()
+    assert no_depth and (blanked[:, 275:] == blanked[0, 399]).all()
+    assert store.load_frame(store.steps(tid)[0]).min() == 650  # the record is untouched
+
+
 def test_export_matches_the_release_file_formats(
     store: TrialStore, depth_frame: Depth, tmp_path: Path, shared_dir: Path
 ) -> None:
