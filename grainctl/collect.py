@@ -31,6 +31,11 @@ instead: nothing is hidden, but every step travels to the park and back, which o
 simulated rig is about nine times slower (the gantry driver streams a long move in
 segments paced by its 5 Hz status poll, whatever the speedup).
 
+The quadruped (no gantry, ``rig.mode = "quadruped"``): the plan digs only at the grid
+locations its front legs stand at (``PlanConfig.locations``); each excavation is made by
+the leg standing at its location, every frame is taken from where the camera stands,
+and the legs' pixels are blanked before perception, as in the trials.
+
 Resuming: every trial stores the plan's identity (seed, counts, version and digest)
 and its entry; a restart with the same options skips entries whose trial completed
 and runs the others as new trials (steps of an interrupted trial stay in the store).
@@ -72,6 +77,8 @@ from grainctl.stepping import footprint_clear as footprint_clear
 from grainctl.stepping import seen as _seen_in
 
 if TYPE_CHECKING:
+    import numpy as np
+
     from drivers.realsense import DepthFrame
     from grainctl.collect_plan import Plan, PlanConfig, PlanEntry
     from grainctl.config import Settings
@@ -348,10 +355,7 @@ class Collector:
         self.leg_at: dict[int, int] = {}
         if rig.gantry is None:
             self.leg_at = self._legs_at_locations()
-            from grainctl.trials.runner import leg_positions
-
-            legs = list(leg_positions(rig.settings).values())
-            self.ops.pixel_mask = fixed_leg_pixel_mask(calib, legs)
+            self.ops.pixel_mask = legs_pixel_mask(rig.settings, calib)
 
     def _legs_at_locations(self) -> dict[int, int]:
         from grainctl.trials.runner import TrialError, leg_positions
@@ -683,6 +687,13 @@ async def stdin_confirm_reset(index: int, entry: PlanEntry, plan: Plan | None = 
     return line.lower() not in ("q", "quit", "stop")
 
 
+def legs_pixel_mask(settings: Settings, calib: Calibration) -> np.ndarray:
+    """The quadruped: ``(H, W)`` bool, the depth pixels that may show its fixed legs."""
+    from grainctl.trials.runner import leg_positions
+
+    return fixed_leg_pixel_mask(calib, list(leg_positions(settings).values()))
+
+
 def sim_settings(settings: Settings, speedup: float | None = None) -> Settings:
     """The collection's settings for the simulated rig (others are returned as given):
     time runs ``speedup`` (default :data:`COLLECT_SIM_SPEEDUP`) times faster, and a legs'
@@ -811,11 +822,7 @@ async def collect(
                         progress.close()
         if export is not None:
             assert calib is not None
-            blank = None
-            if settings.rig.mode == "quadruped":
-                from grainctl.trials.runner import leg_positions
-
-                blank = fixed_leg_pixel_mask(calib, list(leg_positions(settings).values()))
+            blank = legs_pixel_mask(settings, calib) if settings.rig.mode == "quadruped" else None
             ids = sorted(completed_entries(store, plan).values())
             rep = export_release(
                 store,
