@@ -221,6 +221,7 @@ def build_plan(config: PlanConfig, perception: PerceptionConfig | None = None) -
         for _ in range(200_000):
             if len(placed) == config.obstacles:
                 break
+            # one region draws nothing, so that whole-grid plans keep their entries
             j = int(rng.integers(len(regions))) if len(regions) > 1 else 0
             u_lo, v_lo, u_hi, v_hi = regions[j]
             u = float(rng.uniform(u_lo, u_hi))
@@ -246,8 +247,11 @@ def build_plan(config: PlanConfig, perception: PerceptionConfig | None = None) -
     for index, group in enumerate(groups):
         if group == "same_location":
             obstacles = starts(None)
-            loc = allowed[int(rng.integers(len(allowed)))] if config.locations else None
-            actions = (config.fixed_location if loc is None else loc,) * config.steps
+            if config.locations:  # one of them, drawn per trial
+                loc = allowed[int(rng.integers(len(allowed)))]
+            else:
+                loc = config.fixed_location
+            actions = (loc,) * config.steps
         elif group == "same_start":
             obstacles = fixed
             loc = location_order[n_same_start % len(allowed)]
