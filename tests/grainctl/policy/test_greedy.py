@@ -175,3 +175,46 @@ def test_closed_loop_on_the_toy_world_reaches_the_targets(
             pos = toy(pos, d.action).after
         assert d.action is None, policy.name
         assert max(math.dist(pos[i], targets[i]) for i in pos) < 2.5, (policy.name, pos)
+
+
+def test_grain_plus_digs_on_for_an_obstacle_short_of_its_target(
+    fake: Callable[..., Any], grid: tuple[Candidate, ...]
+) -> None:
+    # every excavation moves the obstacle 0.05 cm: below the greedy stop's 0.1 cm
+    pred = fake(step_cm=0.05)
+    inp = _inp({0: (30.0, 20.0)}, {0: (30.0, 30.0)}, grid)
+    assert GreedyPolicy(pred).decide(inp).action is None
+    assert GrainPlusPolicy(pred, dig_on=False).decide(inp).action is None
+    d = GrainPlusPolicy(pred).decide(inp)
+    assert d.action is not None and d.action.at_cm == (30.0, 30.0)  # closest to the target
+    assert "dig on for obstacle 0" in d.reason
+    # a target uphill of the obstacle: digging cannot bring it there
+    up = GrainPlusPolicy(pred).decide(_inp({0: (30.0, 25.0)}, {0: (30.0, 15.0)}, grid))
+    assert up.action is None and up.reason.startswith("stop")
+
+
+class _Fixed:
+    """Predicts the given next centres, ``{id: (n_candidates, 2)}``, whatever it is asked."""
+
+    name = "fixed"
+
+    def __init__(self, preds: dict[int, list[tuple[float, float]]]) -> None:
+        self.preds = {i: np.asarray(p, dtype=np.float64) for i, p in preds.items()}
+
+    def predict(self, obs: object, positions: object, candidates: object) -> dict[int, Any]:
+        return self.preds
+
+
+@pytest.mark.parametrize(("placed_after", "digs_on"), [((31.5, 29.0), True), ((31.5, 30.0), False)])
+def test_grain_plus_digs_on_only_where_placed_obstacles_keep_their_place(
+    placed_after: tuple[float, float], digs_on: bool
+) -> None:
+    # obstacle 0 far above its target; obstacle 1 placed (0.5 cm off) below it, in its lane
+    cands = (Candidate(0, (30.0, 31.0)), Candidate(1, (40.0, 31.0)))
+    pos = {0: (30.0, 20.0), 1: (31.5, 28.0)}
+    tg = {0: (30.0, 30.0), 1: (31.5, 27.5)}
+    pred = _Fixed({0: [(30.0, 20.05), (30.0, 20.0)], 1: [placed_after, (31.5, 28.0)]})
+    d = GrainPlusPolicy(pred).decide(_inp(pos, tg, cands))
+    # 1.5 cm from its target stays inside keep_cm (2 cm) although it loses 1 cm; 2.5 does not
+    assert (d.action == cands[0]) is digs_on
+    assert d.reason.startswith("excavate at 0: dig on" if digs_on else "stop")
