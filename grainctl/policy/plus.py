@@ -71,10 +71,10 @@ class GrainPlusPolicy(GreedyPolicy):
             raise ValueError("keep_cm must be > 0 and at most success_radius_cm")
         if not penalty >= 0:
             raise ValueError("penalty must be >= 0")
-        self.success_radius_cm = float(success_radius_cm)
-        self.keep_cm = float(keep_cm)
         if not harm_cm >= 0:
             raise ValueError("harm_cm must be >= 0")
+        self.success_radius_cm = float(success_radius_cm)
+        self.keep_cm = float(keep_cm)
         self.penalty = float(penalty)
         self.dig_on = bool(dig_on)
         self.harm_cm = float(harm_cm)
@@ -129,7 +129,7 @@ class GrainPlusPolicy(GreedyPolicy):
             below = [a for a, c in enumerate(inp.candidates) if c.at_cm[1] > sv]
             if not below:
                 continue
-            a = min(below, key=lambda a: math.dist(inp.candidates[a].at_cm, (tu, tv)))
+            a = min(below, key=lambda j: math.dist(inp.candidates[j].at_cm, (tu, tv)))
             if harmless[a] and (best is None or d.scores[a] > best[0]):
                 best = (d.scores[a], a, ident)
         if best is None:

@@ -191,6 +191,8 @@ def test_grain_plus_digs_on_for_an_obstacle_short_of_its_target(
     # a target uphill of the obstacle: digging cannot bring it there
     up = GrainPlusPolicy(pred).decide(_inp({0: (30.0, 25.0)}, {0: (30.0, 15.0)}, grid))
     assert up.action is None and up.reason.startswith("stop")
+    with pytest.raises(ValueError, match="harm_cm"):
+        GrainPlusPolicy(pred, harm_cm=-0.1)
 
 
 class _Fixed:
