@@ -177,9 +177,10 @@ def step_line(ev: dict[str, Any]) -> str:
     tid, idx = ev.get("trial_id"), ev.get("index")
     before = {o["id"]: (o["x_cm"], o["y_cm"]) for o in ev.get("obstacles_before") or ()}
     after = {o["id"]: (o["x_cm"], o["y_cm"]) for o in ev.get("obstacles_after") or ()}
+    why = [f"why: {ev['why']}"] if ev.get("why") else []
     if ev.get("action") is None:
         where = ", ".join(f"{i} at {_xy(p)}" for i, p in sorted(before.items())) or "none seen"
-        return f"trial {tid} final frame (step {idx}): obstacles {where} cm"
+        return " | ".join([f"trial {tid} final frame (step {idx}): obstacles {where} cm", *why])
     at = ev.get("action_pos_mm")
     head = f"trial {tid} step {idx}: action {ev['action']}" + (f" at {_xy(at)} mm" if at else "")
     moves = []
@@ -187,7 +188,7 @@ def step_line(ev: dict[str, Any]) -> str:
         a, b = before.get(i), after.get(i)
         moves.append(f"obstacle {i} {_xy(a) if a else '?'} -> {_xy(b) if b else 'not seen'} cm")
     pred = ", ".join(f"{p['id']} {_xy((p['x_cm'], p['y_cm']))}" for p in ev.get("predicted") or ())
-    return " | ".join([head, *moves] + ([f"predicted {pred} cm"] if pred else []))
+    return " | ".join([head, *moves] + ([f"predicted {pred} cm"] if pred else []) + why)
 
 
 def outcome_line(trial: dict[str, Any]) -> str:

@@ -405,6 +405,14 @@ def predicted_points(predictions: Any, action: int | None) -> list[dict[str, Any
     return out
 
 
+def decision_reason(predictions: Any) -> str | None:
+    """Why the policy chose a step's excavation, or stopped, from the step's recorded
+    ``predictions`` (the manipulation runner's ``{"decision": {"reason": ...}}``)."""
+    decision = predictions.get("decision") if isinstance(predictions, Mapping) else None
+    reason = decision.get("reason") if isinstance(decision, Mapping) else None
+    return reason if isinstance(reason, str) and reason else None
+
+
 def _step_targets(predictions: Any) -> list[dict[str, Any]] | None:
     """The current targets of a manipulation step, ``{track id: [x, y]}`` in its record."""
     doc = predictions.get("targets") if isinstance(predictions, Mapping) else None
@@ -457,6 +465,7 @@ def step_event(step: StepRecord) -> dict[str, Any]:
         "obstacles_after": [o.to_json() for o in step.obstacles_after],
         "predictions": step.predictions,
         "predicted": predicted_points(step.predictions, step.action_index),
+        "why": decision_reason(step.predictions),
         "started_at": step.started_at,
         "ended_at": step.ended_at,
     }
@@ -1268,6 +1277,7 @@ def _step_json(s: StepRecord) -> dict[str, Any]:
     d = s.to_json()
     d["action"] = d.pop("action_index")
     d["predicted"] = predicted_points(s.predictions, s.action_index)
+    d["why"] = decision_reason(s.predictions)
     return d
 
 

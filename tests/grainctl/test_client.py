@@ -116,3 +116,16 @@ def test_step_line_of_a_manipulation_step() -> None:
         "trial 7 step 3: action 4 at (297.00, 354.00) mm | obstacle 2 (30.00, 18.00) -> "
         "(30.50, 21.25) cm | predicted 2 (30.40, 21.00) cm"
     )
+    final = step_line(
+        {
+            "trial_id": 7,
+            "index": 4,
+            "action": None,
+            "obstacles_before": [{"id": 2, "x_cm": 30.5, "y_cm": 21.25}],
+            "why": "stop: no excavation is predicted to bring the obstacles closer",
+        }
+    )
+    assert final == (
+        "trial 7 final frame (step 4): obstacles 2 at (30.50, 21.25) cm | why: stop: no "
+        "excavation is predicted to bring the obstacles closer"
+    )

@@ -21,6 +21,7 @@ from grainctl.daemon import (
     InvalidRequest,
     NotFound,
     RigState,
+    decision_reason,
     predicted_points,
     render_depth_view,
 )
@@ -199,6 +200,14 @@ def test_predicted_points_of_the_runners_record() -> None:
         {"id": 2, "x_cm": 1.5, "y_cm": 2.5}
     ]
     assert predicted_points(None, 3) == [] and predicted_points({"stop": "reached"}, None) == []
+
+
+def test_the_policy_s_reason_of_a_recorded_step() -> None:
+    doc = {"decision": {"action": 7, "reason": "excavate at 7: dig on for obstacle 3"}}
+    assert decision_reason(doc) == "excavate at 7: dig on for obstacle 3"
+    assert decision_reason({"decision": {"reason": ""}}) is None
+    assert decision_reason({"predicted": {"2": [1.5, 2.5]}}) is None
+    assert decision_reason(None) is None
 
 
 async def test_concurrent_trial_list_requests_share_one_read(

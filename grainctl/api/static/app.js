@@ -338,7 +338,7 @@ function stepText(s) {
   if (s.predicted && s.predicted.length) {
     parts.push("; predicted " + s.predicted.map((p) => `${p.id} ${fmt(p)}`).join(", "));
   }
-  return parts.join(" ") + " cm";
+  return parts.join(" ") + " cm" + (s.why ? ` (${s.why})` : "");
 }
 
 function connectEvents() {
