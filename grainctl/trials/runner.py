@@ -591,18 +591,27 @@ class TrialRunner:
         run.ids = self._identify(view, placement, k)
         run.stage = [0] * k
         run.truth = view.truth
-        stop: Decision | None = None  # the policy's, when it ends the trial
+        stop: Decision | None = None  # why the trial ends: the policy's stop, or a rule's
         while True:
             positions = self._positions(run, view)
             targets = self._targets(run, positions)
             if self._success(run):
                 run.stop = "reached"
+                why = f"every obstacle is within {o.success_cm:g} cm of its target"
+                stop = Decision(None, (), None, f"stop: {why}")
                 break
             if len(run.history) >= req.max_steps:
                 run.stop = "step_cap"
+                cap = f"{req.max_steps} excavation{'s' if req.max_steps != 1 else ''}"
+                stop = Decision(None, (), None, f"stop: the trial's cap of {cap}")
                 break
             if self._still(run):
                 run.stop = "still"
+                why = (
+                    f"the obstacles moved at most {o.still_cm:g} cm in total over the last "
+                    f"{o.still_steps} excavations"
+                )
+                stop = Decision(None, (), None, f"stop: {why}")
                 break
             mark = dict(self.ops.phase_s)
             t = time.monotonic()
@@ -782,7 +791,7 @@ class TrialRunner:
             "targets": {str(k): list(v) for k, v in targets.items()},
             "stage": list(run.stage),
         }
-        if decision is not None:  # the one that chose ``cand``, or the policy's stop
+        if decision is not None:  # the one that chose ``cand``, or why the trial ends
             doc["decision"] = decision.to_json()
             doc["candidates"] = [[c.index, *c.at_cm] for c in self.candidates]
         if cand is not None:

@@ -167,6 +167,7 @@ async def test_a_trial_records_every_step_with_its_predictions(tmp_path: Path) -
         steps = store.steps(out.trial_id)
         assert len(steps) == out.steps + 1  # the excavations, then the final frame
         assert [s.action_index is None for s in steps] == [False] * out.steps + [True]
+        assert steps[-1].predictions["decision"]["reason"].startswith("stop: ")
         grid = ran.calib.grid_gantry_mm()
         for s in steps[:-1]:
             assert s.action_pos_mm == pytest.approx(tuple(grid[s.action_index]))
@@ -214,6 +215,11 @@ async def test_rule_ii_stops_when_nothing_moves(tmp_path: Path) -> None:
     out = ran.out
     assert out.status == "completed" and out.stop == "still" and out.steps == 3
     assert out.success is False
+    with TrialStore(ran.store_dir) as store:
+        final = store.steps(out.trial_id)[-1]
+    assert final.predictions["decision"]["reason"] == (
+        "stop: the obstacles moved at most 0.5 cm in total over the last 3 excavations"
+    )
 
 
 async def test_the_policy_sees_the_targets_of_placed_obstacles_too(tmp_path: Path) -> None:
@@ -237,8 +243,9 @@ async def test_the_policy_sees_the_targets_of_placed_obstacles_too(tmp_path: Pat
     placed = next(i for i, t in inp.targets.items() if t == on_target)
     assert math.dist(inp.positions[placed], on_target) < 2.5
     with TrialStore(ran.store_dir) as store:
-        (step, _final) = store.steps(ran.out.trial_id)
+        (step, final) = store.steps(ran.out.trial_id)
     assert sorted(map(tuple, step.predictions["targets"].values())) == [on_target, far]
+    assert final.predictions["decision"]["reason"] == "stop: the trial's cap of 1 excavation"
 
 
 class Stops:
