@@ -406,8 +406,9 @@ def predicted_points(predictions: Any, action: int | None) -> list[dict[str, Any
 
 
 def decision_reason(predictions: Any) -> str | None:
-    """Why the policy chose a step's excavation, or stopped, from the step's recorded
-    ``predictions`` (the manipulation runner's ``{"decision": {"reason": ...}}``)."""
+    """Why a step's excavation was chosen, or why the trial ended there (the policy's
+    stop or one of the runner's rules), from the step's recorded ``predictions`` (the
+    manipulation runner's ``{"decision": {"reason": ...}}``)."""
     decision = predictions.get("decision") if isinstance(predictions, Mapping) else None
     reason = decision.get("reason") if isinstance(decision, Mapping) else None
     return reason if isinstance(reason, str) and reason else None
