@@ -595,22 +595,9 @@ class TrialRunner:
         while True:
             positions = self._positions(run, view)
             targets = self._targets(run, positions)
-            if self._success(run):
-                run.stop = "reached"
-                why = f"every obstacle is within {o.success_cm:g} cm of its target"
-                stop = Decision(None, (), None, f"stop: {why}")
-                break
-            if len(run.history) >= req.max_steps:
-                run.stop = "step_cap"
-                cap = f"{req.max_steps} excavation{'s' if req.max_steps != 1 else ''}"
-                stop = Decision(None, (), None, f"stop: the trial's cap of {cap}")
-                break
-            if self._still(run):
-                run.stop = "still"
-                why = (
-                    f"the obstacles moved at most {o.still_cm:g} cm in total over the last "
-                    f"{o.still_steps} excavations"
-                )
+            ended = self._rule_stop(run, req.max_steps)
+            if ended is not None:
+                run.stop, why = ended
                 stop = Decision(None, (), None, f"stop: {why}")
                 break
             mark = dict(self.ops.phase_s)
@@ -738,6 +725,22 @@ class TrialRunner:
                 )
             out[ident] = ts[run.stage[i]]
         return out
+
+    def _rule_stop(self, run: _Run, max_steps: int) -> tuple[str, str] | None:
+        """``(stop, why)`` when one of the runner's own rules ends the trial now."""
+        o = self.options
+        if self._success(run):
+            return "reached", f"every obstacle is within {o.success_cm:g} cm of its target"
+        if len(run.history) >= max_steps:
+            return "step_cap", (
+                f"the trial's cap of {max_steps} excavation{'s' if max_steps != 1 else ''}"
+            )
+        if self._still(run):
+            return "still", (
+                f"the obstacles moved at most {o.still_cm:g} cm in total over the last "
+                f"{o.still_steps} excavations"
+            )
+        return None
 
     def _still(self, run: _Run) -> bool:
         """Rule (ii): every obstacle moved at most ``still_cm`` in total over the last
