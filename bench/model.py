@@ -4,7 +4,10 @@
 
 - ``paper_decision_ms_p50`` / ``small_decision_ms_p50``: one batched decision of 60
   candidates (15 actions x 4 obstacles), model in bf16 (head in fp32), inference mode;
-- ``paper_gflop_per_decision``: counted matmul/conv/attention FLOPs of that batch;
+- ``paper_gflop_per_decision``: the matmul/conv/attention FLOPs that decision computes
+  (the patch embedding split into its observation and action parts, the last block for
+  the CLS token only: see ``ViTDynamics.decide``); ``paper_gflop_full_forward``: those
+  of one full forward per candidate;
 - ``matmul_peak_gflops``: the best bf16 matmul rate measured in this run, over square
   GEMMs and the decision's own GEMM shapes, with the same threads, each shape timed by
   its median with its runs interleaved with the decision's (so that both see the same
@@ -43,13 +46,29 @@ PAPER_CKPT = ROOT / "runs" / "grain-release-paper.pt"
 
 
 def vit_gflop(cfg: ViTConfig, batch: int) -> float:
-    """Multiply-adds x 2 of the patch embedding, blocks (incl. attention) and head."""
+    """Multiply-adds x 2 of one full forward per candidate: the patch embedding, every
+    block over every token (attention included) and the head."""
     t = 1 + cfg.n_patches
     c, m = cfg.width, cfg.mlp_dim
     patch = 2 * cfg.n_patches * cfg.in_channels * cfg.patch_size**2 * c
     block = 2 * t * c * 3 * c + 2 * 2 * t * t * c + 2 * t * c * c + 2 * 2 * t * c * m
     head = 2 * (c * cfg.head_hidden + cfg.head_hidden * 2)
     return batch * (patch + cfg.depth * block + head) / 1e9
+
+
+def vit_decision_gflop(cfg: ViTConfig, obstacles: int, actions: int) -> float:
+    """Multiply-adds x 2 of what ``ViTDynamics.decide`` computes for an image-action ViT:
+    the patch embedding's observation part per obstacle and action part per action, the
+    first blocks over every token, the last block's keys and values over every token and
+    the rest for the CLS token, and the head, per candidate."""
+    t, n, pp = 1 + cfg.n_patches, cfg.n_patches, cfg.patch_size**2
+    c, m = cfg.width, cfg.mlp_dim
+    patch = 2 * n * pp * c * ((cfg.in_channels - 1) * obstacles + actions)
+    block = 2 * t * c * 3 * c + 2 * 2 * t * t * c + 2 * t * c * c + 2 * 2 * t * c * m
+    last = 2 * t * c * 2 * c + 2 * c * c + 2 * 2 * t * c + 2 * c * c + 2 * 2 * c * m
+    head = 2 * (c * cfg.head_hidden + cfg.head_hidden * 2)
+    per_candidate = (cfg.depth - 1) * block + last + head
+    return (patch + obstacles * actions * per_candidate) / 1e9
 
 
 def _time(fn: Any, reps: int, warmup: int = 2) -> list[float]:
@@ -174,7 +193,7 @@ def run(quick: bool = False) -> dict[str, Any]:
     paper_cfg = paper.cfg
     assert isinstance(paper_cfg, ViTConfig)
     diff_paper = _bf16_diff(paper, inputs)
-    gflop = vit_gflop(paper_cfg, n_cand)
+    gflop = vit_decision_gflop(paper_cfg, inputs[0].shape[0], inputs[2].shape[0])
     t = 1 + paper_cfg.n_patches
     shapes = [
         (2048, 2048, 2048),
@@ -213,6 +232,7 @@ def run(quick: bool = False) -> dict[str, Any]:
             "paper_decision_ms_min": min(paper_ms),
             "small_decision_ms_p50": statistics.median(small_ms),
             "paper_gflop_per_decision": gflop,
+            "paper_gflop_full_forward": vit_gflop(paper_cfg, n_cand),
             "paper_decision_gflops": gflop / (p50 / 1000.0),
             "matmul_peak_gflops": peak,
             "decision_efficiency": gflop / (p50 / 1000.0) / peak,

@@ -4,9 +4,11 @@ On CPU the trunk runs in bfloat16 (AMX/AVX512-BF16 matmuls; autocast over float3
 weights would convert every weight on every call) and the small regression head in
 float32, under ``torch.inference_mode``; attention uses fused SDPA and the ViT's
 linear layers fuse bias, GELU and the residual add into oneDNN's GEMMs (weights in
-their plain layout: prepacking them was no faster here). Models that split an
-observation-only trunk from the action (the CNN with late action fusion) run the
-trunk once per obstacle. An ensemble runs each member this way and averages.
+their plain layout: prepacking them was no faster here). Each model's ``decide``
+computes what does not depend on the action once per obstacle (the first convolution's
+or the patch embedding's observation part; with the action as a vector, everything but
+the head), and the ViT's last block only for the CLS token. An ensemble runs each member
+this way and averages.
 :func:`prepare_for_inference` also keeps the activations' freed memory mapped
 (:func:`keep_freed_memory`).
 """
@@ -23,6 +25,7 @@ from torch import nn
 
 from grainctl.model.cnn import CNNDynamics
 from grainctl.model.ensemble import EnsembleDynamics
+from grainctl.model.vit import ViTDynamics
 from grainctl.representations import mask_obstacles, stack_uint8
 
 logger = logging.getLogger(__name__)
@@ -109,15 +112,8 @@ def decide(
     dtype = _dtype(model)
     o = _as_input(obs, dtype)  # (K, 6, H, W)
     a = _as_input(action_imgs, dtype)  # (A, H, W)
-    if isinstance(model, CNNDynamics):
-        return model.decide(o, pos_cm.float(), a, action_xy.float()).float()
-    k, n_act = o.shape[0], a.shape[0]
-    images = torch.cat(
-        [o.repeat_interleave(n_act, dim=0), a.repeat(k, 1, 1)[:, None]], dim=1
-    )  # (K * A, 7, H, W)
-    pos = pos_cm.float().repeat_interleave(n_act, dim=0)  # (K * A, 2)
-    axy = action_xy.float().repeat(k, 1)  # (K * A, 2)
-    return model(images, pos, axy).float().view(k, n_act, 2)
+    assert isinstance(model, CNNDynamics | ViTDynamics)
+    return model.decide(o, pos_cm.float(), a, action_xy.float()).float()
 
 
 def decision_inputs(

@@ -5,6 +5,10 @@ token, a learned 65x768 position embedding, 6 pre-norm blocks (6 heads, width 76
 MLP 3072 with GELU, dropout 0.1), and a regression head on the CLS token
 768 -> 3072 -> 2; about 46.3M parameters. ``paper-vector`` drops the action image
 (6 channels) and joins the action's ``(x, y)`` at the head instead.
+
+The last block computes only the CLS token's output, the one the head reads (its keys
+and values still come from every token): the same numbers as the full block, about a
+seventh of the trunk's work less.
 """
 
 from __future__ import annotations
@@ -49,6 +53,17 @@ def _linear_add(x: torch.Tensor, residual: torch.Tensor, layer: nn.Linear) -> to
     """``(N, in)``, ``(N, out)`` -> ``residual + layer(x)`` with the add fused."""
     assert _POINTWISE is not None
     return _POINTWISE.binary(x, residual, layer.weight, layer.bias, "add")
+
+
+def _gemm(
+    x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, fused: bool
+) -> torch.Tensor:
+    """``(N, in)`` @ ``weight (out, in)``ᵀ + ``bias`` -> ``(N, out)``, through oneDNN if fused."""
+    if fused:
+        assert _POINTWISE is not None
+        # oneDNN falls back to a reference kernel, ~100x slower, for a strided weight
+        return _POINTWISE(x.contiguous(), weight.contiguous(), bias, "none", [], "")
+    return F.linear(x, weight, bias)
 
 
 @dataclass(frozen=True)
@@ -124,6 +139,24 @@ class Attention(nn.Module):
         b, t, c = x.shape  # (B, T, C)
         return self.drop(self.proj(self.mix(x))).view(b, t, c)  # (B, T, C)
 
+    def mix_cls(self, x: torch.Tensor) -> torch.Tensor:
+        """``(B, T, C)`` -> token 0's attention output before the projection, ``(B, C)``:
+        its query against every token's key and value."""
+        b, t, c = x.shape  # (B, T, C)
+        fused = _fusable(x, self)
+        w, bias = self.qkv.weight, self.qkv.bias  # (3C, C), (3C,): rows q, k, v
+        q = _gemm(x[:, 0], w[:c], bias[:c], fused)  # (B, C)
+        kv = _gemm(x.reshape(b * t, c), w[c:], bias[c:], fused)  # (B * T, 2C)
+        kv = kv.view(b, t, 2, self.heads, c // self.heads)
+        k, v = kv.permute(2, 0, 3, 1, 4).unbind(0)  # each (B, heads, T, C/heads)
+        y = F.scaled_dot_product_attention(
+            q.view(b, self.heads, 1, -1),
+            k,
+            v,
+            dropout_p=self.attn_dropout if self.training else 0.0,
+        )  # (B, heads, 1, C/heads)
+        return y.reshape(b, c)
+
 
 class Block(nn.Module):
     """Pre-norm transformer block: x + attn(ln(x)), then x + mlp(ln(x))."""
@@ -151,6 +184,15 @@ class Block(nn.Module):
         x2 = _linear_add(y, x.reshape(b * t, c), self.attn.proj)  # (B * T, C)
         u = _linear(self.ln2(x2), self.fc1, gelu=True)  # (B * T, mlp)
         return _linear_add(u, x2, self.fc2).view(b, t, c)  # (B, T, C)
+
+    def forward_cls(self, x: torch.Tensor) -> torch.Tensor:
+        """``(B, T, C)`` -> the block's output at token 0 only, ``(B, C)``."""
+        y = self.attn.mix_cls(self.ln1(x))  # (B, C)
+        if _fusable(x, self):
+            x0 = _linear_add(y, x[:, 0].contiguous(), self.attn.proj)  # (B, C)
+            return _linear_add(_linear(self.ln2(x0), self.fc1, gelu=True), x0, self.fc2)
+        x0 = x[:, 0] + self.attn.drop(self.attn.proj(y))  # (B, C)
+        return x0 + self.drop(self.fc2(self.act(self.fc1(self.ln2(x0)))))  # (B, C)
 
 
 class ViTDynamics(nn.Module):
@@ -185,33 +227,73 @@ class ViTDynamics(nn.Module):
         """``(B, C_in, H, W)`` -> CLS features ``(B, width)``."""
         x = images[:, : self.cfg.in_channels].to(self.patch.weight.dtype)  # (B, 7 or 6, H, W)
         if _fusable(x, self):
-            x = self._patchify_gemm(x)  # (B, N, C)
+            x = self._embed(x, self.patch.weight, self.patch.bias, fused=True)  # (B, N, C)
         else:
             x = self.patch(x)  # (B, C, H/P, W/P)
             x = x.flatten(2).transpose(1, 2)  # (B, N, C)
-        cls = self.cls.expand(x.shape[0], -1, -1)  # (B, 1, C)
-        x = torch.cat([cls, x], dim=1) + self.pos_embed  # (B, 1 + N, C)
-        x = self.drop(x)
-        for block in self.blocks:
-            x = block(x)  # (B, 1 + N, C)
-        return self.ln(x[:, 0])  # (B, C)
+        return self._trunk(x)
 
-    def _patchify_gemm(self, x: torch.Tensor) -> torch.Tensor:
-        """The stride-P patch convolution as one GEMM: ``(B, C_in, H, W)`` -> ``(B, N, C)``."""
+    def _trunk(self, patches: torch.Tensor) -> torch.Tensor:
+        """Patch embeddings ``(B, N, C)`` -> CLS features ``(B, C)``."""
+        cls = self.cls.expand(patches.shape[0], -1, -1)  # (B, 1, C)
+        x = self.drop(torch.cat([cls, patches], dim=1) + self.pos_embed)  # (B, 1 + N, C)
+        *first, last = self.blocks
+        for block in first:
+            x = block(x)  # (B, 1 + N, C)
+        assert isinstance(last, Block)
+        return self.ln(last.forward_cls(x))  # (B, C)
+
+    def _embed(
+        self, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, fused: bool
+    ) -> torch.Tensor:
+        """A stride-P patch convolution as one GEMM: ``(B, c, H, W)``, ``weight (C, c, P, P)``
+        -> ``(B, N, C)``."""
         b, c, h, w = x.shape
         p = self.cfg.patch_size
         patches = x.view(b, c, h // p, p, w // p, p).permute(0, 2, 4, 1, 3, 5)
-        patches = patches.reshape(b * (h // p) * (w // p), c * p * p)  # (B * N, C_in * P * P)
-        weight = self.patch.weight.view(self.cfg.width, c * p * p)  # (C, C_in * P * P)
-        assert _POINTWISE is not None
-        out = _POINTWISE(patches, weight, self.patch.bias, "none", [], "")  # (B * N, C)
+        patches = patches.reshape(b * (h // p) * (w // p), c * p * p)  # (B * N, c * P * P)
+        out = _gemm(patches, weight.reshape(self.cfg.width, c * p * p), bias, fused)  # (B * N, C)
         return out.view(b, (h // p) * (w // p), self.cfg.width)
 
-    def forward(
-        self, images: torch.Tensor, pos_cm: torch.Tensor, action_xy: torch.Tensor
+    def _head_out(
+        self, h: torch.Tensor, pos_cm: torch.Tensor, action_xy: torch.Tensor
     ) -> torch.Tensor:
-        h = self.features(images)  # (B, C)
+        """CLS features ``(B, C)`` -> next centre ``(B, 2)`` cm."""
         h = h.to(self.head.fc1.weight.dtype)  # the head may run in float32 under bf16
         extras = head_extras(self.cfg, pos_cm, action_xy, h.dtype)  # each (B, 2)
         out = self.head(torch.cat([h, *extras], dim=1) if extras else h)  # (B, 2)
         return to_position(self.cfg, out, pos_cm)  # (B, 2) cm
+
+    def forward(
+        self, images: torch.Tensor, pos_cm: torch.Tensor, action_xy: torch.Tensor
+    ) -> torch.Tensor:
+        return self._head_out(self.features(images), pos_cm, action_xy)  # (B, 2) cm
+
+    def decide(
+        self,
+        obs: torch.Tensor,
+        pos_cm: torch.Tensor,
+        action_imgs: torch.Tensor,
+        action_xy: torch.Tensor,
+    ) -> torch.Tensor:
+        """Every action for every obstacle: ``obs (K, 6, H, W)`` (Δx, x; others masked),
+        ``pos_cm (K, 2)``, ``action_imgs (A, H, W)``, ``action_xy (A, 2)`` -> ``(K, A, 2)`` cm.
+
+        The same numbers as one forward per candidate, without repeating what does not
+        depend on the action: the patch embedding is linear, so it is split into its
+        observation part (K times) and its action part (A times) and summed; with the
+        action as a vector the trunk runs K times and only the head per candidate.
+        """
+        k, a = obs.shape[0], action_imgs.shape[0]
+        pos = pos_cm.repeat_interleave(a, dim=0)  # (K * A, 2)
+        axy = action_xy.repeat(k, 1)  # (K * A, 2)
+        if self.cfg.action_input == "vector":
+            h = self.features(obs).repeat_interleave(a, dim=0)  # (K * A, C)
+            return self._head_out(h, pos, axy).view(k, a, 2)
+        w = self.patch.weight  # (C, 7, P, P)
+        obs, acts = obs.to(w.dtype), action_imgs[:, None].to(w.dtype)  # (K, 6 | A, 1, H, W)
+        fused = _fusable(obs, self)
+        e_obs = self._embed(obs, w[:, :6], self.patch.bias, fused)  # (K, N, C)
+        e_act = self._embed(acts, w[:, 6:], None, fused)  # (A, N, C)
+        patches = (e_obs[:, None] + e_act[None]).flatten(0, 1)  # (K * A, N, C)
+        return self._head_out(self._trunk(patches), pos, axy).view(k, a, 2)

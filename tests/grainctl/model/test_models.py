@@ -153,6 +153,44 @@ def test_bf16_inference_path_agrees_with_float32() -> None:
     assert (predict_batch(small, images, pos, axy) - ref).abs().max().item() < 0.1
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_the_vit_s_last_block_gives_the_cls_token_the_full_block_gives_it(
+    dtype: torch.dtype,
+) -> None:
+    torch.manual_seed(0)
+    cfg = dataclasses.replace(preset("paper"), depth=1, width=96, heads=2, mlp_dim=128)
+    block = build_model(cfg).blocks[0].eval()
+    for w in block.parameters():  # weights that change the token a lot
+        torch.nn.init.normal_(w, std=0.1)
+    block.to(dtype)
+    x = torch.randn(5, 65, 96).to(dtype)  # (B, T, C)
+    with torch.inference_mode():  # bf16: the oneDNN-fused path
+        full, cls = block(x)[:, 0], block.forward_cls(x)
+    assert cls.shape == (5, 96)
+    # bf16: roundings of 2^-8 relative, in a different order
+    tol = 1e-5 if dtype == torch.float32 else 3e-2
+    torch.testing.assert_close(cls.float(), full.float(), atol=tol, rtol=tol)
+    assert (cls - x[:, 0]).abs().mean() > 0.1  # the block changed the token
+
+
+def test_a_bf16_vit_decision_agrees_with_float32() -> None:
+    torch.manual_seed(0)
+    model = build_model(dataclasses.replace(preset("paper"), depth=2)).eval()
+    torch.nn.init.normal_(model.head.fc2.weight, std=0.002)
+    grid = ActionGrid()
+    obs = torch.randint(0, 255, (4, 6, 128, 128), dtype=torch.uint8)
+    acts, axy = torch.from_numpy(action_images(grid)), torch.from_numpy(grid.centers())
+    pos = torch.tensor([[20.0, 12.0], [24.0, 15.0], [18.0, 20.0], [30.0, 22.0]])
+    ref = decide(model, obs, pos, acts, axy)
+    low = decide(prepare_for_inference(model), obs, pos, acts, axy)
+    images = torch.cat([obs.repeat_interleave(15, 0), acts.repeat(4, 1, 1)[:, None]], dim=1)
+    low_forward = predict_batch(model, images, pos.repeat_interleave(15, 0), axy.repeat(4, 1))
+    assert ref.std(1).max() > 0.01  # the actions matter to this head
+    err = (low - ref).abs().max().item()
+    # the split patch embedding rounds no worse than one bf16 forward per candidate
+    assert err < 0.1 and err < 1.5 * (low_forward.view(4, 15, 2) - ref).abs().max().item()
+
+
 def test_repeated_decisions_reuse_their_memory() -> None:
     import resource
 
@@ -192,8 +230,19 @@ def test_decision_inputs_mask_the_other_obstacles() -> None:
         CNNConfig(pool=2, channels=(16, 32, 64), convs_per_stage=1, readout="roi"),
         preset("small-vector"),
         dataclasses.replace(preset("paper"), depth=1, width=96, heads=2, mlp_dim=128),
+        dataclasses.replace(preset("paper-vector"), depth=2, width=96, heads=2, mlp_dim=128),
+        dataclasses.replace(preset("paper-displacement"), depth=2, width=96, heads=2, mlp_dim=128),
     ],
-    ids=["small", "cnn-early", "cnn-late", "cnn-pool", "cnn-vector", "vit"],
+    ids=[
+        "small",
+        "cnn-early",
+        "cnn-late",
+        "cnn-pool",
+        "cnn-vector",
+        "vit",
+        "vit-vector",
+        "vit-displacement",
+    ],
 )
 def test_decide_equals_one_forward_per_candidate(cfg: CNNConfig | ViTConfig) -> None:
     torch.manual_seed(0)
