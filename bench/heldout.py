@@ -11,7 +11,9 @@ is evaluated on the test trials:
   no_motion_mae_cm``), ``median_motion_ratio`` (stays put plus the training trials'
   median displacement), Euclidean errors, the same ratio on the validation trials
   (``val_ratio``, what choices between variants are made on) and the best epochs
-  (1-based);
+  (1-based); ``top5_moves_share_of_no_motion`` and ``top5_moves_share_of_error``: the
+  share of the no-motion and the model's error on the 5 % of test pairs that moved
+  most, and ``ratio_without_top5_moves`` the ratio on the others;
 - ``mean``: the mean over split seeds of each of those;
 - for ensembles (``--ensemble N``, or an ensemble preset: N models per split,
   initialisation seeds 0..N-1, predictions averaged), ``member_ratio`` and
@@ -25,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import statistics
 import sys
 import tempfile
@@ -51,6 +54,8 @@ KEYS = (
     "val_no_motion_mae_cm",
     "val_ratio",
 )
+# From the test metrics: how much the 5 % of pairs that moved most weigh.
+TAIL = ("top5_moves_share_of_no_motion", "top5_moves_share_of_error", "ratio_without_top5_moves")
 
 
 def _log(text: str) -> None:
@@ -73,6 +78,7 @@ def _row(split_seed: int, result: dict[str, Any]) -> dict[str, Any]:
         "median_motion_ratio": test["median_motion_mae_cm"] / still,
         "euclid_cm": test["euclid_cm"],
         "no_motion_euclid_cm": test["no_motion_euclid_cm"],
+        **{k: test.get(k, math.nan) for k in TAIL},
         "val_mae_cm": val["mae_cm"],
         "val_no_motion_mae_cm": val["no_motion_mae_cm"],
         "val_ratio": val["mae_cm"] / val["no_motion_mae_cm"],
@@ -118,6 +124,7 @@ def run(
     lr: float | None = None,
     weight_decay: float | None = None,
     batch_size: int | None = None,
+    shift_px: int | None = None,
     init_from: str = "",
     out_dir: str = "",
 ) -> dict[str, Any]:
@@ -146,6 +153,7 @@ def run(
                 lr=lr,
                 weight_decay=weight_decay,
                 batch_size=batch_size,
+                shift_px=shift_px,
                 split_seed=s,
                 threads=threads,
                 time_limit_min=time_limit_min,
@@ -169,7 +177,7 @@ def run(
         if tmp is not None:
             tmp.cleanup()
     n_models = per_seed[0].get("ensemble", 1)
-    keys = KEYS + (("member_ratio", "member_val_ratio") if n_models > 1 else ())
+    keys = KEYS + TAIL + (("member_ratio", "member_val_ratio") if n_models > 1 else ())
     mean = {k: _mean(per_seed, k) for k in keys}
     return {
         "data": list(data),
@@ -219,6 +227,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=None)
     p.add_argument("--weight-decay", type=float, default=None)
     p.add_argument("--batch-size", type=int, default=None)
+    p.add_argument("--shift-px", type=int, default=None, help="augmentation (see train)")
     p.add_argument("--init-from", default="", help="start every model from this checkpoint")
     p.add_argument("--out-dir", default="", help="keep the checkpoints here")
     p.add_argument("--quick", action="store_true", help="2 epochs, first seed only")

@@ -72,6 +72,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
             cm_per_unit=args.cm_per_unit,
             labels=args.labels,
             ensemble=args.ensemble,
+            shift_px=args.shift_px,
         )
     except ValueError as err:
         raise GrainctlError(f"train: {err}") from None
@@ -173,6 +174,13 @@ def register(subparsers: Any) -> None:
         "--weight-decay", type=float, default=None, help="default: the preset's (paper: 1e-3)"
     )
     p.add_argument("--schedule", choices=("constant", "onecycle"), default=None)
+    p.add_argument(
+        "--shift-px",
+        type=int,
+        default=None,
+        help="augment: shift training samples across the slope by up to this many model "
+        "pixels (default: the preset's, 0)",
+    )
     p.add_argument("--seed", type=int, default=0, help="initialisation and shuffling seed")
     p.add_argument(
         "--ensemble",

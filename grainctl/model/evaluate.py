@@ -60,6 +60,28 @@ def _errors(pred: np.ndarray, truth: np.ndarray) -> dict[str, float]:
     }
 
 
+def largest_moves(pred: np.ndarray, pos: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    """How much of the error the pairs that moved most carry: over the 5 % of pairs
+    with the largest displacement (per-axis L1), their share of the no-motion
+    error (= of the displacement) and of the model's error, and the model's ratio to
+    no motion on the other pairs."""
+    moved = np.abs(truth - pos).sum(1)  # (N,) cm
+    err = np.abs(pred - truth).sum(1)  # (N,) cm
+    k = round(0.05 * len(moved))
+    if k == 0 or moved.sum() <= 0:
+        return {}
+    top = np.argsort(-moved, kind="stable")[:k]
+    rest = np.ones(len(moved), bool)
+    rest[top] = False
+    return {
+        "top5_moves_share_of_no_motion": float(moved[top].sum() / moved.sum()),
+        "top5_moves_share_of_error": float(err[top].sum() / err.sum()) if err.sum() else 0.0,
+        "ratio_without_top5_moves": float(err[rest].sum() / moved[rest].sum())
+        if moved[rest].sum()
+        else float("nan"),
+    }
+
+
 def metrics(
     pred: np.ndarray,
     dataset: DynamicsDataset,
@@ -76,6 +98,7 @@ def metrics(
     out["ratio_to_no_motion"] = (
         model["mae_cm"] / still["mae_cm"] if still["mae_cm"] > 0 else float("nan")
     )
+    out.update(largest_moves(pred, pos, truth))
     if median_displacement_cm is not None:
         shifted = _errors(pos + np.asarray(median_displacement_cm, np.float32), truth)
         out["median_motion_mae_cm"] = shifted["mae_cm"]

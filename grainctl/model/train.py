@@ -86,6 +86,10 @@ class TrainConfig:
     ensemble: int = 0
     # Also measure action_spread_cm on the validation and test trials at the end.
     action_spread: bool = True
+    # Augmentation: shift each training sample across the slope by a whole number of
+    # model pixels drawn from [-shift_px, shift_px], its images, action and positions
+    # together (the slope is the same across, so the displacement is unchanged); 0: off.
+    shift_px: int = 0
 
     def __post_init__(self) -> None:
         preset(self.preset)
@@ -119,6 +123,8 @@ class TrainConfig:
             raise ValueError(f"labels must be one of {LABEL_FRAMES}")
         if self.ensemble < 0:
             raise ValueError("ensemble must be >= 0")
+        if self.shift_px < 0:
+            raise ValueError("shift_px must be >= 0")
 
     @classmethod
     def for_preset(cls, name: str, **overrides: Any) -> TrainConfig:
@@ -225,6 +231,28 @@ class Progress:
             return
         self.stream.write(("\r" if self.tty else "") + text + "\n")
         self.stream.flush()
+
+
+def shift_across(
+    images: torch.Tensor,
+    pos: torch.Tensor,
+    axy: torch.Tensor,
+    target: torch.Tensor,
+    shifts_px: torch.Tensor,
+    px_per_cm: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Samples moved across the slope by ``shifts_px (B,)`` whole model pixels (+ is
+    +x): ``images (B, C, H, W)`` with their edge columns repeated into the gap, the
+    positions ``pos``, ``target (B, 2)`` cm by ``shift / px_per_cm`` and the action centres
+    ``axy (B, 2)`` px by ``shift``."""
+    b, c, h, w = images.shape
+    cols = (torch.arange(w)[None] - shifts_px[:, None]).clamp(0, w - 1)  # (B, W) source
+    images = images.gather(3, cols[:, None, None, :].expand(b, c, h, w))
+    dx = torch.zeros_like(pos)
+    dx[:, 0] = shifts_px.to(pos.dtype) / px_per_cm
+    ax = torch.zeros_like(axy)
+    ax[:, 0] = shifts_px.to(axy.dtype)
+    return images, pos + dx, axy + ax, target + dx
 
 
 def _lr_factor(schedule: str, step: int, total: int, warmup_frac: float) -> float:
@@ -379,6 +407,8 @@ def _train(
     else:
         sampler = RandomSampler(train_ds, generator=torch.Generator().manual_seed(cfg.seed))
     loader = DataLoader(train_ds, batch_size=cfg.batch_size, sampler=sampler, drop_last=False)
+    shift_gen = torch.Generator().manual_seed(cfg.seed + 1)
+    px_per_cm = preprocessing.label_to_view[0]  # model px per cm across the slope
     steps_per_epoch = len(loader)
     total_steps = steps_per_epoch * cfg.epochs
 
@@ -423,6 +453,11 @@ def _train(
             step = epoch * steps_per_epoch + i
             for group in optimizer.param_groups:
                 group["lr"] = cfg.lr * _lr_factor(cfg.schedule, step, total_steps, cfg.warmup_frac)
+            if cfg.shift_px:
+                shifts = torch.randint(
+                    -cfg.shift_px, cfg.shift_px + 1, (len(target),), generator=shift_gen
+                )
+                images, pos, axy, target = shift_across(images, pos, axy, target, shifts, px_per_cm)
             images = images.to(ctx.device, non_blocking=True).float().div_(255.0)  # (B, 7, H, W)
             pos, axy = pos.to(ctx.device), axy.to(ctx.device)  # (B, 2) each
             target = target.to(ctx.device)  # (B, 2)

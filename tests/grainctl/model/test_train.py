@@ -10,12 +10,13 @@ from pathlib import Path
 
 import cv2
 import pytest
+import torch
 
 from grainctl.data import load_dataset
 from grainctl.data.synthetic import synthetic_release
 from grainctl.model.checkpoint import load_checkpoint
 from grainctl.model.cli import main as model_cli
-from grainctl.model.train import TrainConfig, TrainError, last_path, train
+from grainctl.model.train import TrainConfig, TrainError, last_path, shift_across, train
 
 ROOT = Path(__file__).resolve().parents[3]
 
@@ -156,3 +157,48 @@ def test_fine_tuning_starts_from_a_checkpoint(
                 "small-vit", out=str(tmp_path / "x.pt"), init_from=str(src), **base
             )
         )
+
+
+def test_shifting_across_the_slope_moves_images_actions_and_positions_together() -> None:
+    images = torch.zeros((2, 7, 8, 10), dtype=torch.uint8)  # (B, C, H, W)
+    images[:, :, 3, 4] = 200  # a mark at column 4
+    images[:, :, 5, 0] = 90  # and one on the left edge
+    pos = torch.tensor([[10.0, 5.0], [12.0, 6.0]])
+    target = pos + torch.tensor([[0.5, 2.0], [0.0, 1.0]])
+    axy = torch.tensor([[64.0, 72.0], [80.0, 88.0]])
+    out, pos2, axy2, target2 = shift_across(images, pos, axy, target, torch.tensor([3, -2]), 2.0)
+    assert out[0, :, 3, 7].eq(200).all() and out[0, :, 3, 4].eq(0).all()
+    assert out[1, :, 3, 2].eq(200).all()
+    assert out[0, :, 5, :4].eq(90).all()  # the edge column repeated into the gap
+    torch.testing.assert_close(pos2, torch.tensor([[11.5, 5.0], [11.0, 6.0]]))
+    torch.testing.assert_close(axy2, torch.tensor([[67.0, 72.0], [78.0, 88.0]]))
+    torch.testing.assert_close(target2 - pos2, target - pos)  # the displacement is kept
+
+
+def test_training_with_shifts(synth: Path, tmp_path: Path) -> None:
+    base = dict(data=(str(synth),), progress=False, threads=1, epochs=2, ensemble=1)
+    result = train(TrainConfig.for_preset("small", out=str(tmp_path / "s.pt"), shift_px=4, **base))
+    assert load_checkpoint(tmp_path / "s.pt").train["shift_px"] == 4
+    assert result["epochs_run"] == 2
+    with pytest.raises(ValueError, match="shift_px"):
+        TrainConfig.for_preset("small", shift_px=-1)
+
+
+def test_the_largest_moves_share_of_the_error() -> None:
+    import numpy as np
+
+    from grainctl.model.evaluate import largest_moves
+
+    pos = np.zeros((40, 2))
+    truth = np.zeros((40, 2))
+    truth[:, 1] = 1.0  # every pair moves 1 cm downhill
+    truth[0, 1] = 9.0  # the top 5 %: 2 of 40 pairs
+    truth[1, 1] = 5.0
+    pred = truth.copy()
+    pred[:2] = 0.0  # a model that misses the two big moves entirely
+    pred[2:, 1] = 0.5  # and halves the others
+    out = largest_moves(pred, pos, truth)
+    assert out["top5_moves_share_of_no_motion"] == pytest.approx(14 / 52)
+    assert out["top5_moves_share_of_error"] == pytest.approx(14 / (14 + 19))
+    assert out["ratio_without_top5_moves"] == pytest.approx(0.5)
+    assert largest_moves(pos, pos, pos) == {}  # nothing moved
