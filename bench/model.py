@@ -13,6 +13,11 @@
   its median with its runs interleaved with the decision's (so that both see the same
   load on a shared machine);
 - ``decision_efficiency``: ``paper_gflop_per_decision / time / matmul_peak_gflops``;
+- ``plain_transformer_efficiency``: the same for PyTorch's own ``nn.TransformerEncoder``
+  at the paper's size (6 pre-norm blocks, width 768, 6 heads, MLP 3072, GELU as in the
+  paper's ViT, bf16 weights) over the decision's 60 x 65 tokens, timed in the same loop:
+  a reference for what this CPU and PyTorch reach on such a model;
+  ``plain_transformer_relu_efficiency`` with the layer's default activation, ReLU;
 - ``bf16_vs_fp32_max_diff_cm``: largest difference of a predicted centre, bf16 vs fp32,
   over the decision inputs, for both presets (a release frame when present; the
   trained ``models/grain-release-small.pt`` and ``runs/grain-release-paper.pt`` when
@@ -45,15 +50,19 @@ SMALL_CKPT = ROOT / "models" / "grain-release-small.pt"
 PAPER_CKPT = ROOT / "runs" / "grain-release-paper.pt"
 
 
+def vit_block_gflop(cfg: ViTConfig) -> float:
+    """Multiply-adds x 2 of one block over one candidate's tokens (attention included)."""
+    t, c, m = 1 + cfg.n_patches, cfg.width, cfg.mlp_dim
+    return (2 * t * c * 3 * c + 2 * 2 * t * t * c + 2 * t * c * c + 2 * 2 * t * c * m) / 1e9
+
+
 def vit_gflop(cfg: ViTConfig, batch: int) -> float:
     """Multiply-adds x 2 of one full forward per candidate: the patch embedding, every
     block over every token (attention included) and the head."""
-    t = 1 + cfg.n_patches
-    c, m = cfg.width, cfg.mlp_dim
+    c = cfg.width
     patch = 2 * cfg.n_patches * cfg.in_channels * cfg.patch_size**2 * c
-    block = 2 * t * c * 3 * c + 2 * 2 * t * t * c + 2 * t * c * c + 2 * 2 * t * c * m
     head = 2 * (c * cfg.head_hidden + cfg.head_hidden * 2)
-    return batch * (patch + cfg.depth * block + head) / 1e9
+    return batch * ((patch + head) / 1e9 + cfg.depth * vit_block_gflop(cfg))
 
 
 def vit_decision_gflop(cfg: ViTConfig, obstacles: int, actions: int) -> float:
@@ -64,11 +73,10 @@ def vit_decision_gflop(cfg: ViTConfig, obstacles: int, actions: int) -> float:
     t, n, pp = 1 + cfg.n_patches, cfg.n_patches, cfg.patch_size**2
     c, m = cfg.width, cfg.mlp_dim
     patch = 2 * n * pp * c * ((cfg.in_channels - 1) * obstacles + actions)
-    block = 2 * t * c * 3 * c + 2 * 2 * t * t * c + 2 * t * c * c + 2 * 2 * t * c * m
     last = 2 * t * c * 2 * c + 2 * c * c + 2 * 2 * t * c + 2 * c * c + 2 * 2 * c * m
     head = 2 * (c * cfg.head_hidden + cfg.head_hidden * 2)
-    per_candidate = (cfg.depth - 1) * block + last + head
-    return (patch + obstacles * actions * per_candidate) / 1e9
+    per_candidate = (cfg.depth - 1) * vit_block_gflop(cfg) + (last + head) / 1e9
+    return patch / 1e9 + obstacles * actions * per_candidate
 
 
 def _time(fn: Any, reps: int, warmup: int = 2) -> list[float]:
@@ -159,6 +167,14 @@ def _train_rate(name: str, batch: int, steps: int) -> float:
     return batch / (statistics.median(ms) / 1000.0)
 
 
+def _plain_transformer(cfg: ViTConfig, activation: str) -> nn.Module:
+    layer = nn.TransformerEncoderLayer(
+        cfg.width, cfg.heads, cfg.mlp_dim, activation=activation, batch_first=True, norm_first=True
+    )
+    encoder = nn.TransformerEncoder(layer, cfg.depth, enable_nested_tensor=False)
+    return encoder.eval().to(torch.bfloat16)
+
+
 def _paper_model() -> tuple[nn.Module, str]:
     """The release-trained paper model when present (``runs/grain-release-paper.pt``),
     else a random one whose head spreads its outputs so that bf16 differences show."""
@@ -205,22 +221,34 @@ def run(quick: bool = False) -> dict[str, Any]:
     # The decision and the GEMMs of the peak are timed interleaved, so that both see the
     # same machine; each is summarised by its median.
     gemms = _gemms(shapes)
+    plains = {a: _plain_transformer(paper_cfg, a) for a in ("gelu", "relu")}
+    tokens = torch.randn(n_cand, t, paper_cfg.width, dtype=torch.bfloat16)  # (B, T, C)
     paper_ms: list[float] = []
+    plain_ms: dict[str, list[float]] = {a: [] for a in plains}
     gemm_ms: list[list[float]] = [[] for _ in gemms]
     with torch.inference_mode():
         for _, f in gemms:
             f()
         for _ in range(2):
             decide(paper, *inputs)
+            for plain in plains.values():
+                plain(tokens)
         for _ in range(reps):
             paper_ms.extend(_time(lambda: decide(paper, *inputs), 1, warmup=0))
+            for a, plain in plains.items():
+                plain_ms[a].extend(_time(lambda plain=plain: plain(tokens), 1, warmup=0))
             for j, (_, f) in enumerate(gemms):
                 gemm_ms[j].extend(_time(f, 1, warmup=0))
     peak = max(
         g / (statistics.median(ms) / 1000.0) for (g, _), ms in zip(gemms, gemm_ms, strict=True)
     )
     p50 = statistics.median(paper_ms)
-    del gemms
+    # its blocks only: no patch embedding and no head
+    plain_gflop = n_cand * paper_cfg.depth * vit_block_gflop(paper_cfg)
+    plain_eff = {
+        a: plain_gflop / (statistics.median(ms) / 1000.0) / peak for a, ms in plain_ms.items()
+    }
+    del gemms, plains
 
     small = _small_model()
     diff_small = _bf16_diff(small, inputs)
@@ -236,6 +264,9 @@ def run(quick: bool = False) -> dict[str, Any]:
             "paper_decision_gflops": gflop / (p50 / 1000.0),
             "matmul_peak_gflops": peak,
             "decision_efficiency": gflop / (p50 / 1000.0) / peak,
+            "plain_transformer_ms_p50": statistics.median(plain_ms["gelu"]),
+            "plain_transformer_efficiency": plain_eff["gelu"],
+            "plain_transformer_relu_efficiency": plain_eff["relu"],
             "bf16_vs_fp32_max_diff_cm": max(diff_paper, diff_small),
             "bf16_vs_fp32_max_diff_cm_paper": diff_paper,
             "bf16_vs_fp32_max_diff_cm_small": diff_small,
