@@ -1,9 +1,10 @@
-"""The model benchmark's FLOP counts against PyTorch's own counter."""
+"""The model benchmark: its FLOP counts against PyTorch's own counter, and what it prints."""
 
 from __future__ import annotations
 
 import dataclasses
 
+import pytest
 import torch
 from torch.nn.attention import SDPBackend, sdpa_kernel
 from torch.utils.flop_counter import FlopCounterMode
@@ -42,3 +43,17 @@ def test_a_full_forward_computes_all_but_the_last_block_s_other_tokens() -> None
     # per candidate: the last block's query, attention, projection and MLP, for 64 tokens
     skipped = 4 * 64 * (2 * c * c + 2 * 2 * t * c + 2 * c * c + 2 * 2 * c * m) / 1e9
     assert abs(counted - (vit_gflop(_CFG, 4) - skipped)) < 1e-6 * counted
+
+
+@pytest.mark.slow
+def test_the_benchmark_prints_what_the_targets_are_judged_on() -> None:
+    from bench.model import run
+
+    out = run(quick=True)
+    for key in ("paper_decision_ms_p50", "small_decision_ms_p50", "matmul_peak_gflops"):
+        assert out[key] > 0, key
+    assert out["paper_gflop_per_decision"] < out["paper_gflop_full_forward"]
+    for key in ("decision_efficiency", "plain_transformer_efficiency"):
+        assert 0.0 < out[key] < 1.5, (key, out[key])  # above 1: a wrong count or peak
+    assert 0.0 <= out["bf16_vs_fp32_max_diff_cm"] < 1.0
+    assert out["train_samples_per_s"]["paper"] > 0 and out["train_samples_per_s"]["small"] > 0
