@@ -88,7 +88,7 @@ class TrainConfig:
     action_spread: bool = True
     # Augmentation: shift each training sample across the slope by a whole number of
     # model pixels drawn from [-shift_px, shift_px], its images, action and positions
-    # together (the slope is the same across, so the displacement is unchanged); 0: off.
+    # together, the displacement kept (as if the slope were the same across); 0: off.
     shift_px: int = 0
 
     def __post_init__(self) -> None:
