@@ -25,6 +25,7 @@ from grainctl.model.common import (
     check_common,
     head_extras,
     n_extra_inputs,
+    per_candidate,
     to_position,
 )
 
@@ -268,8 +269,7 @@ class CNNDynamics(nn.Module):
         times; with the action as a vector everything but the head runs K times.
         """
         k, a = obs.shape[0], action_imgs.shape[0]
-        pos = pos_cm.repeat_interleave(a, dim=0)  # (K * A, 2)
-        axy = action_xy.repeat(k, 1)  # (K * A, 2)
+        pos, axy = per_candidate(pos_cm, action_xy)  # (K * A, 2) each
         if self.cfg.action_input == "vector":
             feats = self._rest_features(self.trunk(obs, pos_cm), None, pos_cm, action_xy[:1])
             out = self._head(feats.repeat_interleave(a, dim=0), pos, axy)  # (K * A, 2)

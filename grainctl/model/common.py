@@ -72,6 +72,15 @@ def head_extras(
     return extras
 
 
+def per_candidate(
+    pos_cm: torch.Tensor, action_xy: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """A decision's ``pos_cm (K, 2)`` and ``action_xy (A, 2)`` -> both per candidate
+    ``(K * A, 2)``, obstacle-major (candidate ``k * A + a``)."""
+    k, a = pos_cm.shape[0], action_xy.shape[0]
+    return pos_cm.repeat_interleave(a, dim=0), action_xy.repeat(k, 1)
+
+
 def to_position(cfg: DynamicsConfig, out: torch.Tensor, pos_cm: torch.Tensor) -> torch.Tensor:
     """Head output ``(B, 2)`` -> next centre in cm ``(B, 2)`` (float32)."""
     pred = out.float() * cfg.out_scale_cm

@@ -24,6 +24,7 @@ from grainctl.model.common import (
     check_common,
     head_extras,
     n_extra_inputs,
+    per_candidate,
     to_position,
 )
 
@@ -43,10 +44,10 @@ def _fusable(x: torch.Tensor, module: nn.Module) -> bool:
 
 def _linear(x: torch.Tensor, layer: nn.Linear, gelu: bool = False) -> torch.Tensor:
     """``(N, in)`` -> ``(N, out)``: oneDNN linear, optionally with exact GELU fused."""
-    assert _POINTWISE is not None
     if gelu:
+        assert _POINTWISE is not None
         return _POINTWISE(x, layer.weight, layer.bias, "gelu", [], "none")
-    return _POINTWISE(x, layer.weight, layer.bias, "none", [], "")
+    return _gemm(x, layer.weight, layer.bias, fused=True)
 
 
 def _linear_add(x: torch.Tensor, residual: torch.Tensor, layer: nn.Linear) -> torch.Tensor:
@@ -285,8 +286,7 @@ class ViTDynamics(nn.Module):
         action as a vector the trunk runs K times and only the head per candidate.
         """
         k, a = obs.shape[0], action_imgs.shape[0]
-        pos = pos_cm.repeat_interleave(a, dim=0)  # (K * A, 2)
-        axy = action_xy.repeat(k, 1)  # (K * A, 2)
+        pos, axy = per_candidate(pos_cm, action_xy)  # (K * A, 2) each
         if self.cfg.action_input == "vector":
             h = self.features(obs).repeat_interleave(a, dim=0)  # (K * A, C)
             return self._head_out(h, pos, axy).view(k, a, 2)
