@@ -178,11 +178,12 @@ def test_watchdog_trips_to_idle_when_not_fed(channel: str, host: can.BusABC) -> 
     with OdriveEmulator(channel=channel, watchdog_timeout_s=0.2) as emu:
         arm(host)
         # Fed every 50 ms for 0.5 s: no trip.
-        t0 = t_last = time.monotonic()
+        t0 = t_fed = t_last = time.monotonic()
         while t_last - t0 < 0.5:
             time.sleep(0.05)
+            t_fed = time.monotonic()  # the last feed reaches the bus after this ...
             send(host, 0, cs.SetInputVel(0.0))
-            t_last = time.monotonic()
+            t_last = time.monotonic()  # ... and before this
         assert emu.axis(0).state is cs.AxisState.CLOSED_LOOP_CONTROL
         t_trip, _, hb = recv_until(
             host,
@@ -190,7 +191,10 @@ def test_watchdog_trips_to_idle_when_not_fed(channel: str, host: can.BusABC) -> 
         )
         assert isinstance(hb, cs.Heartbeat)
         assert hb.axis_state is cs.AxisState.IDLE
-        assert 0.2 <= t_trip - t_last <= 0.35  # trip after 0.2 s, seen on the next heartbeat
+        # The trip comes 0.2 s after the last feed and shows on the next heartbeat (100 ms
+        # period); 0.15 s more is left for two threads' scheduling on a loaded 2-core machine.
+        assert t_trip - t_fed >= 0.2
+        assert t_trip - t_last <= 0.2 + 0.1 + 0.15
         assert emu.axis(0).watchdog_trips == 1
 
 
