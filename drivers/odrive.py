@@ -3,7 +3,9 @@
 :class:`OdriveBus` owns one ``can.Bus`` and one ``can.Notifier`` (frames go to the
 asyncio loop) for every leg on that bus, e.g. a quadruped's two front legs. It
 arms each leg on open (clear errors, heartbeats seen, velocity control with the
-velocity ramp, closed loop) and hands out :class:`OdriveLeg` handles.
+velocity ramp, closed loop) and hands out :class:`OdriveLeg` handles. While a leg
+arms, an error is judged by the first heartbeat that must show it (one sent a heartbeat
+period after Clear_Errors, by the frame's bus time stamp), not by the arm timeout.
 
 The legs form one error group: the first fault on any node (stale heartbeat, an
 axis error, a drop out of closed loop, a failed send) is latched on the bus,
@@ -186,6 +188,18 @@ def _describe(error: cs.AxisError) -> str:
 # leaves ESTOP_REQUESTED until errors are cleared.
 _TOLERATED_DISARMED = cs.AxisError.WATCHDOG_TIMER_EXPIRED | cs.AxisError.ESTOP_REQUESTED
 
+_HeartbeatWatcher = tuple[
+    Callable[[cs.Heartbeat], bool], Callable[[cs.Heartbeat], bool] | None, asyncio.Future[bool]
+]
+
+
+def wire_time(msg: can.Message, now: float, wall_minus_mono: float) -> float:
+    """When ``msg`` was on the bus, on the monotonic clock (python-can stamps frames with
+    ``time.time()``: the kernel's receive time on SocketCAN, the send time on ``virtual``);
+    ``now`` when the stamp is missing or not in the last second."""
+    t = msg.timestamp - wall_minus_mono if msg.timestamp else now
+    return t if now - 1.0 <= t <= now else now
+
 
 class OdriveLeg:
     """One axis on an :class:`OdriveBus`; get it from :meth:`OdriveBus.leg`."""
@@ -198,6 +212,7 @@ class OdriveLeg:
         self._mode = _Mode.OPENING
         self._heartbeat: cs.Heartbeat | None = None
         self._last_heartbeat: float | None = None
+        self._heartbeat_sent = 0.0  # when the last heartbeat was on the wire (monotonic)
         self._pos: float | None = None
         self._vel = 0.0
         self._last_estimate: float | None = None
@@ -209,7 +224,9 @@ class OdriveLeg:
         self._hold_target: float | None = None
         self._motion: _Motion | None = None
         self._excavating = False
-        self._hb_watchers: list[tuple[Callable[[cs.Heartbeat], bool], asyncio.Future[None]]] = []
+        # (wanted, refused, future): the future gets True on a wanted heartbeat, False on a
+        # refused one (see _wait_heartbeat)
+        self._hb_watchers: list[_HeartbeatWatcher] = []
         self._est_watchers: list[asyncio.Future[None]] = []
         self._waiters: dict[cs.CmdId, list[asyncio.Future[cs.Message]]] = {}
 
@@ -384,38 +401,50 @@ class OdriveLeg:
             ),
             cfg.arm_timeout_s,
             refused,
+            # after a heartbeat without errors, any error is a new one
+            refused_by=lambda hb: bool(hb.axis_error),
         )
         self._mode = _Mode.ARMED
         log.info("%s armed at %.4f rev", self.name, self._pos or 0.0)
 
     async def _wait_cleared(self, within_s: float) -> None:
+        """Wait for a heartbeat without errors after Clear_Errors was just sent."""
+        # A heartbeat put on the wire before the board read the clear may still show the
+        # old error; one sent a heartbeat period after it shows an error that did not clear.
+        cleared_by = time.monotonic() + self._cfg.heartbeat_period_s
         await self._wait_heartbeat(
             lambda hb: hb.axis_error == cs.AxisError.NONE,
             within_s,
             lambda: LegAxisError(
                 self.name, int(self.axis_error), f"{_describe(self.axis_error)} did not clear"
             ),
+            refused_by=lambda hb: self._heartbeat_sent >= cleared_by,
         )
 
     async def _wait_heartbeat(
         self,
-        predicate: Callable[[cs.Heartbeat], bool],
+        wanted: Callable[[cs.Heartbeat], bool],
         within_s: float,
-        on_timeout: Callable[[], LegFault],
+        fault: Callable[[], LegFault],
+        refused_by: Callable[[cs.Heartbeat], bool] | None = None,
     ) -> None:
-        fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
-        entry = (predicate, fut)
+        """Wait for a heartbeat that is ``wanted``; latch and raise ``fault()`` when none
+        came within ``within_s`` or one that is not wanted is ``refused_by``."""
+        fut: asyncio.Future[bool] = asyncio.get_running_loop().create_future()
+        entry: _HeartbeatWatcher = (wanted, refused_by, fut)
         self._hb_watchers.append(entry)
         try:
             async with asyncio.timeout(within_s):
-                await fut
+                ok = await fut
         except TimeoutError:
-            fault = on_timeout()
-            self._owner._latch(fault)
-            raise fault from None
+            ok = False
         finally:
             with contextlib.suppress(ValueError):
                 self._hb_watchers.remove(entry)
+        if not ok:
+            f = fault()
+            self._owner._latch(f)
+            raise f
 
     async def _excavate(self, direction: int) -> Excavation:
         cfg = self._cfg
@@ -541,9 +570,9 @@ class OdriveLeg:
                     return
                 m.done.set_result(now)
 
-    def _on_message(self, message: cs.Message, now: float) -> None:
+    def _on_message(self, message: cs.Message, now: float, sent: float) -> None:
         if isinstance(message, cs.Heartbeat):
-            self._on_heartbeat(message, now)
+            self._on_heartbeat(message, now, sent)
             return
         if isinstance(message, cs.GetEncoderEstimates):
             self._pos = message.pos_rev
@@ -561,13 +590,18 @@ class OdriveLeg:
             if not fut.done():
                 fut.set_result(message)
 
-    def _on_heartbeat(self, hb: cs.Heartbeat, now: float) -> None:
+    def _on_heartbeat(self, hb: cs.Heartbeat, now: float, sent: float) -> None:
         self._heartbeat = hb
         self._last_heartbeat = now
+        self._heartbeat_sent = sent
         self._hb_stall_s = 0.0
-        for predicate, fut in list(self._hb_watchers):
-            if not fut.done() and predicate(hb):
-                fut.set_result(None)
+        for wanted, refused_by, fut in list(self._hb_watchers):
+            if fut.done():
+                continue
+            if wanted(hb):
+                fut.set_result(True)
+            elif refused_by is not None and refused_by(hb):
+                fut.set_result(False)
         if self._owner._fault is not None:
             return
         if self._mode is _Mode.ARMED:
@@ -620,9 +654,9 @@ class OdriveLeg:
         self._hold_target = None
         if self._motion is not None and not self._motion.done.done():
             self._motion.done.set_exception(fault)
-        for _, fut in self._hb_watchers:
-            if not fut.done():
-                fut.set_exception(fault)
+        for _, _, watcher in self._hb_watchers:
+            if not watcher.done():
+                watcher.set_exception(fault)
         for fut in self._est_watchers:
             if not fut.done():
                 fut.set_exception(fault)
@@ -889,7 +923,7 @@ class OdriveBus:
             self.bad_frames += 1
             log.warning("%s: dropped malformed frame 0x%03X: %s", leg.name, msg.arbitration_id, exc)
             return
-        leg._on_message(decoded.message, now)
+        leg._on_message(decoded.message, now, wire_time(msg, now, time.time() - now))
 
     def _on_receive_error(self, exc: Exception) -> None:
         self._latch(LegTransportLost(self.device, f"receive failed: {exc}"))

@@ -19,7 +19,8 @@ and integrates the commanded motion with time scaled by ``speedup``:
 Rotation is reported to ``world.turn_leg(node_id, delta_rev)``. Every received
 frame is logged with its ``time.monotonic()`` arrival time. Fault injection:
 :meth:`stop_heartbeats`, :meth:`stop_estimates`, :meth:`drop_closed_loop`,
-:meth:`set_axis_error`, :meth:`restore`. A failing host interface is
+:meth:`set_axis_error` (once, or a cause that Clear_Errors does not remove),
+:meth:`fail_closed_loop`, :meth:`restore`. A failing host interface is
 :class:`FaultyBus`, a wrapper around the driver's bus.
 """
 
@@ -38,6 +39,7 @@ from typing import Self
 
 import can
 
+from drivers.odrive import wire_time
 from drivers.sim.world import FlatWorld, World
 from firmware_protocol import cansimple as cs
 
@@ -111,6 +113,9 @@ class _Axis:
         self.watchdog_trips = 0
         self.heartbeats_on = True
         self.estimates_on = True
+        # injected causes: raised again by every Clear_Errors / by a closed-loop request
+        self.error_after_clear = cs.AxisError.NONE
+        self.error_on_closed_loop = cs.AxisError.NONE
 
     def disarm(self) -> None:
         self.state = cs.AxisState.IDLE
@@ -133,13 +138,6 @@ class _Axis:
             heartbeats_on=self.heartbeats_on,
             estimates_on=self.estimates_on,
         )
-
-
-def _arrival(msg: can.Message, now: float, wall_minus_mono: float) -> float:
-    """When ``msg`` reached the bus, on the monotonic clock (python-can stamps frames with
-    ``time.time()``); ``now`` when the stamp is missing or not in the last second."""
-    t = msg.timestamp - wall_minus_mono if msg.timestamp else now
-    return t if now - 1.0 <= t <= now else now
 
 
 class OdriveEmulator:
@@ -253,20 +251,34 @@ class OdriveEmulator:
         with self._lock:
             self._axes[node_id].disarm()
 
-    def set_axis_error(self, node_id: int, error: cs.AxisError | int) -> None:
-        """Raise axis error bits; the axis disarms as the firmware does."""
+    def set_axis_error(
+        self, node_id: int, error: cs.AxisError | int, *, persists: bool = False
+    ) -> None:
+        """Raise axis error bits; the axis disarms as the firmware does. With ``persists``
+        the cause stays (a broken phase): every Clear_Errors raises the bits again."""
         with self._lock:
             axis = self._axes[node_id]
             axis.axis_error = cs.AxisError(axis.axis_error | int(error))
             if error:
                 axis.disarm()
+            if persists:
+                axis.error_after_clear = cs.AxisError(axis.error_after_clear | int(error))
+
+    def fail_closed_loop(self, node_id: int, error: cs.AxisError | int) -> None:
+        """Every request for closed loop raises ``error`` and leaves the axis IDLE (as when
+        the motor check on entering closed loop fails)."""
+        with self._lock:
+            self._axes[node_id].error_on_closed_loop = cs.AxisError(int(error))
 
     def restore(self) -> None:
-        """Resume heartbeats and estimates; errors stay until Clear_Errors."""
+        """Resume heartbeats and estimates and remove the injected causes of errors;
+        errors already raised stay until Clear_Errors."""
         with self._lock:
             for axis in self._axes.values():
                 axis.heartbeats_on = True
                 axis.estimates_on = True
+                axis.error_after_clear = cs.AxisError.NONE
+                axis.error_on_closed_loop = cs.AxisError.NONE
 
     # --- the thread ---------------------------------------------------------------------
 
@@ -296,7 +308,7 @@ class OdriveEmulator:
                 # interrupt), even if this thread got to it late: a watchdog feed that
                 # arrived in time counts although the thread was not scheduled.
                 for m in msgs:
-                    t = _arrival(m, now, wall_minus_mono)
+                    t = wire_time(m, now, wall_minus_mono)
                     self._advance(t)
                     self._receive(m, t, out)
                 self._advance(now)
@@ -481,13 +493,15 @@ class OdriveEmulator:
                 a.pos = count / cs.ENCODER_CPR
                 a.input_pos = a.pos
             case cs.ClearErrors():
-                a.axis_error = cs.AxisError.NONE
+                a.axis_error = a.error_after_clear
                 a.motor_error = cs.MotorError.NONE
                 a.encoder_error = cs.EncoderError.NONE
                 a.sensorless_error = cs.SensorlessError.NONE
                 a.controller_error = cs.ControllerError.NONE
             case cs.Reboot():
                 fresh = _Axis(a.node_id, time.monotonic())
+                fresh.error_after_clear = a.error_after_clear  # a reboot mends no hardware
+                fresh.error_on_closed_loop = a.error_on_closed_loop
                 a.__dict__.update(fresh.__dict__)
             case cs.SetAxisNodeId(node_id=new_id):
                 if new_id != a.node_id and new_id not in self._axes:
@@ -503,6 +517,9 @@ class OdriveEmulator:
             a.disarm()
         elif state is cs.AxisState.CLOSED_LOOP_CONTROL:
             if a.axis_error or a.state is cs.AxisState.CLOSED_LOOP_CONTROL:
+                return
+            if a.error_on_closed_loop:
+                a.axis_error = a.error_on_closed_loop
                 return
             a.state = cs.AxisState.CLOSED_LOOP_CONTROL
             a.vel = 0.0

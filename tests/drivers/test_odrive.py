@@ -194,6 +194,56 @@ async def test_open_without_a_controller_is_silent() -> None:
     assert time.monotonic() - t0 < 0.6
 
 
+# An error the board raises again while the leg is armed is judged by the heartbeat that
+# shows it, not by the arm timeout (made long here to tell the two apart).
+SLOW_ARM_S = 5.0
+
+
+async def test_an_error_that_returns_after_clear_errors_fails_the_open_at_once(
+    make_rig: Callable[..., Rig],
+) -> None:
+    rig = make_rig(arm_timeout_s=SLOW_ARM_S)
+    rig.emu.set_axis_error(0, cs.AxisError.MOTOR_FAILED, persists=True)  # a broken phase
+    t0 = time.monotonic()
+    with pytest.raises(LegAxisError, match="MOTOR_FAILED did not clear") as info:
+        async with OdriveBus(rig.config):
+            pass
+    assert time.monotonic() - t0 < SLOW_ARM_S / 2
+    assert info.value.axis_error == cs.AxisError.MOTOR_FAILED
+    assert rig.emu.axis(0).state is IDLE
+
+
+async def test_an_error_on_entering_closed_loop_fails_the_arming_at_once(
+    make_rig: Callable[..., Rig],
+) -> None:
+    rig = make_rig(arm_timeout_s=SLOW_ARM_S)
+    async with OdriveBus(rig.config) as bus:
+        leg = bus.leg(0)
+        await leg.stop()
+        rig.emu.fail_closed_loop(0, cs.AxisError.MOTOR_FAILED)
+        t0 = time.monotonic()
+        with pytest.raises(LegAxisError, match="MOTOR_FAILED while entering closed loop"):
+            await leg.excavate()
+        assert time.monotonic() - t0 < SLOW_ARM_S / 2
+        rig.emu.restore()  # mended: a reset clears the error and the next excavation arms
+        await bus.reset()
+        await leg.excavate()
+        assert leg.armed
+
+
+async def test_reset_refuses_an_error_that_does_not_clear(make_rig: Callable[..., Rig]) -> None:
+    rig = make_rig(arm_timeout_s=SLOW_ARM_S)
+    async with OdriveBus(rig.config) as bus:
+        rig.emu.set_axis_error(0, cs.AxisError.ENCODER_FAILED, persists=True)
+        await until(lambda: bus.fault is not None, what="the fault latched")
+        with pytest.raises(LegAxisError, match="ENCODER_FAILED did not clear"):
+            await bus.reset()
+        assert isinstance(bus.fault, LegAxisError)  # latched again: no motion
+        with pytest.raises(LegAxisError):
+            await bus.leg(0).excavate()
+        assert rig.emu.axis(0).state is IDLE
+
+
 # --- excavation -----------------------------------------------------------------------
 
 
@@ -295,7 +345,8 @@ async def test_a_cancel_that_comes_with_the_reply_is_not_lost(
         await leg.stop()  # requests are refused while the leg moves
         task = asyncio.create_task(leg.request(cs.CmdId.GET_ENCODER_ESTIMATES))
         await asyncio.sleep(0)  # sent; the reply is awaited
-        leg._on_message(cs.GetEncoderEstimates(0.5, 0.0), time.monotonic())  # the reply
+        now = time.monotonic()
+        leg._on_message(cs.GetEncoderEstimates(0.5, 0.0), now, now)  # the reply
         task.cancel()  # and the cancel, in the same pass
         with pytest.raises(asyncio.CancelledError):
             await task

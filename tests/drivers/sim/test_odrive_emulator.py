@@ -218,6 +218,35 @@ def test_estop_latches_until_errors_are_cleared(channel: str, host: can.BusABC) 
         assert emu.axis(0).axis_error == cs.AxisError.NONE
 
 
+def test_injected_causes_outlast_clear_errors_until_restored(
+    channel: str, host: can.BusABC
+) -> None:
+    closed = cs.AxisState.CLOSED_LOOP_CONTROL
+    motor_failed = cs.AxisError.MOTOR_FAILED
+    with OdriveEmulator(channel=channel, node_ids=(0, 1), watchdog_timeout_s=0.0) as emu:
+        emu.set_axis_error(0, motor_failed, persists=True)
+        emu.fail_closed_loop(1, cs.AxisError.INVALID_STATE)
+        for node in (0, 1):
+            send(host, node, cs.ClearErrors())
+            arm(host, node)
+        time.sleep(0.05)
+        assert emu.axis(0).axis_error == motor_failed  # raised again by the clear
+        assert emu.axis(1).axis_error == cs.AxisError.INVALID_STATE  # by the request
+        assert emu.axis(0).state is emu.axis(1).state is cs.AxisState.IDLE
+        send(host, 0, cs.Reboot())
+        time.sleep(0.05)
+        send(host, 0, cs.ClearErrors())
+        time.sleep(0.05)
+        assert emu.axis(0).axis_error == motor_failed  # a reboot mends nothing
+        emu.restore()
+        assert emu.axis(0).axis_error == motor_failed  # raised errors stay until cleared
+        for node in (0, 1):
+            send(host, node, cs.ClearErrors())
+            arm(host, node)
+            recv_until(host, heartbeat_of(node, lambda hb: hb.axis_state is closed))
+            assert emu.axis(node).axis_error == cs.AxisError.NONE
+
+
 def test_fault_injection_and_restore(channel: str, host: can.BusABC) -> None:
     with OdriveEmulator(channel=channel, node_ids=(0, 1), watchdog_timeout_s=0.0) as emu:
         emu.stop_heartbeats(0)
