@@ -35,6 +35,10 @@ GANTRY_TRIAL = {"kind": "collect", "method": "vary_both", "max_steps": 40, "seed
 QUADRUPED_TRIAL = {"task": "quadruped", "method": "baseline", "max_steps": 40, "seed": 1}
 
 
+def _motor_fails(lab: Lab, node: int) -> None:
+    lab.odrive.set_axis_error(node, cs.AxisError.MOTOR_FAILED, persists=True)
+
+
 def _fail_sends(code: int) -> Callable[[Lab], None]:
     def inject(lab: Lab) -> None:
         legs = lab.daemon.rig.legs  # type: ignore[union-attr]
@@ -84,15 +88,16 @@ FAULTS = [
     Fault("leg-heartbeats-stop", lambda lab: lab.odrive.stop_heartbeats(0), "leg0", 0.3,
           restore=lambda lab: lab.odrive.restore()),
     Fault("leg-leaves-closed-loop", lambda lab: lab.odrive.drop_closed_loop(0), "leg0", 0.3),
-    Fault("leg-axis-error", lambda lab: lab.odrive.set_axis_error(0, cs.AxisError.MOTOR_FAILED),
-          "MOTOR_FAILED", 0.3),
+    # a motor failure persists (a one-shot error may be wiped by a Clear_Errors of the
+    # arming leg, as on the board); the restore mends it
+    Fault("leg-axis-error", lambda lab: _motor_fails(lab, 0), "MOTOR_FAILED", 0.3,
+          restore=lambda lab: lab.odrive.restore()),
     Fault("leg-send-enobufs", _fail_sends(errno.ENOBUFS), "leg", 0.3,
           restore=_restore_sends, legs_hear=False),
     Fault("leg-send-bus-off", _fail_sends(errno.ENETDOWN), "leg", 0.3,
           restore=_restore_sends, legs_hear=False),
-    Fault("quadruped-leg1-axis-error",
-          lambda lab: lab.odrive.set_axis_error(1, cs.AxisError.MOTOR_FAILED), "leg1", 0.3,
-          quadruped=True),
+    Fault("quadruped-leg1-axis-error", lambda lab: _motor_fails(lab, 1), "leg1", 0.3,
+          restore=lambda lab: lab.odrive.restore(), quadruped=True),
     Fault("quadruped-leg1-heartbeats-stop", lambda lab: lab.odrive.stop_heartbeats(1), "leg1",
           0.3, restore=lambda lab: lab.odrive.restore(), quadruped=True),
     # --- camera (RealSense software device) ----------------------------------------------
