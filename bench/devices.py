@@ -10,7 +10,13 @@ and e-stop latency to the wire.
 - ``estop_to_wire_ms_p99``: from the ``emergency_stop()`` call until the soft-reset
   byte has been read off the pty *and* the estop frame of every node has been read
   off the bus by the emulators, while a gantry move, status polling and an
-  excavation are in flight.
+  excavation are in flight;
+- ``arm_refused_ms_p50``/``_max``: a leg asked to excavate from IDLE whose board raises
+  an axis error on entering closed loop, from the call to the driver's ``LegAxisError``
+  (the arm timeout is ``legs.arm_timeout_s``, 1 s);
+- ``clear_refused_ms_p50``/``_max``: ``reset()`` of the legs while the board raises the
+  error again after every Clear_Errors, from the call to ``LegAxisError`` (the reset
+  waits at most a heartbeat timeout and a period, 0.4 s).
 """
 
 from __future__ import annotations
@@ -24,7 +30,7 @@ import sys
 import time
 from typing import Any
 
-from drivers.faults import DeviceFault
+from drivers.faults import DeviceFault, LegAxisError
 from firmware_protocol import cansimple as cs
 from grainctl.config import parse_settings
 from grainctl.rig import Rig
@@ -101,12 +107,38 @@ async def _estop_latencies(rig: Rig, n: int) -> list[float]:
     return latencies
 
 
+async def _arm_faults(rig: Rig, n: int) -> tuple[list[float], list[float]]:
+    """Milliseconds until an axis error raised while a leg arms, and one that comes back
+    after every Clear_Errors, are faults."""
+    assert rig.sim is not None and rig.sim.odrive is not None and rig.legs is not None
+    emu, legs, leg = rig.sim.odrive, rig.legs, rig.leg()
+    refused_ms, not_cleared_ms = [], []
+    for _ in range(n):
+        await leg.stop()
+        emu.fail_closed_loop(leg.node_id, cs.AxisError.MOTOR_FAILED)
+        t0 = time.monotonic()
+        with contextlib.suppress(LegAxisError):
+            await leg.excavate()
+        refused_ms.append((time.monotonic() - t0) * 1000.0)
+        emu.restore()
+        await legs.reset()
+        emu.set_axis_error(leg.node_id, cs.AxisError.MOTOR_FAILED, persists=True)
+        t0 = time.monotonic()
+        with contextlib.suppress(LegAxisError):
+            await legs.reset()
+        not_cleared_ms.append((time.monotonic() - t0) * 1000.0)
+        emu.restore()
+        await legs.reset()
+    return refused_ms, not_cleared_ms
+
+
 async def _run(quick: bool) -> dict[str, Any]:
     flat = {"world": "flat"}
     result: dict[str, Any] = {}
     async with Rig(parse_settings({"sim": {**flat, "speedup": 1.0}})) as rig:
         gantry_ms, can_ms = await _round_trips(rig, 20 if quick else 100)
         digs = [await rig.leg().excavate() for _ in range(1 if quick else 3)]
+        refused_ms, not_cleared_ms = await _arm_faults(rig, 3 if quick else 10)
     result["gantry_status_rtt_ms_p50"] = statistics.median(gantry_ms)
     result["gantry_status_rtt_ms_p99"] = _pct(gantry_ms, 99)
     result["can_rtt_ms_p50"] = statistics.median(can_ms)
@@ -114,6 +146,10 @@ async def _run(quick: bool) -> dict[str, Any]:
     result["excavation_period_s"] = statistics.median(d.period_s for d in digs)
     result["excavation_end_error_deg"] = max(abs(d.end_error_deg) for d in digs)
     result["excavations"] = len(digs)
+    result["arm_refused_ms_p50"] = statistics.median(refused_ms)
+    result["arm_refused_ms_max"] = max(refused_ms)
+    result["clear_refused_ms_p50"] = statistics.median(not_cleared_ms)
+    result["clear_refused_ms_max"] = max(not_cleared_ms)
     # Fast simulated motion so that re-homing between e-stops takes little time.
     async with Rig(parse_settings({"sim": {**flat, "speedup": 20.0}})) as rig:
         estop_ms = await _estop_latencies(rig, 10 if quick else 60)
