@@ -28,6 +28,7 @@ import random
 import statistics
 import sys
 import time
+from collections.abc import Awaitable
 from typing import Any
 
 from drivers.faults import DeviceFault, LegAxisError
@@ -107,6 +108,15 @@ async def _estop_latencies(rig: Rig, n: int) -> list[float]:
     return latencies
 
 
+async def _ms_until_axis_error(call: Awaitable[Any]) -> float:
+    t0 = time.monotonic()
+    try:
+        await call
+    except LegAxisError:
+        return (time.monotonic() - t0) * 1000.0
+    raise RuntimeError("the injected axis error was not reported")
+
+
 async def _arm_faults(rig: Rig, n: int) -> tuple[list[float], list[float]]:
     """Milliseconds until an axis error raised while a leg arms, and one that comes back
     after every Clear_Errors, are faults."""
@@ -116,17 +126,11 @@ async def _arm_faults(rig: Rig, n: int) -> tuple[list[float], list[float]]:
     for _ in range(n):
         await leg.stop()
         emu.fail_closed_loop(leg.node_id, cs.AxisError.MOTOR_FAILED)
-        t0 = time.monotonic()
-        with contextlib.suppress(LegAxisError):
-            await leg.excavate()
-        refused_ms.append((time.monotonic() - t0) * 1000.0)
+        refused_ms.append(await _ms_until_axis_error(leg.excavate()))
         emu.restore()
         await legs.reset()
         emu.set_axis_error(leg.node_id, cs.AxisError.MOTOR_FAILED, persists=True)
-        t0 = time.monotonic()
-        with contextlib.suppress(LegAxisError):
-            await legs.reset()
-        not_cleared_ms.append((time.monotonic() - t0) * 1000.0)
+        not_cleared_ms.append(await _ms_until_axis_error(legs.reset()))
         emu.restore()
         await legs.reset()
     return refused_ms, not_cleared_ms
