@@ -4,7 +4,8 @@
 (python-can's ``virtual`` interface by default) and one simulated axis per node
 id, each behaving as a single-axis board. Per axis it sends the heartbeat every
 100 ms and the encoder estimates every 10 ms (wall clock), answers RTR requests,
-and integrates the commanded motion with time scaled by ``speedup``:
+and integrates the commanded motion with time scaled by ``speedup`` (a late thread
+pauses the boards rather than jumping them ahead: see ``_max_step_s``):
 
 - velocity control follows ``input_vel`` through the velocity ramp (VEL_RAMP) or
   directly (PASSTHROUGH), limited by ``vel_limit``;
@@ -177,6 +178,12 @@ class OdriveEmulator:
         self.vel_ramp_rev_s2 = vel_ramp_rev_s2
         self.heartbeat_period_s = heartbeat_period_s
         self.encoder_period_s = encoder_period_s
+        # Simulated seconds one step may integrate. A thread that ran late would otherwise
+        # move an axis a whole stall ahead at once (a revolution in 30 ms at speed-up 100),
+        # past where the host, one estimate behind, hands over to the hold, and a leg turns
+        # past its end and back through the grains. The boards pause instead: at most 1.5
+        # estimate periods of motion between two estimates, and 0.1 s at any speed-up.
+        self._max_step_s = max(0.1, 1.5 * encoder_period_s * self.speedup)
         self.bus_voltage_v = bus_voltage_v
         now = time.monotonic()
         self._axes = {n: _Axis(n, now) for n in node_ids}
@@ -356,7 +363,7 @@ class OdriveEmulator:
         if dt_wall <= 0:
             return
         self._last_t = now
-        dt = dt_wall * self.speedup
+        dt = min(dt_wall * self.speedup, self._max_step_s)
         for a in self._axes.values():
             if (
                 self.watchdog_timeout_s > 0

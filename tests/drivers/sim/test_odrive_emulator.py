@@ -121,6 +121,37 @@ def test_bad_frames_are_counted_and_ignored(channel: str, host: can.BusABC) -> N
         assert emu.axis(0).input_vel_rev_s == 0.0
 
 
+class TurnsWorld(FlatWorld):
+    def __init__(self) -> None:
+        super().__init__()
+        self.turns: list[float] = []
+
+    def turn_leg(self, node_id: int, delta_rev: float) -> None:
+        super().turn_leg(node_id, delta_rev)
+        self.turns.append(delta_rev)
+
+
+def test_a_late_thread_pauses_the_axes_instead_of_jumping_them(
+    channel: str, host: can.BusABC
+) -> None:
+    world = TurnsWorld()
+    with OdriveEmulator(channel=channel, world=world, speedup=100.0, watchdog_timeout_s=0.0) as emu:
+        send(
+            host, 0, cs.SetControllerMode(cs.ControlMode.VELOCITY_CONTROL, cs.InputMode.PASSTHROUGH)
+        )
+        send(host, 0, cs.SetAxisState(cs.AxisState.CLOSED_LOOP_CONTROL))
+        send(host, 0, cs.SetInputVel(1.0))  # rev/s: 100 rev/s of wall time
+        recv_until(host, lambda n, m: isinstance(m, cs.GetEncoderEstimates) and m.vel_rev_s > 0)
+        with emu._lock:  # the emulator's thread cannot run for 60 ms: 6 rev of wall time
+            before = emu._axes[0].pos
+            time.sleep(0.06)
+        recv_until(host, lambda n, m: isinstance(m, cs.GetEncoderEstimates))
+        moved = emu.axis(0).pos_rev - before
+    # one step integrates at most 1.5 estimate periods: 1.5 rev at 1 rev/s and 100x
+    assert max(world.turns) <= 1.5 * 0.01 * 100.0 * 1.0 + 1e-9
+    assert 0 < moved < 6.0
+
+
 def test_velocity_ramp_and_world_rotation(channel: str, host: can.BusABC) -> None:
     world = FlatWorld()
     with OdriveEmulator(channel=channel, world=world, speedup=5.0, vel_ramp_rev_s2=10.0) as emu:
