@@ -181,11 +181,11 @@ class OdriveEmulator:
         # Simulated seconds one step may integrate. A thread that ran late would otherwise
         # move an axis a whole stall ahead at once (a revolution in 30 ms at speed-up 100),
         # past where the host, one estimate behind, hands over to the hold, and a leg turns
-        # past its end and back through the grains. The boards pause instead: at most two
-        # estimate periods of motion at once (at 100x, 0.66 rev, where the host saw the
-        # last 0.33: it overshoots by less than the half turn to the next dig), and 0.1 s
-        # at any speed-up.
-        self._max_step_s = max(0.1, 2.0 * encoder_period_s * self.speedup)
+        # past its end and back through the grains. The boards pause instead: at most
+        # 1.5 s (half a turn at the excavation's 0.33 rev/s) or two estimate periods,
+        # whichever is longer (at 100x, 0.66 rev where the host saw the last 0.33); either
+        # way a leg overshoots by less than the half turn to the next dig.
+        self._max_step_s = max(1.5, 2.0 * encoder_period_s * self.speedup)
         self.bus_voltage_v = bus_voltage_v
         now = time.monotonic()
         self._axes = {n: _Axis(n, now) for n in node_ids}
