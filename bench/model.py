@@ -1,29 +1,33 @@
-"""Dynamics-model benchmark on the CPU: one decision, its efficiency, bf16 accuracy, training.
+"""Dynamics-model benchmark on the CPU: one decision, its efficiency, accuracy, training.
 
 ``grainctl bench model --json`` (or ``python -m bench.model --json``) prints one object:
 
+- ``dtype``: the decisions' number format, as :func:`grainctl.model.precision.inference_path`
+  chooses it on this CPU (bf16 where native, else fp32); ``inference_reason`` why;
+  ``cpu``: the processor's model name and the flags that decide it;
 - ``paper_decision_ms_p50`` / ``small_decision_ms_p50``: one batched decision of 60
-  candidates (15 actions x 4 obstacles), model in bf16 (head in fp32), inference mode;
+  candidates (15 actions x 4 obstacles), model in ``dtype`` (head in fp32), inference mode;
 - ``paper_gflop_per_decision``: the matmul/conv/attention FLOPs that decision computes
   (the patch embedding split into its observation and action parts, the last block for
   the CLS token only: see ``ViTDynamics.decide``); ``paper_gflop_full_forward``: those
   of one full forward per candidate;
-- ``matmul_peak_gflops``: the best bf16 matmul rate measured in this run, over square
+- ``matmul_peak_gflops``: the best matmul rate in ``dtype`` measured in this run, over square
   GEMMs and the decision's own GEMM shapes, with the same threads, each shape timed by
   its median with its runs interleaved with the decision's (so that both see the same
   load on a shared machine);
 - ``decision_efficiency``: ``paper_gflop_per_decision / time / matmul_peak_gflops``;
 - ``plain_transformer_efficiency``: the same for PyTorch's own ``nn.TransformerEncoder``
   at the paper's size (6 pre-norm blocks, width 768, 6 heads, MLP 3072, GELU as in the
-  paper's ViT, bf16 weights) over the decision's 60 x 65 tokens, timed in the same loop:
+  paper's ViT, weights in ``dtype``) over the decision's 60 x 65 tokens, timed in the same loop:
   a reference for what this CPU and PyTorch reach on such a model;
   ``plain_transformer_relu_efficiency`` with the layer's default activation, ReLU;
-- ``bf16_vs_fp32_max_diff_cm``: largest difference of a predicted centre, bf16 vs fp32,
-  over the decision inputs, for both presets (a release frame when present; the
-  trained ``models/grain-release-small.pt`` and ``runs/grain-release-paper.pt`` when
-  present, else random weights);
+- ``fast_vs_fp32_max_diff_cm``: largest difference of a predicted centre, the decision
+  path (``dtype``) vs fp32, over the decision inputs, for both presets (a release frame
+  when present; the trained ``models/grain-release-small.pt`` and
+  ``runs/grain-release-paper.pt`` when present, else random weights); 0 where ``dtype`` is
+  fp32. ``bf16_vs_fp32_max_diff_cm`` is the same number under its former name;
 - ``train_samples_per_s_paper`` / ``train_samples_per_s_small``: training throughput
-  (bf16 autocast where supported, AdamW, L1).
+  (the training path of ``precision auto``: bf16 autocast where native, AdamW, L1).
 """
 
 from __future__ import annotations
@@ -41,7 +45,7 @@ from torch import nn
 from grainctl.data.release import read_rgb
 from grainctl.model import ViTConfig, build_model, preset
 from grainctl.model.inference import decide, decision_inputs, prepare_for_inference
-from grainctl.model.train import bf16_supported
+from grainctl.model.precision import InferencePath, inference_path
 from grainctl.representations import ActionGrid, Preprocessing, action_images, to_model_size
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -90,20 +94,21 @@ def _time(fn: Any, reps: int, warmup: int = 2) -> list[float]:
     return out
 
 
-def _gemms(shapes: list[tuple[int, int, int]]) -> list[tuple[float, Any]]:
-    """``(GFLOP, call)`` of one bf16 GEMM per ``(m, k, n)`` shape."""
+def _gemms(shapes: list[tuple[int, int, int]], dtype: torch.dtype) -> list[tuple[float, Any]]:
+    """``(GFLOP, call)`` of one GEMM in ``dtype`` per ``(m, k, n)`` shape."""
     out = []
     for m, k, n in shapes:
-        a = torch.randn(m, k, dtype=torch.bfloat16)
-        b = torch.randn(k, n, dtype=torch.bfloat16)
+        a = torch.randn(m, k, dtype=dtype)
+        b = torch.randn(k, n, dtype=dtype)
         out.append((2 * m * k * n / 1e9, lambda a=a, b=b: torch.mm(a, b)))
     return out
 
 
-def matmul_peak_gflops(shapes: list[tuple[int, int, int]], reps: int) -> float:
-    """Best bf16 GEMM rate over ``(m, k, n)`` shapes, each timed by its median."""
+def matmul_peak_gflops(shapes: list[tuple[int, int, int]], reps: int, dtype: torch.dtype) -> float:
+    """Best GEMM rate in ``dtype`` over ``(m, k, n)`` shapes, each timed by its median."""
     with torch.inference_mode():
-        return max(g / (statistics.median(_time(f, reps)) / 1000.0) for g, f in _gemms(shapes))
+        gemms = _gemms(shapes, dtype)
+        return max(g / (statistics.median(_time(f, reps)) / 1000.0) for g, f in gemms)
 
 
 Inputs = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]
@@ -131,10 +136,12 @@ def _decision() -> Inputs:
     return obs, pos.float(), acts, axy
 
 
-def _bf16_diff(model: nn.Module, inputs: Inputs) -> float:
+def _fast_diff(model: nn.Module, inputs: Inputs, dtype: torch.dtype) -> float:
+    """Largest difference of a predicted centre, ``dtype`` vs fp32 (cm); leaves the model
+    prepared in ``dtype``."""
     model.float().eval()
     ref = decide(model, *inputs)
-    prepare_for_inference(model, torch.bfloat16)
+    prepare_for_inference(model, dtype)
     low = decide(model, *inputs)
     return float((low - ref).abs().max())
 
@@ -147,13 +154,12 @@ def _batch(n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     return images, pos[k], axy[a]
 
 
-def _train_rate(name: str, batch: int, steps: int) -> float:
+def _train_rate(name: str, batch: int, steps: int, bf16: bool) -> float:
     torch.manual_seed(0)
     model = build_model(preset(name)).train()
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
     images, pos, axy = _batch(batch)
     target = pos + 1.0
-    bf16 = bf16_supported(torch.device("cpu"))
 
     def step() -> None:
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
@@ -167,17 +173,17 @@ def _train_rate(name: str, batch: int, steps: int) -> float:
     return batch / (statistics.median(ms) / 1000.0)
 
 
-def _plain_transformer(cfg: ViTConfig, activation: str) -> nn.Module:
+def _plain_transformer(cfg: ViTConfig, activation: str, dtype: torch.dtype) -> nn.Module:
     layer = nn.TransformerEncoderLayer(
         cfg.width, cfg.heads, cfg.mlp_dim, activation=activation, batch_first=True, norm_first=True
     )
     encoder = nn.TransformerEncoder(layer, cfg.depth, enable_nested_tensor=False)
-    return encoder.eval().to(torch.bfloat16)
+    return encoder.eval().to(dtype)
 
 
 def _paper_model() -> tuple[nn.Module, str]:
     """The release-trained paper model when present (``runs/grain-release-paper.pt``),
-    else a random one whose head spreads its outputs so that bf16 differences show."""
+    else a random one whose head spreads its outputs so that rounding differences show."""
     if PAPER_CKPT.is_file():
         from grainctl.model.checkpoint import load_model
 
@@ -199,16 +205,26 @@ def _small_model() -> nn.Module:
     return model
 
 
-def run(quick: bool = False) -> dict[str, Any]:
+def run(quick: bool = False, path: InferencePath | None = None) -> dict[str, Any]:
+    """The benchmark's object; ``path``: the decisions' number format (default: the one
+    :func:`inference_path` chooses here)."""
+    path = path or inference_path()
+    dtype = path.dtype
     reps = 3 if quick else 20
     inputs = _decision()
     n_cand = inputs[0].shape[0] * inputs[2].shape[0]
-    result: dict[str, Any] = {"threads": torch.get_num_threads(), "candidates": n_cand}
+    result: dict[str, Any] = {
+        "threads": torch.get_num_threads(),
+        "candidates": n_cand,
+        "dtype": path.name,
+        "inference_reason": path.reason,
+        "cpu": path.to_json().get("cpu"),
+    }
 
     paper, paper_weights = _paper_model()
     paper_cfg = paper.cfg
     assert isinstance(paper_cfg, ViTConfig)
-    diff_paper = _bf16_diff(paper, inputs)
+    diff_paper = _fast_diff(paper, inputs, dtype)
     gflop = vit_decision_gflop(paper_cfg, inputs[0].shape[0], inputs[2].shape[0])
     t = 1 + paper_cfg.n_patches
     shapes = [
@@ -220,9 +236,9 @@ def run(quick: bool = False) -> dict[str, Any]:
     ]
     # The decision and the GEMMs of the peak are timed interleaved, so that both see the
     # same machine; each is summarised by its median.
-    gemms = _gemms(shapes)
-    plains = {a: _plain_transformer(paper_cfg, a) for a in ("gelu", "relu")}
-    tokens = torch.randn(n_cand, t, paper_cfg.width, dtype=torch.bfloat16)  # (B, T, C)
+    gemms = _gemms(shapes, dtype)
+    plains = {a: _plain_transformer(paper_cfg, a, dtype) for a in ("gelu", "relu")}
+    tokens = torch.randn(n_cand, t, paper_cfg.width, dtype=dtype)  # (B, T, C)
     paper_ms: list[float] = []
     plain_ms: dict[str, list[float]] = {a: [] for a in plains}
     gemm_ms: list[list[float]] = [[] for _ in gemms]
@@ -251,7 +267,8 @@ def run(quick: bool = False) -> dict[str, Any]:
     del gemms, plains
 
     small = _small_model()
-    diff_small = _bf16_diff(small, inputs)
+    train_bf16 = inference_path("auto").name == "bf16"
+    diff_small = _fast_diff(small, inputs, dtype)
     small_ms = _time(lambda: decide(small, *inputs), reps * 3)
 
     result.update(
@@ -267,13 +284,15 @@ def run(quick: bool = False) -> dict[str, Any]:
             "plain_transformer_ms_p50": statistics.median(plain_ms["gelu"]),
             "plain_transformer_efficiency": plain_eff["gelu"],
             "plain_transformer_relu_efficiency": plain_eff["relu"],
+            "fast_vs_fp32_max_diff_cm": max(diff_paper, diff_small),
+            "fast_vs_fp32_max_diff_cm_paper": diff_paper,
+            "fast_vs_fp32_max_diff_cm_small": diff_small,
+            # the former name, kept for one release
             "bf16_vs_fp32_max_diff_cm": max(diff_paper, diff_small),
-            "bf16_vs_fp32_max_diff_cm_paper": diff_paper,
-            "bf16_vs_fp32_max_diff_cm_small": diff_small,
             "small_checkpoint": str(SMALL_CKPT) if SMALL_CKPT.is_file() else None,
             "paper_weights": paper_weights,
-            "train_samples_per_s_paper": _train_rate("paper", 8, 2 if quick else 4),
-            "train_samples_per_s_small": _train_rate("small", 32, 3 if quick else 8),
+            "train_samples_per_s_paper": _train_rate("paper", 8, 2 if quick else 4, train_bf16),
+            "train_samples_per_s_small": _train_rate("small", 32, 3 if quick else 8, train_bf16),
         }
     )
     result["train_samples_per_s"] = {

@@ -66,6 +66,9 @@ class RigSettings(BaseModel):
     # 2-core machine a decision took both cores and the API's tail latency grew with it
     # (`grainctl bench api`).
     model_threads: int = Field(default=1, ge=1, le=256)
+    # the model's number format: "auto" takes bf16 where the CPU multiplies it natively
+    # (AMX, AVX512-BF16, ARM BF16) and fp32 elsewhere; "bf16" or "fp32" forces one
+    model_dtype: Literal["auto", "bf16", "fp32"] = "auto"
 
 
 class ApiSettings(BaseModel):

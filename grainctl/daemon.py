@@ -120,12 +120,14 @@ class RigState(enum.StrEnum):
     ESTOPPED = "estopped"
 
 
-def _load_predictor(checkpoint: Path | str, calib: Calibration, threads: int) -> Any:
+def _load_predictor(
+    checkpoint: Path | str, calib: Calibration, threads: int, precision: str
+) -> Any:
     """The model predictor, imported and loaded off the event loop (importing torch
     there would stall the legs' watchdog feed)."""
     from grainctl.policy.predictor import ModelPredictor
 
-    return ModelPredictor(checkpoint, calib, threads=threads)
+    return ModelPredictor(checkpoint, calib, threads=threads, precision=precision)
 
 
 class Conflict(GrainctlError):
@@ -523,6 +525,8 @@ class Daemon:
             vector_checkpoint if vector_checkpoint is not None else shipped["vector"]
         )
         self._predictors: dict[Path | str, Any] = {}  # by checkpoint, loaded on first use
+        # the model's number format (InferencePath.to_json()), once torch is imported
+        self.inference: dict[str, Any] | None = None
         self.preload_model = preload_model
         self._png: tuple[tuple[int, int], asyncio.Future[bytes]] | None = None
         # (limit, offset) -> (store version, the page's JSON)
@@ -541,7 +545,7 @@ class Daemon:
         (another process holds it, say) stops start-up."""
         self.store = await asyncio.to_thread(TrialStore, self.data_dir)
         if self.preload_model:
-            await asyncio.to_thread(_preload_model)
+            self.inference = await asyncio.to_thread(_preload_model, self.settings.rig.model_dtype)
         # The event loop shares the interpreter with the emulators' and workers' threads;
         # a thread that wants the GIL waits up to the switch interval for it, at every
         # wake-up of the loop. Shorter than the default 5 ms, so that the loop (the legs'
@@ -818,6 +822,8 @@ class Daemon:
             "predicted": list(self.predictions),
             "calibrated": self.calibration is not None,
             "calibration_source": self.calibration_source,
+            # the learned models' number format; null until torch is loaded
+            "inference": self.inference,
             "uptime_s": round(time.time() - self.started_at, 3),
         }
 
@@ -1017,12 +1023,17 @@ class Daemon:
             predictor = self._predictors.get(checkpoint)
             if predictor is None:
                 try:
-                    predictor = await asyncio.to_thread(
-                        _load_predictor, checkpoint, calib, self.settings.rig.model_threads
+                    loaded = await asyncio.to_thread(
+                        _load_predictor,
+                        checkpoint,
+                        calib,
+                        self.settings.rig.model_threads,
+                        self.settings.rig.model_dtype,
                     )
                 except GrainctlError as err:  # a missing or corrupt checkpoint
                     raise Conflict(f"cannot start a {method} trial: {err}") from None
-                self._predictors[checkpoint] = predictor
+                self._predictors[checkpoint] = predictor = loaded
+                self.inference = loaded.inference.to_json()
         try:
             return make_policy(method, predictor)
         except ValueError as err:
@@ -1206,11 +1217,17 @@ class Daemon:
             task.add_done_callback(self._background.discard)
 
 
-def _preload_model() -> None:
+def _preload_model(precision: str) -> dict[str, Any] | None:
+    """Import the learned policies' code (torch) and decide their number format."""
     try:
         import grainctl.policy.predictor  # noqa: F401
+        from grainctl.model.precision import inference_path
     except ImportError as err:
         logger.warning("learned policies unavailable: %s", err)
+        return None
+    path = inference_path(precision)
+    logger.info("model: %s (%s)", path.name, path.reason)
+    return path.to_json()
 
 
 class _NoPolicy:

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from grainctl.errors import GrainctlError
+from grainctl.model.precision import PRECISIONS
 
 logger = logging.getLogger(__name__)
 
@@ -28,6 +29,7 @@ def _cmd_model_info(args: argparse.Namespace) -> int:
         train_defaults,
         with_formulation,
     )
+    from grainctl.model.precision import inference_path
 
     cfg = with_formulation(preset(args.preset), args.target, args.action_input)
     model = build_model(cfg)
@@ -39,6 +41,8 @@ def _cmd_model_info(args: argparse.Namespace) -> int:
         # How many of these `grainctl train` averages by default, and their parameters.
         "ensemble": n,
         "ensemble_parameters": n * count_parameters(model),
+        # the number format decisions take on this machine, and why
+        "inference": inference_path(args.precision).to_json(),
     }
     print(json.dumps(info, indent=None if args.json else 2, sort_keys=True))
     return 0
@@ -87,6 +91,7 @@ def _cmd_eval_model(args: argparse.Namespace) -> int:
     from grainctl.data import load_dataset
     from grainctl.model.checkpoint import load_model
     from grainctl.model.evaluate import evaluate, plot_predictions
+    from grainctl.model.precision import inference_path
 
     model, ckpt = load_model(args.checkpoint)
     pre = ckpt.preprocessing
@@ -101,13 +106,16 @@ def _cmd_eval_model(args: argparse.Namespace) -> int:
         if len(ds) == 0:
             raise GrainctlError(f"{args.data}: none of the checkpoint's {args.split} trials")
     median = ckpt.metrics.get("train_median_displacement_cm")
+    path = inference_path(args.precision)
     result: dict[str, Any] = evaluate(
         model,
         ds,
         tuple(median) if median else None,
         batch_size=args.batch_size,
+        bf16=path.name == "bf16",
         spread=not args.no_action_spread,
     )
+    result["inference"] = path.to_json()
     result["checkpoint"] = str(args.checkpoint)
     cfg = ckpt.config
     result["model"] = {
@@ -155,6 +163,12 @@ def register(subparsers: Any) -> None:
     """Add ``model-info``, ``train`` and ``eval-model`` to a ``grainctl`` subparsers object."""
     p = subparsers.add_parser("model-info", help="describe a model preset (parameters, config)")
     _add_formulation(p)
+    p.add_argument(
+        "--precision",
+        choices=PRECISIONS,
+        default="auto",
+        help="the number format to report the path of (as rig.model_dtype)",
+    )
     p.add_argument("--json", action="store_true", help="compact single-line JSON")
     p.set_defaults(func=_cmd_model_info)
 
@@ -193,7 +207,12 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--all-trials", action="store_true", help="train on every trial (no validation/test split)"
     )
-    p.add_argument("--precision", choices=("auto", "bf16", "fp32"), default="auto")
+    p.add_argument(
+        "--precision",
+        choices=PRECISIONS,
+        default="auto",
+        help="auto: bf16 autocast where the processor has it natively, else fp32",
+    )
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
     p.add_argument(
@@ -233,6 +252,13 @@ def register(subparsers: Any) -> None:
         help="only the checkpoint's trials of this split (default: every pair)",
     )
     p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument(
+        "--precision",
+        choices=PRECISIONS,
+        default="fp32",
+        help="number format of the evaluation (default fp32, the reference; auto: bf16 "
+        "where the processor has it natively, as decisions run)",
+    )
     p.add_argument("--plot", type=Path, default=None, help="write predictions vs truth (PNG)")
     p.add_argument(
         "--no-action-spread",

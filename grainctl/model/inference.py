@@ -1,10 +1,12 @@
 """Fast batched inference: a whole decision (every action for every obstacle) at once.
 
-On CPU the trunk runs in bfloat16 (AMX/AVX512-BF16 matmuls; autocast over float32
-weights would convert every weight on every call) and the small regression head in
-float32, under ``torch.inference_mode``; attention uses fused SDPA and the ViT's
-linear layers fuse bias, GELU and the residual add into oneDNN's GEMMs (weights in
-their plain layout: prepacking them was no faster here). Each model's ``decide``
+The trunk runs in the format :func:`grainctl.model.precision.inference_path` chose:
+bfloat16 where the processor multiplies it natively (AMX/AVX512-BF16; weights converted
+once, since autocast over float32 weights would convert every weight on every call),
+float32 elsewhere; the small regression head always in float32, under
+``torch.inference_mode``. Attention uses fused SDPA; in bf16 the ViT's linear layers fuse
+bias, GELU and the residual add into oneDNN's GEMMs (weights in their plain layout:
+prepacking them was no faster here). Each model's ``decide``
 computes what does not depend on the action once per obstacle (the first convolution's
 or the patch embedding's observation part; with the action as a vector, everything but
 the head), and the ViT's last block only for the CLS token. An ensemble runs each member
@@ -25,6 +27,7 @@ from torch import nn
 
 from grainctl.model.cnn import CNNDynamics
 from grainctl.model.ensemble import EnsembleDynamics
+from grainctl.model.precision import inference_path
 from grainctl.model.vit import ViTDynamics
 from grainctl.representations import mask_obstacles, stack_uint8
 
@@ -59,9 +62,12 @@ def keep_freed_memory() -> bool:
     return _kept
 
 
-def prepare_for_inference(model: nn.Module, dtype: torch.dtype = torch.bfloat16) -> nn.Module:
-    """Eval mode, trunk in ``dtype``, regression head in float32 (in place; returns it);
-    the process's allocator keeps freed memory (:func:`keep_freed_memory`)."""
+def prepare_for_inference(model: nn.Module, dtype: torch.dtype | None = None) -> nn.Module:
+    """Eval mode, trunk in ``dtype`` (None: the one :func:`inference_path` chooses for the
+    CPU), regression head in float32 (in place; returns it); the process's allocator
+    keeps freed memory (:func:`keep_freed_memory`)."""
+    if dtype is None:
+        dtype = inference_path().dtype
     keep_freed_memory()
     if isinstance(model, EnsembleDynamics):
         for member in model.members:

@@ -1,6 +1,7 @@
 """Training: L1 on the next centre in cm, AdamW, validation every epoch, best and last
-checkpoints, resume, seeded; CUDA when present, bf16 autocast where supported, and
-DDP when started by ``torchrun`` (``WORLD_SIZE`` > 1) without code changes."""
+checkpoints, resume, seeded; CUDA when present, bf16 autocast where it is native
+(:func:`grainctl.model.precision.inference_path`), and DDP when started by ``torchrun``
+(``WORLD_SIZE`` > 1) without code changes."""
 
 from __future__ import annotations
 
@@ -39,6 +40,7 @@ from grainctl.model import (
 )
 from grainctl.model.checkpoint import Checkpoint, CheckpointError, load_checkpoint, save_checkpoint
 from grainctl.model.evaluate import evaluate
+from grainctl.model.precision import PRECISIONS, inference_path
 from grainctl.representations import Preprocessing
 
 logger = logging.getLogger(__name__)
@@ -48,7 +50,6 @@ SCHEDULES = ("constant", "onecycle")
 # scaled against the depth view: the measured Preprocessing.label_to_view); "view":
 # positions are where the obstacle lies in the depth view (grainctl's own exports).
 LABEL_FRAMES = ("release", "view")
-PRECISIONS = ("auto", "bf16", "fp32")
 DEVICES = ("auto", "cpu", "cuda")
 
 
@@ -165,15 +166,6 @@ def with_labels(pre: Preprocessing, labels: str) -> Preprocessing:
     if labels == "view":
         return dataclasses.replace(pre, label_to_view=view_label_map(pre))
     return pre
-
-
-def bf16_supported(device: torch.device) -> bool:
-    if device.type == "cuda":
-        return bool(torch.cuda.is_bf16_supported())
-    try:
-        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
-    except (AttributeError, RuntimeError):
-        return False
 
 
 class _Dist:
@@ -397,7 +389,8 @@ def _train(
     else:
         _init_output_bias(model, train_ds)
     model.to(ctx.device)
-    bf16 = cfg.precision == "bf16" or (cfg.precision == "auto" and bf16_supported(ctx.device))
+    path = inference_path(cfg.precision, ctx.device)
+    bf16 = path.name == "bf16"
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
 
     if ctx.world > 1:
@@ -427,13 +420,13 @@ def _train(
     progress = Progress(cfg.progress and ctx.main)
     if ctx.main:
         logger.info(
-            "training %s (%s, %s, %d parameters) on %s%s, %d train / %d val / %d test samples",
+            "training %s (%s, %s, %d parameters) on %s, %s, %d train / %d val / %d test samples",
             cfg.preset,
             mcfg.target,
             mcfg.action_input,
             count_parameters(model),
             ctx.device,
-            " bf16" if bf16 else "",
+            "bf16 autocast" if bf16 else "fp32",
             len(train_ds),
             len(val_ds),
             len(test_ds),

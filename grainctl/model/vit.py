@@ -27,18 +27,19 @@ from grainctl.model.common import (
     per_candidate,
     to_position,
 )
+from grainctl.model.precision import fused_bf16_linears
 
 _POINTWISE = getattr(torch.ops.mkldnn, "_linear_pointwise", None)
 
 
 def _fusable(x: torch.Tensor, module: nn.Module) -> bool:
-    """CPU bf16 inference: oneDNN linear with fused GELU / residual-add epilogues."""
+    """CPU bf16 inference where bf16 is native: oneDNN linear with fused GELU /
+    residual-add epilogues (in fp32 they were no faster than PyTorch's own linear)."""
     return (
         _POINTWISE is not None
         and not module.training
-        and x.device.type == "cpu"
-        and x.dtype == torch.bfloat16
         and not torch.is_grad_enabled()
+        and fused_bf16_linears(x)
     )
 
 

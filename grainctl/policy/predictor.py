@@ -24,7 +24,8 @@ obstacle for every candidate excavation, in slope cm, with one batched model cal
    pixel meets the plane ``label_height_cm`` above the slope
    (:meth:`Calibration.pixel_to_slope`).
 4. :func:`grainctl.model.inference.decide` once, the model prepared with
-   :func:`~grainctl.model.inference.prepare_for_inference` (bfloat16 trunk on CPU).
+   :func:`~grainctl.model.inference.prepare_for_inference` in the format
+   :func:`~grainctl.model.precision.inference_path` chose (bf16 only where native).
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ import torch
 
 from grainctl.model import inference
 from grainctl.model.checkpoint import Checkpoint, CheckpointError, load_model
+from grainctl.model.precision import InferencePath, inference_path
 from grainctl.perception import Calibration, Observation
 from grainctl.policy.base import XY, Candidate
 from grainctl.policy.errors import PolicyError
@@ -59,7 +61,8 @@ class ModelPredictor:
     ``checkpoint``: path of a grainctl dynamics checkpoint; ``calibration``: the camera's
     (it places the slope in the model image). Raises :class:`CheckpointError` for a
     missing or unusable checkpoint and :class:`PolicyError` when the calibration's
-    representations differ from those the model was trained on.
+    representations differ from those the model was trained on. ``precision``: ``auto``
+    (bf16 where native, else fp32), ``bf16`` or ``fp32`` (:func:`inference_path`).
     """
 
     def __init__(
@@ -69,7 +72,7 @@ class ModelPredictor:
         *,
         name: str | None = None,
         position_frame: str = "release",
-        dtype: torch.dtype = torch.bfloat16,
+        precision: str = "auto",
         grid_tolerance_px: float = 3.0,
         threads: int | None = None,
     ) -> None:
@@ -92,7 +95,8 @@ class ModelPredictor:
         self.action_input: str = ckpt.config.action_input
         self.position_frame = position_frame
         self._check_representations(ckpt, calibration)
-        self._model = inference.prepare_for_inference(model, dtype)
+        self.inference: InferencePath = inference_path(precision)
+        self._model = inference.prepare_for_inference(model, self.inference.dtype)
         pre = ckpt.preprocessing
         self._size = pre.image_size
         self._side = pre.action_side
@@ -109,12 +113,14 @@ class ModelPredictor:
         self.calls = 0  # model calls made (one per predict)
         self.last_timing_ms: dict[str, float] = {}
         logger.info(
-            "predictor %s: %s model from %s (%s actions, positions in the %s frame)",
+            "predictor %s: %s model from %s (%s actions, positions in the %s frame), %s (%s)",
             self.name,
             ckpt.config.arch,
             ckpt.path,
             self.action_input,
             position_frame,
+            self.inference.name,
+            self.inference.reason,
         )
 
     # --- construction ------------------------------------------------------------------

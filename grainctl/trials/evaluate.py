@@ -366,14 +366,14 @@ class EvaluateResult:
         return summarize(self.outcomes)
 
 
-def _predictor(path: Path, calib: Calibration, what: str) -> Any:
+def _predictor(path: Path, calib: Calibration, what: str, precision: str) -> Any:
     from grainctl.model.checkpoint import CheckpointError
     from grainctl.policy.predictor import ModelPredictor
 
     if not Path(path).is_file():
         raise _missing(path, what)
     try:
-        return ModelPredictor(path, calib, name=what)
+        return ModelPredictor(path, calib, name=what, precision=precision)
     except CheckpointError as err:
         raise EvaluateError(f"{what} checkpoint {path}: {err}") from None
 
@@ -397,8 +397,11 @@ def check_checkpoints(config: EvaluateConfig) -> None:
             raise _missing(path, what)
 
 
-def build_policies(config: EvaluateConfig, calib: Calibration) -> dict[str, Policy]:
-    """One policy per method; the learned ones share a predictor per checkpoint."""
+def build_policies(
+    config: EvaluateConfig, calib: Calibration, precision: str = "auto"
+) -> dict[str, Policy]:
+    """One policy per method; the learned ones share a predictor per checkpoint, its
+    model in ``precision`` (:func:`grainctl.model.precision.inference_path`)."""
     from grainctl.policy import make_policy
 
     preds: dict[str, Any] = {}
@@ -410,7 +413,7 @@ def build_policies(config: EvaluateConfig, calib: Calibration) -> dict[str, Poli
         key = "vector" if m == "vector" else "image"
         if key not in preds:
             path = config.vector_checkpoint if key == "vector" else config.checkpoint
-            preds[key] = _predictor(path, calib, key)
+            preds[key] = _predictor(path, calib, key, precision)
         try:
             out[m] = make_policy(m, preds[key])
         except ValueError as err:
@@ -457,7 +460,9 @@ async def evaluate(
                 faults = FaultLatch()
                 async with Rig(s, on_fault=faults) as rig:
                     calib = await calibrate_on_rig(rig)
-                    policies = await asyncio.to_thread(build_policies, config, calib)
+                    policies = await asyncio.to_thread(
+                        build_policies, config, calib, settings.rig.model_dtype
+                    )
                     runner = TrialRunner(
                         rig, store, calib, policies[config.methods[0]], faults=faults
                     )

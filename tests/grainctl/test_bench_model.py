@@ -48,12 +48,25 @@ def test_a_full_forward_computes_all_but_the_last_block_s_other_tokens() -> None
 @pytest.mark.slow
 def test_the_benchmark_prints_what_the_targets_are_judged_on() -> None:
     from bench.model import run
+    from grainctl.model.precision import inference_path
 
     out = run(quick=True)
+    assert out["dtype"] == inference_path().name  # the decisions' own path
+    assert set(out["cpu"]["flags"]) >= (
+        {"bf16"}
+        if out["cpu"]["machine"] == "aarch64"
+        else {
+            "avx2",
+            "avx512f",
+            "avx512_bf16",
+            "amx_bf16",
+        }
+    )
     for key in ("paper_decision_ms_p50", "small_decision_ms_p50", "matmul_peak_gflops"):
         assert out[key] > 0, key
     assert out["paper_gflop_per_decision"] < out["paper_gflop_full_forward"]
     for key in ("decision_efficiency", "plain_transformer_efficiency"):
         assert 0.0 < out[key] < 1.5, (key, out[key])  # above 1: a wrong count or peak
-    assert 0.0 <= out["bf16_vs_fp32_max_diff_cm"] < 1.0
+    assert 0.0 <= out["fast_vs_fp32_max_diff_cm"] < 1.0
+    assert out["bf16_vs_fp32_max_diff_cm"] == out["fast_vs_fp32_max_diff_cm"]  # the old name
     assert out["train_samples_per_s"]["paper"] > 0 and out["train_samples_per_s"]["small"] > 0

@@ -28,7 +28,14 @@ from grainctl.model.inference import (
     predict_batch,
     prepare_for_inference,
 )
+from grainctl.model.precision import cpu_native_bf16
 from grainctl.representations import ActionGrid, action_images
+
+# bf16 emulated (no AMX / AVX512-BF16) is about 250x slower than fp32, and oneDNN's fused
+# bf16 primitives fail there: the paper-width bf16 paths are checked where bf16 is native
+needs_native_bf16 = pytest.mark.skipif(
+    not cpu_native_bf16().native, reason=f"bf16 is not native here ({cpu_native_bf16().reason})"
+)
 
 
 def _inputs(b: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -130,6 +137,7 @@ def test_config_dict_round_trip_and_unknown_fields() -> None:
         config_from_dict({"arch": "mlp"})
 
 
+@needs_native_bf16
 def test_bf16_inference_path_agrees_with_float32() -> None:
     torch.manual_seed(0)
     cfg = dataclasses.replace(preset("paper"), depth=2)
@@ -138,7 +146,7 @@ def test_bf16_inference_path_agrees_with_float32() -> None:
     images, pos, axy = _inputs(4)
     with torch.inference_mode():
         ref = model(images, pos, axy)
-    prepare_for_inference(model)
+    prepare_for_inference(model)  # bf16: native here
     assert (
         model.patch.weight.dtype == torch.bfloat16 and model.head.fc1.weight.dtype == torch.float32
     )
@@ -153,6 +161,8 @@ def test_bf16_inference_path_agrees_with_float32() -> None:
     assert (predict_batch(small, images, pos, axy) - ref).abs().max().item() < 0.1
 
 
+# bf16 runs here on every CPU: where it is not native, through PyTorch's own (emulated)
+# linear layers at this small width; where it is, through oneDNN's fused primitives
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
 def test_the_vit_s_last_block_gives_the_cls_token_the_full_block_gives_it(
     dtype: torch.dtype,
@@ -173,6 +183,7 @@ def test_the_vit_s_last_block_gives_the_cls_token_the_full_block_gives_it(
     assert (cls - x[:, 0]).abs().mean() > 0.1  # the block changed the token
 
 
+@needs_native_bf16
 def test_a_bf16_vit_decision_agrees_with_float32() -> None:
     torch.manual_seed(0)
     model = build_model(dataclasses.replace(preset("paper"), depth=2)).eval()
@@ -283,7 +294,7 @@ def test_an_ensemble_averages_its_members_everywhere() -> None:
         [decide(m, obs, pos[:2], acts, torch.from_numpy(grid.centers())) for m in model.members]
     ).mean(0)
     torch.testing.assert_close(out, ref)
-    prepare_for_inference(model)
+    prepare_for_inference(model, torch.bfloat16)  # forced: emulated where not native
     assert all(m.head.fc1.weight.dtype == torch.float32 for m in model.members)
     assert all(m.stages[0][0][0].weight.dtype == torch.bfloat16 for m in model.members)
     low = decide(model, obs, pos[:2], acts, torch.from_numpy(grid.centers()))
