@@ -196,5 +196,5 @@ def test_a_forced_bf16_vit_runs_unfused_where_bf16_is_not_native(
 def test_the_config_forces_a_format_and_rejects_others() -> None:
     assert parse_settings({}).rig.model_dtype == "auto"
     assert parse_settings({"rig": {"model_dtype": "fp32"}}).rig.model_dtype == "fp32"
-    with pytest.raises(ConfigError, match="rig.model_dtype"):
+    with pytest.raises(ConfigError, match=r"rig\.model_dtype"):
         parse_settings({"rig": {"model_dtype": "fp16"}})
