@@ -167,12 +167,16 @@ class CNNDynamics(nn.Module):
         sigma = self.cfg.pos_sigma_px / self.cfg.image_size * 2.0
         return torch.exp(-d2 / (2 * sigma * sigma)).to(dtype)  # (B, 1, S, S)
 
-    def _stem(self, images: torch.Tensor, pos_cm: torch.Tensor) -> torch.Tensor:
-        """``(B, >= C, H, W)`` -> stem input ``(B, stem_channels, H / pool, W / pool)``."""
-        n_img = 6 if self.cfg.late_action else self.cfg.in_channels
+    def _stem(
+        self, images: torch.Tensor, pos_cm: torch.Tensor, n_img: int | None = None
+    ) -> torch.Tensor:
+        """``(B, >= C, H, W)`` -> stem input ``(B, stem_channels, H / pool, W / pool)``; with
+        ``n_img``, only that many image channels (the others as before)."""
+        if n_img is None:
+            n_img = 6 if self.cfg.late_action else self.cfg.in_channels
         x = images[:, :n_img].to(self._dtype)  # (B, 6 or 7, H, W)
         if self.cfg.pool > 1:
-            x = F.avg_pool2d(x, self.cfg.pool)  # (B, 6 or 7, S, S)
+            x = _avg_pool(x, self.cfg.pool)  # (B, 6 or 7, S, S)
         planes = [x]
         if self.cfg.coord_channels:
             planes.append(self.grid.to(x.dtype).expand(x.shape[0], -1, -1, -1))  # (B, 2, S, S)
@@ -252,6 +256,25 @@ class CNNDynamics(nn.Module):
         action_img = images[:, 6] if self.cfg.late_action else None  # (B, H, W)
         return self.rest(h, action_img, pos_cm, action_xy)
 
+    def fold_batch_norms(self) -> None:
+        """For inference: each eval-mode batch norm folded into the convolution before it
+        (``w * γ / √(σ² + ε)``, bias ``β - μ γ / √(σ² + ε)``), which then carries a bias;
+        the same function with one pass over each activation less."""
+        for layer in self.modules():
+            if not (isinstance(layer, nn.Sequential) and len(layer) == 3):
+                continue
+            conv, bn = layer[0], layer[1]
+            if not (isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d)):
+                continue
+            assert bn.running_var is not None and bn.running_mean is not None
+            with torch.no_grad():
+                scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)  # (C,)
+                shift = bn.bias - bn.running_mean * scale  # (C,)
+                conv.weight.mul_(scale.view(-1, 1, 1, 1).to(conv.weight.dtype))
+                bias = shift if conv.bias is None else conv.bias * scale + shift
+                conv.bias = nn.Parameter(bias.to(conv.weight.dtype), requires_grad=False)
+            layer[1] = nn.Identity()
+
     def decide(
         self,
         obs: torch.Tensor,
@@ -265,7 +288,8 @@ class CNNDynamics(nn.Module):
         The same numbers as one forward per candidate, computed without repeating what
         does not depend on the action: with the action at the input, the first
         convolution is split into its observation part (K times) and its action part
-        (A times) and summed, since both are linear; with late fusion the trunk runs K
+        (A times) and summed, since both are linear, and the maps are computed only where
+        each action changes them (:meth:`_local_features`); with late fusion the trunk runs K
         times; with the action as a vector everything but the head runs K times.
         """
         k, a = obs.shape[0], action_imgs.shape[0]
@@ -277,30 +301,176 @@ class CNNDynamics(nn.Module):
             h = self.trunk(obs, pos_cm).repeat_interleave(a, dim=0)  # (K * A, C, h, w)
             out = self.rest(h, action_imgs.repeat(k, 1, 1), pos, axy)
         else:
-            x = self._first_stage_split(obs, pos_cm, action_imgs)  # (K * A, C1, S/2, S/2)
-            for stage in self.stages[1:]:
-                x = stage(x)  # (K * A, C, h, w)
-            out = self._head(self._readout(x, pos, axy), pos, axy)
+            local = self._local_features(obs, pos_cm, action_imgs)
+            if local is None:
+                x = self._first_stage_split(obs, pos_cm, action_imgs)  # (K * A, C1, S/2, S/2)
+                for stage in self.stages[1:]:
+                    x = stage(x)  # (K * A, C, h, w)
+                local = self._readout(x, pos, axy)  # (K * A, C)
+            out = self._head(local, pos, axy)
         return out.view(k, a, 2)
+
+    def _local_features(
+        self, obs: torch.Tensor, pos_cm: torch.Tensor, action_imgs: torch.Tensor
+    ) -> torch.Tensor | None:
+        """The mean readout of every (obstacle, action) pair ``(K * A, C)``, computed only
+        where the action changes the feature maps; None where that would not save work.
+
+        An action image is zero outside its square, so it changes the first convolution's
+        output only on a small box, and each later 3x3 convolution only on the outputs
+        whose receptive field meets the box before. Outside its last box, every pair's
+        maps are the action-free maps of its obstacle (computed K times). So each pair
+        computes its last box (one size for every action) and the boxes that feed it,
+        back to the first convolution's output, exactly; its readout is the action-free
+        mean with the last box's share replaced. Box positions outside a map are zero,
+        as the convolutions' padding is. The numbers are those of the full maps, to
+        float rounding.
+        """
+        if self.cfg.readout != "mean":
+            return None
+        # conv -> norm -> GELU, in order
+        blocks: list[nn.Sequential] = [blk for stage in self.stages for blk in stage]  # type: ignore[attr-defined]
+        convs: list[nn.Conv2d] = [blk[0] for blk in blocks]  # type: ignore[misc]
+        y_obs, y_act, act = self._first_conv_split(obs, pos_cm, action_imgs)  # (K | A, C1, h, w)
+        boxes, sizes = _action_boxes(act, [c.stride[0] for c in convs])
+        full = sum(n[0] * n[1] * c.out_channels for n, c in zip(sizes, convs, strict=True))
+        local = sum(b[2] * b[3] * c.out_channels for b, c in zip(boxes, convs, strict=True))
+        if local > 0.6 * full:
+            return None
+        k = y_obs.shape[0]
+        act0 = blocks[0][2]  # type: ignore[index]
+        norm0 = blocks[0][1]  # type: ignore[index]
+        base = act0(norm0(y_obs))  # the action-free maps: (K, C1, h, w)
+        for blk in blocks[1:]:
+            base = blk(base)  # (K, C, h_L, w_L)
+        x = _boxes(y_obs, boxes[0]) + _own_boxes(y_act, boxes[0])[None]  # (K, A, C1, h, w)
+        x = act0(norm0(x.flatten(0, 1))) * _inside(boxes[0], sizes[0], x.dtype).repeat(k, 1, 1, 1)
+        for blk, conv, box, size in zip(blocks[1:], convs[1:], boxes[1:], sizes[1:], strict=True):
+            x = F.conv2d(x, conv.weight, conv.bias, conv.stride, 0)  # (K * A, C, h, w)
+            x = blk[2](blk[1](x))  # type: ignore[index]
+            x = x * _inside(box, size, x.dtype).repeat(k, 1, 1, 1)
+        old = _boxes(base, boxes[-1]) * _inside(boxes[-1], sizes[-1], x.dtype)  # (K, A, C, h, w)
+        total = base.sum((2, 3))[:, None] + (x.view(old.shape) - old).sum((3, 4))  # (K, A, C)
+        return (total / (sizes[-1][0] * sizes[-1][1])).flatten(0, 1)  # (K * A, C)
 
     def _first_stage_split(
         self, obs: torch.Tensor, pos_cm: torch.Tensor, action_imgs: torch.Tensor
     ) -> torch.Tensor:
         """Stage 0 for every (obstacle, action) pair with the action at the input:
         ``conv(obs ++ action) = conv_obs(obs) + conv_action(action)`` (no bias)."""
-        dtype = self._dtype
-        stem = self._stem(torch.cat([obs[:, :6], obs[:, :1]], dim=1), pos_cm)  # (K, stem, S, S)
-        act = action_imgs[:, None].to(dtype)  # (A, 1, H, W)
-        if self.cfg.pool > 1:
-            act = F.avg_pool2d(act, self.cfg.pool)  # (A, 1, S, S)
+        y_obs, y_act, _ = self._first_conv_split(obs, pos_cm, action_imgs)
         first = self.stages[0][0]  # type: ignore[index]  # conv -> batch norm -> GELU
-        conv: nn.Conv2d = first[0]  # type: ignore[index,assignment]
-        w = conv.weight  # (C1, stem, 3, 3), the action is input channel 6
-        w_obs = torch.cat([w[:, :6], w[:, 7:]], dim=1)
-        y_obs = F.conv2d(torch.cat([stem[:, :6], stem[:, 7:]], dim=1), w_obs, None, 2, 1)
-        y_act = F.conv2d(act, w[:, 6:7], None, 2, 1)  # (A, C1, S/2, S/2)
         y = (y_obs[:, None] + y_act[None]).flatten(0, 1)  # (K * A, C1, S/2, S/2)
         y = first[2](first[1](y))  # type: ignore[index]
         for layer in self.stages[0][1:]:  # type: ignore[index]
             y = layer(y)
         return y
+
+    def _first_conv_split(
+        self, obs: torch.Tensor, pos_cm: torch.Tensor, action_imgs: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The first convolution's observation part ``(K, C1, S/2, S/2)`` (with its bias)
+        and action part ``(A, C1, S/2, S/2)`` (without), whose sum is its output, and the
+        (pooled) action images it took ``(A, 1, S, S)``."""
+        dtype = self._dtype
+        stem = self._stem(obs, pos_cm, n_img=6)  # (K, stem - 1, S, S): no action channel
+        act = action_imgs[:, None].to(dtype)  # (A, 1, H, W)
+        if self.cfg.pool > 1:
+            act = _avg_pool(act, self.cfg.pool)  # (A, 1, S, S)
+        first = self.stages[0][0]  # type: ignore[index]  # conv -> batch norm -> GELU
+        conv: nn.Conv2d = first[0]  # type: ignore[index,assignment]
+        w = conv.weight  # (C1, stem, 3, 3), the action is input channel 6
+        w_obs = torch.cat([w[:, :6], w[:, 7:]], dim=1)
+        # the bias (a folded batch norm's) once, with the observation part; channels-last,
+        # which oneDNN runs about 2x faster for this few channels
+        cl = torch.channels_last
+        y_obs = F.conv2d(
+            stem.contiguous(memory_format=cl), w_obs.contiguous(memory_format=cl), conv.bias, 2, 1
+        ).contiguous()  # (K, C1, S/2, S/2)
+        y_act = F.conv2d(act, w[:, 6:7], None, 2, 1)  # (A, C1, S/2, S/2)
+        return y_obs, y_act, act
+
+
+def _avg_pool(x: torch.Tensor, p: int) -> torch.Tensor:
+    """``(B, C, H, W)`` -> ``(B, C, H / p, W / p)``: the mean of each p x p block, as a sum
+    of strided views (about 4x faster than ``F.avg_pool2d`` on the CPU here)."""
+    out = sum(x[..., i::p, j::p] for i in range(p) for j in range(p))
+    assert isinstance(out, torch.Tensor)
+    return out * (1.0 / (p * p))
+
+
+# A box per action on a feature map: row origins, column origins (A each), height, width.
+Boxes = tuple[list[int], list[int], int, int]
+
+
+def _action_boxes(
+    act: torch.Tensor, strides: list[int]
+) -> tuple[list[Boxes], list[tuple[int, int]]]:
+    """Where each action image ``act (A, 1, S, S)`` changes each block's output (3x3
+    convolutions, padding 1, of ``strides``): per block, the boxes and the map's size.
+    The last boxes cover all the action reaches; each earlier one is the receptive field
+    of the box after it."""
+    a = act[:, 0].abs()  # (A, S, S)
+    size = (a.shape[1], a.shape[2])
+    spans: list[list[tuple[int, int]]] = []  # per axis, per action: first and last
+    for hit in (a.amax(2) > 0, a.amax(1) > 0):  # rows, columns: (A, S)
+        axis = []
+        for row in hit.tolist():
+            on = [i for i, v in enumerate(row) if v] or [0]
+            axis.append((on[0], on[-1]))
+        spans.append(axis)
+    sizes = []
+    for st in strides:  # a changed input p reaches outputs o with s*o - 1 <= p <= s*o + 1
+        size = ((size[0] - 1) // st + 1, (size[1] - 1) // st + 1)
+        spans = [
+            [(max(0, -(-(lo - 1) // st)), min(n - 1, (hi + 1) // st)) for lo, hi in axis]
+            for axis, n in zip(spans, size, strict=True)
+        ]
+        sizes.append(size)
+    h, w = (max(hi - lo for lo, hi in axis) + 1 for axis in spans)
+    rows = [min(lo, sizes[-1][0] - h) for lo, _ in spans[0]]
+    cols = [min(lo, sizes[-1][1] - w) for lo, _ in spans[1]]
+    boxes = [(rows, cols, h, w)]
+    for st in reversed(strides[1:]):  # the input box of each box
+        rows, cols = [st * r - 1 for r in rows], [st * c - 1 for c in cols]
+        h, w = st * (h - 1) + 3, st * (w - 1) + 3
+        boxes.append((rows, cols, h, w))
+    return boxes[::-1], sizes
+
+
+def _pad_for(x: torch.Tensor, box: Boxes) -> tuple[torch.Tensor, int]:
+    """``x (N, C, H, W)`` zero-padded so that every box lies inside, and the padding."""
+    rows, cols, h, w = box
+    pad = max(0, -min(rows), -min(cols), max(rows) + h - x.shape[2], max(cols) + w - x.shape[3])
+    return (F.pad(x, (pad, pad, pad, pad)) if pad else x), pad
+
+
+def _boxes(x: torch.Tensor, box: Boxes) -> torch.Tensor:
+    """Every action's box of every map: ``x (N, C, H, W)`` -> ``(N, A, C, h, w)``."""
+    xp, p = _pad_for(x, box)
+    rows, cols, h, w = box
+    return torch.stack(
+        [xp[:, :, r + p : r + p + h, c + p : c + p + w] for r, c in zip(rows, cols, strict=True)],
+        dim=1,
+    )
+
+
+def _own_boxes(x: torch.Tensor, box: Boxes) -> torch.Tensor:
+    """Map ``a``'s own box ``a``: ``x (A, C, H, W)`` -> ``(A, C, h, w)``."""
+    xp, p = _pad_for(x, box)
+    rows, cols, h, w = box
+    return torch.stack(
+        [
+            xp[a, :, r + p : r + p + h, c + p : c + p + w]
+            for a, (r, c) in enumerate(zip(rows, cols, strict=True))
+        ]
+    )
+
+
+def _inside(box: Boxes, size: tuple[int, int], dtype: torch.dtype) -> torch.Tensor:
+    """``(A, 1, h, w)``: 1 where box ``a`` lies inside a map of ``size``, else 0."""
+    rows, cols, h, w = box
+    r = torch.tensor(rows)[:, None] + torch.arange(h)  # (A, h)
+    c = torch.tensor(cols)[:, None] + torch.arange(w)  # (A, w)
+    ok = ((r >= 0) & (r < size[0]))[:, :, None] & ((c >= 0) & (c < size[1]))[:, None, :]
+    return ok[:, None].to(dtype)

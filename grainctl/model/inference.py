@@ -64,8 +64,9 @@ def keep_freed_memory() -> bool:
 
 def prepare_for_inference(model: nn.Module, dtype: torch.dtype | None = None) -> nn.Module:
     """Eval mode, trunk in ``dtype`` (None: the one :func:`inference_path` chooses for the
-    CPU), regression head in float32 (in place; returns it); the process's allocator
-    keeps freed memory (:func:`keep_freed_memory`)."""
+    CPU), regression head in float32, a CNN's batch norms folded into its convolutions
+    (in place; returns it: for inference only); the process's allocator keeps freed
+    memory (:func:`keep_freed_memory`)."""
     if dtype is None:
         dtype = inference_path().dtype
     keep_freed_memory()
@@ -74,6 +75,8 @@ def prepare_for_inference(model: nn.Module, dtype: torch.dtype | None = None) ->
             prepare_for_inference(member, dtype)
         return model.eval()
     model.eval()
+    if isinstance(model, CNNDynamics):
+        model.fold_batch_norms()  # in the weights' own format, before any rounding
     model.to(dtype)
     model.head.float()  # type: ignore[union-attr]
     if isinstance(model, CNNDynamics) and dtype != torch.float32:
@@ -113,8 +116,9 @@ def decide(
     floats in [0, 1]) -> predicted next centres ``(K, A, 2)`` float32 cm; an ensemble's
     is the mean of its members'."""
     if isinstance(model, EnsembleDynamics):
-        outs = [decide(m, obs, pos_cm, action_imgs, action_xy) for m in model.members]
-        return torch.stack(outs).mean(0)
+        dtype = _dtype(model)  # the members' inputs converted once
+        o, a = _as_input(obs, dtype), _as_input(action_imgs, dtype)
+        return torch.stack([decide(m, o, pos_cm, a, action_xy) for m in model.members]).mean(0)
     dtype = _dtype(model)
     o = _as_input(obs, dtype)  # (K, 6, H, W)
     a = _as_input(action_imgs, dtype)  # (A, H, W)

@@ -29,7 +29,7 @@ from grainctl.model.inference import (
     prepare_for_inference,
 )
 from grainctl.model.precision import cpu_native_bf16
-from grainctl.representations import ActionGrid, action_images
+from grainctl.representations import ActionGrid, action_image, action_images
 
 # bf16 emulated (no AMX / AVX512-BF16) is about 250x slower than fp32, and oneDNN's fused
 # bf16 primitives fail there: the paper-width bf16 paths are checked where bf16 is native
@@ -301,3 +301,51 @@ def test_an_ensemble_averages_its_members_everywhere() -> None:
     assert (low - out).abs().max().item() < 0.1
     with pytest.raises(ValueError, match="member"):
         config_from_dict({"arch": "ensemble", "size": 2, "member": config_to_dict(cfg)})
+
+
+def _trained_like(cfg: CNNConfig) -> torch.nn.Module:
+    """A CNN whose batch norms hold running statistics and affine terms of their own."""
+    torch.manual_seed(1)
+    model = build_model(cfg).eval()
+    for m in model.modules():
+        if isinstance(m, torch.nn.Conv2d):  # wide enough that the actions matter
+            fan_in = m.weight[0].numel()
+            torch.nn.init.normal_(m.weight, std=2.0 / fan_in**0.5)
+        if isinstance(m, torch.nn.BatchNorm2d):
+            torch.nn.init.normal_(m.weight, 1.0, 0.3)
+            torch.nn.init.normal_(m.bias, 0.0, 0.3)
+            m.running_mean.normal_(0.0, 0.3)
+            m.running_var.uniform_(0.5, 2.0)
+    torch.nn.init.normal_(model.head.fc2.weight, std=1.0)
+    return model
+
+
+@pytest.mark.parametrize(
+    "cfg",
+    [preset("small"), CNNConfig(channels=(16, 24, 32), convs_per_stage=1)],
+    ids=["small", "two-convs-a-stage"],
+)
+def test_a_cnn_decision_computes_only_where_each_action_reaches(cfg: CNNConfig) -> None:
+    """Actions at the image's edges and corners, one blank and one covering half the
+    image (too big to save work): the same numbers as one full forward per candidate,
+    before and after the batch norms are folded into the convolutions."""
+    model = _trained_like(cfg)
+    centres = [(5.0, 5.0), (122.0, 3.0), (64.0, 125.0), (0.0, 70.0), (90.0, 40.0)]
+    acts = [torch.from_numpy(action_image(c)) for c in centres]
+    acts.append(torch.zeros(128, 128, dtype=torch.uint8))  # no excavation drawn
+    wide = torch.zeros(128, 128, dtype=torch.uint8)
+    wide[10:100, 20:110] = 255
+    obs = torch.randint(0, 255, (3, 6, 128, 128), dtype=torch.uint8)
+    pos = torch.tensor([[20.0, 12.0], [24.0, 15.0], [18.0, 20.0]])
+    for imgs in (torch.stack(acts), torch.stack([*acts, wide])):
+        axy = torch.tensor([[64.0, 64.0]]).repeat(len(imgs), 1)
+        images = torch.cat([obs.repeat_interleave(len(imgs), 0), imgs.repeat(3, 1, 1)[:, None]], 1)
+        ref = predict_batch(model, images, pos.repeat_interleave(len(imgs), 0), axy.repeat(3, 1))
+        out = decide(model, obs, pos, imgs, axy)
+        assert ref.view(3, -1, 2).std(1).max() > 1e-3  # the actions matter to this model
+        torch.testing.assert_close(out.reshape(-1, 2), ref, atol=1e-4, rtol=1e-5)
+    prepare_for_inference(model, torch.float32)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules())
+    torch.testing.assert_close(
+        decide(model, obs, pos, imgs, axy).reshape(-1, 2), ref, atol=1e-4, rtol=1e-5
+    )
