@@ -212,6 +212,8 @@ def run(quick: bool = False, path: InferencePath | None = None) -> dict[str, Any
     dtype = path.dtype
     reps = 3 if quick else 20
     inputs = _decision()
+    if quick:  # one obstacle's 15 candidates: a fp32 CPU runs the paper's ViT in seconds
+        inputs = (inputs[0][:1], inputs[1][:1], inputs[2], inputs[3])
     n_cand = inputs[0].shape[0] * inputs[2].shape[0]
     result: dict[str, Any] = {
         "threads": torch.get_num_threads(),
@@ -229,7 +231,7 @@ def run(quick: bool = False, path: InferencePath | None = None) -> dict[str, Any
     t = 1 + paper_cfg.n_patches
     shapes = [
         (2048, 2048, 2048),
-        (4096, 4096, 4096) if not quick else (3072, 3072, 3072),
+        (4096, 4096, 4096) if not quick else (2048, 2048, 2048),
         (n_cand * t, paper_cfg.width, paper_cfg.mlp_dim),
         (n_cand * t, paper_cfg.mlp_dim, paper_cfg.width),
         (n_cand * t, paper_cfg.width, 3 * paper_cfg.width),
@@ -291,7 +293,9 @@ def run(quick: bool = False, path: InferencePath | None = None) -> dict[str, Any
             "bf16_vs_fp32_max_diff_cm": max(diff_paper, diff_small),
             "small_checkpoint": str(SMALL_CKPT) if SMALL_CKPT.is_file() else None,
             "paper_weights": paper_weights,
-            "train_samples_per_s_paper": _train_rate("paper", 8, 2 if quick else 4, train_bf16),
+            "train_samples_per_s_paper": _train_rate(
+                "paper", 2 if quick else 8, 2 if quick else 4, train_bf16
+            ),
             "train_samples_per_s_small": _train_rate("small", 32, 3 if quick else 8, train_bf16),
         }
     )

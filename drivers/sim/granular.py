@@ -701,7 +701,13 @@ class GranularWorld:
     # --- World protocol --------------------------------------------------------------
 
     def set_gantry(self, x_mm: float, y_mm: float) -> None:
-        self.gantry_mm = (float(x_mm), float(y_mm))
+        to = (float(x_mm), float(y_mm))
+        if to != self.gantry_mm and any(leg.on_gantry for leg in self._legs.values()):
+            # A dig's avalanche runs its course with the leg where it dug, stopping the
+            # obstacles that reach it: on the rig it is over long before the gantry
+            # leaves (a trial settles 2 s after a dig), whatever the simulation's CPU.
+            self._finish()
+        self.gantry_mm = to
         ou, ov = self.config.gantry_origin_cm
         for leg in self._legs.values():
             if leg.on_gantry:

@@ -46,6 +46,7 @@ def test_check_config_accepts_the_quadruped_profile(capsys: pytest.CaptureFixtur
         "mode": "quadruped",
         "data_dir": "/var/lib/grainctl",
         "model_threads": 1,
+        "model_dtype": "auto",
     }
     assert resolved["legs"]["node_ids"] == [0, 1]
     assert resolved["legs"]["interface"] == "socketcan"

@@ -414,3 +414,24 @@ def test_queries_are_copies_and_consistent() -> None:
         assert w.surface_height_at((j + 0.5) * dx, (i + 0.5) * dx) == pytest.approx(
             float(hm[i, j]), abs=1e-6
         )
+
+
+def test_the_gantry_leaves_a_dig_only_after_its_avalanche() -> None:
+    """The leg moved away at once after a dig: the avalanche ran with the leg where it
+    dug, as it does on the rig (over long before a trial moves on), so the obstacles it
+    stopped stay stopped."""
+    u, v = LEG
+    placed = [("hemisphere", u, v - 6), ("hemisphere", u + 1.0, v - 14)]
+    moved, ref = _world(61), _world(61)
+    for w in (moved, ref):
+        w.reset(61, placed)
+        w.set_gantry(u * 10, v * 10)
+    ref.excavate_at(u, v)
+    moved.turn_leg(0, 1.0)
+    assert moved.avalanche_pending
+    away = ((u + 12.0) * 10, v * 10)
+    moved.set_gantry(*away)
+    assert not moved.avalanche_pending
+    ref.set_gantry(*away)
+    assert moved.obstacle_poses() == ref.obstacle_poses()
+    assert np.array_equal(moved.height_map(), ref.height_map())
