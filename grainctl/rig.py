@@ -176,3 +176,28 @@ class Rig:
             if self.sim is not None:
                 with contextlib.suppress(Exception):
                     await asyncio.to_thread(self.sim.close)
+
+
+class DirectRig(Rig):
+    """The simulated rig with devices that act on the world at once
+    (:mod:`drivers.sim.direct`): no wire protocols, no threads, nothing in the
+    background, so a trial depends only on its seed and its commands. For fast,
+    reproducible evaluations; the daemon runs the wire-level :class:`Rig`."""
+
+    async def open(self) -> None:
+        from drivers.sim.direct import (
+            DirectCamera,
+            DirectGantry,
+            DirectLegs,
+            DirectSim,
+        )
+
+        s = self.settings
+        if s.rig.backend != "sim":
+            raise ValueError("a direct rig is simulated: rig.backend must be 'sim'")
+        sim = DirectSim(self._world if self._world is not None else build_world(s), s.sim)
+        self.sim = sim  # type: ignore[assignment]
+        self.camera = DirectCamera(sim.world, s.camera, sim.camera)  # type: ignore[assignment]
+        self.legs = DirectLegs(sim.world, s.legs)  # type: ignore[assignment]
+        if self.has_gantry:
+            self.gantry = DirectGantry(sim.world, s.gantry)  # type: ignore[assignment]

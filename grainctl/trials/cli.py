@@ -56,6 +56,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             speedup=EVAL_SIM_SPEEDUP if args.speedup is None else args.speedup,
             plots=not args.no_plots,
             max_faults=args.max_faults,
+            fast=args.fast,
         )
     except (ValueError, argparse.ArgumentTypeError) as err:
         raise EvaluateError(f"evaluate: {err}") from None
@@ -113,6 +114,12 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--out", type=Path, default=None, help="folder (default: <data dir>/evaluate)")
     p.add_argument("--speedup", type=float, default=None, help="simulated time speedup (50)")
+    p.add_argument(
+        "--fast",
+        action="store_true",
+        help="excavate the simulated world directly (no device emulators): the same tasks, "
+        "perception, models and policies, bit-reproducible per seed and much faster",
+    )
     p.add_argument("--json", action="store_true", help="print {task: {method: {...}}} as JSON")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-plots", action="store_true", help="no trajectory plots")

@@ -62,6 +62,9 @@ ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_CHECKPOINT = ROOT / "models" / "grain-sim-small.pt"
 DEFAULT_VECTOR_CHECKPOINT = ROOT / "models" / "grain-sim-vector.pt"
 EVAL_SIM_SPEEDUP = 50.0
+# --fast: the runner's waits (settling, pacing) in the rig's seconds divided by this; with
+# the direct devices nothing moves meanwhile, so they only cost wall time
+FAST_SPEEDUP = 1000.0
 METHOD_LABELS = {
     "grain": "GRAIN",
     "vector": "Vector representation",
@@ -85,6 +88,9 @@ class EvaluateConfig:
     vector_checkpoint: Path = DEFAULT_VECTOR_CHECKPOINT
     speedup: float = EVAL_SIM_SPEEDUP
     plots: bool = True
+    # the world excavated directly (grainctl.rig.DirectRig: no device emulators, nothing in
+    # the background), bit-reproducible per seed; else the wire-level simulated rig
+    fast: bool = False
     # a trial ending in a device fault (on the simulator: an emulator thread starved
     # under load) is kept in the store; the rig is opened again and the trial runs again,
     # up to this many times per evaluation
@@ -188,6 +194,17 @@ class EvalProgress:
 # --- measures ---------------------------------------------------------------------------
 
 
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """The Wilson score interval of a success rate (95 % for ``z`` 1.96)."""
+    if n <= 0:
+        return (0.0, 1.0)
+    p = successes / n
+    denom = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
 def _mean_std(values: Sequence[float]) -> tuple[float | None, float | None]:
     if not values:
         return None, None
@@ -197,8 +214,9 @@ def _mean_std(values: Sequence[float]) -> tuple[float | None, float | None]:
 
 
 def summarize(outcomes: Sequence[TrialOutcome]) -> dict[str, dict[str, dict[str, Any]]]:
-    """``{task: {method: {success_rate, mae_pred_cm, mae_pred_std_cm, mae_final_cm,
-    mae_final_std_cm, trials, successes}}}``."""
+    """``{task: {method: {success_rate, ci95, n, mae_pred_cm, mae_pred_std_cm,
+    mae_final_cm, mae_final_std_cm, trials, successes}}}``; ``ci95`` is the Wilson
+    interval of the success rate, ``n`` the trials (as ``trials``)."""
     out: dict[str, dict[str, dict[str, Any]]] = {}
     cells: dict[tuple[str, str], list[TrialOutcome]] = {}
     for o in outcomes:
@@ -211,6 +229,8 @@ def summarize(outcomes: Sequence[TrialOutcome]) -> dict[str, dict[str, dict[str,
         mf, sf = _mean_std(finals)
         out.setdefault(task, {})[method] = {
             "success_rate": ok / len(runs),
+            "ci95": list(wilson_interval(ok, len(runs))),
+            "n": len(runs),
             "mae_pred_cm": mp,
             "mae_pred_std_cm": sp,
             "mae_final_cm": mf,
@@ -227,8 +247,8 @@ def _cm(mean: float | None, std: float | None) -> str:
 
 def markdown_table(summary: dict[str, dict[str, dict[str, Any]]], methods: Sequence[str]) -> str:
     lines = [
-        "| Task | Method | MAE pred† (cm) | MAE final§ (cm) | Success rate |",
-        "|---|---|---|---|---|",
+        "| Task | Method | MAE pred† (cm) | MAE final§ (cm) | Success rate | 95 % interval‡ |",
+        "|---|---|---|---|---|---|",
     ]
     for task in TASKS:
         if task not in summary:
@@ -241,12 +261,14 @@ def markdown_table(summary: dict[str, dict[str, dict[str, Any]]], methods: Seque
                 f"| {SPECS[task].description} | {METHOD_LABELS.get(m, m)} | "
                 f"{_cm(c['mae_pred_cm'], c['mae_pred_std_cm'])} | "
                 f"{_cm(c['mae_final_cm'], c['mae_final_std_cm'])} | "
-                f"{100 * c['success_rate']:.0f}% ({c['successes']}/{c['trials']}) |"
+                f"{100 * c['success_rate']:.0f}% ({c['successes']}/{c['trials']}) | "
+                f"{100 * c['ci95'][0]:.0f}-{100 * c['ci95'][1]:.0f}% |"
             )
     lines += [
         "",
         "† predicted vs perceived centre after the chosen excavation (every prediction); "
-        "§ final centre vs (last) target, per trial; mean (± std).",
+        "§ final centre vs (last) target, per trial; mean (± std); "
+        "‡ Wilson score interval of the success rate.",
     ]
     return "\n".join(lines)
 
@@ -431,7 +453,7 @@ async def evaluate(
 ) -> EvaluateResult:
     """Run the evaluation on the simulated rig: trials into the store ``out/store``, a
     trajectory plot per trial into ``out/plots`` (``config.plots``)."""
-    from grainctl.rig import Rig
+    from grainctl.rig import DirectRig, Rig
     from grainctl.stepping import FaultLatch
     from grainctl.store import TrialStore
     from grainctl.trials.profiles import quadruped_settings, trial_sim_settings
@@ -449,7 +471,7 @@ async def evaluate(
     t0 = time.monotonic()
     with TrialStore(store_dir) as store:
         for task in config.tasks:
-            s = trial_sim_settings(settings, config.speedup)
+            s = trial_sim_settings(settings, FAST_SPEEDUP if config.fast else config.speedup)
             if SPECS[task].quadruped:
                 s = quadruped_settings(s)
             if progress is not None:
@@ -458,7 +480,7 @@ async def evaluate(
             i = 0
             while i < len(todo):
                 faults = FaultLatch()
-                async with Rig(s, on_fault=faults) as rig:
+                async with (DirectRig if config.fast else Rig)(s, on_fault=faults) as rig:
                     calib = await calibrate_on_rig(rig)
                     policies = await asyncio.to_thread(
                         build_policies, config, calib, settings.rig.model_dtype

@@ -1,0 +1,67 @@
+"""``evaluate --fast``: the world excavated directly, the same trial code, reproducible."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from grainctl.config import load_settings
+from grainctl.store import TrialStore
+from grainctl.trials.evaluate import EvaluateConfig, evaluate, wilson_interval
+
+
+def _steps(store_dir: Path) -> list[list[tuple[Any, ...]]]:
+    """Per trial, per step: the action, the frame's digest, and the perceived centres."""
+    out = []
+    with TrialStore(store_dir) as store:
+        for trial in sorted(store.list_trials(), key=lambda t: t.id):
+            out.append(
+                [
+                    (
+                        s.action_index,
+                        s.frame_sha256,
+                        tuple((o.id, o.x_cm, o.y_cm) for o in s.obstacles_before),
+                        tuple((o.id, o.x_cm, o.y_cm) for o in s.obstacles_after),
+                    )
+                    for s in store.steps(trial.id)
+                ]
+            )
+    return out
+
+
+@pytest.mark.slow
+async def test_two_fast_evaluations_of_a_seed_record_the_same_trials(tmp_path: Path) -> None:
+    cfg = EvaluateConfig(
+        tasks=("single", "quadruped"),
+        methods=("grain", "baseline"),
+        trials=2,
+        seed=7,
+        plots=False,
+        fast=True,
+    )
+    settings = load_settings()
+    a = await evaluate(settings, cfg, tmp_path / "a")
+    b = await evaluate(settings, cfg, tmp_path / "b")
+    assert a.summary() == b.summary()
+    steps = _steps(tmp_path / "a" / "store")
+    assert len(steps) == 8 and all(len(t) >= 2 for t in steps)  # each dug at least once
+    assert steps == _steps(tmp_path / "b" / "store")
+    assert [o.true_final_distances_cm for o in a.outcomes] == [
+        o.true_final_distances_cm for o in b.outcomes
+    ]
+    # another seed draws other trials
+    other = await evaluate(settings, EvaluateConfig(**{**vars(cfg), "seed": 8}), tmp_path / "c")
+    assert _steps(tmp_path / "c" / "store") != steps
+    assert all(o.status == "completed" for o in other.outcomes)
+
+
+def test_the_wilson_interval_of_a_success_rate() -> None:
+    lo, hi = wilson_interval(18, 20)
+    assert (round(lo, 3), round(hi, 3)) == (0.699, 0.972)  # the textbook value for 18/20
+    assert wilson_interval(0, 10)[0] == 0.0 and 0.25 < wilson_interval(0, 10)[1] < 0.35
+    assert wilson_interval(10, 10)[1] == pytest.approx(1.0)
+    lo, hi = wilson_interval(50, 100)
+    assert lo == pytest.approx(1 - hi) and hi - lo < 0.2
+    assert wilson_interval(0, 0) == (0.0, 1.0)
