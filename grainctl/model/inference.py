@@ -115,15 +115,28 @@ def decide(
     ``pos_cm (K, 2)``, ``action_imgs (A, H, W)``, ``action_xy (A, 2)`` (uint8 images or
     floats in [0, 1]) -> predicted next centres ``(K, A, 2)`` float32 cm; an ensemble's
     is the mean of its members'."""
+    return decide_members(model, obs, pos_cm, action_imgs, action_xy).mean(0)
+
+
+@torch.inference_mode()
+def decide_members(
+    model: nn.Module,
+    obs: torch.Tensor,
+    pos_cm: torch.Tensor,
+    action_imgs: torch.Tensor,
+    action_xy: torch.Tensor,
+) -> torch.Tensor:
+    """:func:`decide` per ensemble member: ``(S, K, A, 2)`` cm, S the members (1 for a
+    single model)."""
     if isinstance(model, EnsembleDynamics):
         dtype = _dtype(model)  # the members' inputs converted once
         o, a = _as_input(obs, dtype), _as_input(action_imgs, dtype)
-        return torch.stack([decide(m, o, pos_cm, a, action_xy) for m in model.members]).mean(0)
+        return torch.cat([decide_members(m, o, pos_cm, a, action_xy) for m in model.members])
     dtype = _dtype(model)
     o = _as_input(obs, dtype)  # (K, 6, H, W)
     a = _as_input(action_imgs, dtype)  # (A, H, W)
     assert isinstance(model, CNNDynamics | ViTDynamics)
-    return model.decide(o, pos_cm.float(), a, action_xy.float()).float()
+    return model.decide(o, pos_cm.float(), a, action_xy.float()).float()[None]
 
 
 def decision_inputs(

@@ -6,7 +6,10 @@ Methods (:data:`METHODS`, built by :func:`make_policy`):
 - ``vector``: the same over the vector-action ablation model;
 - ``baseline``: the paper's non-learning strategy (no model);
 - ``grain-plus``: greedy on the predicted reduction of the summed distance to the
-  targets, protecting obstacles already placed (:mod:`grainctl.policy.plus`).
+  targets, protecting obstacles already placed (:mod:`grainctl.policy.plus`);
+- ``grain-plan``: the excavation with the best expected chance of placing every
+  obstacle, two digs ahead, over the image-action model's ensemble
+  (:mod:`grainctl.policy.plan`).
 
 The learned ones take a :class:`~grainctl.policy.predictor.ModelPredictor` (a checkpoint
 and the calibration); it is imported on first use, so that the interface costs no torch.
@@ -28,14 +31,20 @@ from grainctl.policy.base import (
 from grainctl.policy.baseline import BaselinePolicy
 from grainctl.policy.errors import PolicyError
 from grainctl.policy.greedy import GreedyPolicy
+from grainctl.policy.plan import ModelOutcomes, PlanPolicy
 from grainctl.policy.plus import GrainPlusPolicy
 
 if TYPE_CHECKING:
     from grainctl.policy.predictor import ModelPredictor
 
-METHODS = ("grain", "vector", "baseline", "grain-plus")
+METHODS = ("grain", "vector", "baseline", "grain-plus", "grain-plan")
 # the action input of the model each learned method takes
-MODEL_ACTION_INPUT = {"grain": "image", "vector": "vector", "grain-plus": "image"}
+MODEL_ACTION_INPUT = {
+    "grain": "image",
+    "vector": "vector",
+    "grain-plus": "image",
+    "grain-plan": "image",
+}
 
 
 def make_policy(method: str, predictor: Predictor | None = None) -> Policy:
@@ -56,6 +65,8 @@ def make_policy(method: str, predictor: Predictor | None = None) -> Policy:
         )
     if method == "grain-plus":
         return GrainPlusPolicy(predictor)
+    if method == "grain-plan":
+        return PlanPolicy(ModelOutcomes(predictor), name=method)
     return GreedyPolicy(predictor, name=method)
 
 
@@ -77,7 +88,9 @@ __all__ = [
     "DecisionInput",
     "GrainPlusPolicy",
     "GreedyPolicy",
+    "ModelOutcomes",
     "ModelPredictor",
+    "PlanPolicy",
     "Policy",
     "PolicyError",
     "Predictor",

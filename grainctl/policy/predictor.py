@@ -235,9 +235,27 @@ class ModelPredictor:
     def predict(
         self, obs: Observation, positions: dict[int, XY], candidates: tuple[Candidate, ...]
     ) -> dict[int, np.ndarray]:
-        """``{id: (A, 2) slope cm}``: every obstacle of ``positions`` after each candidate."""
+        """``{id: (A, 2) slope cm}``: every obstacle of ``positions`` after each candidate
+        (an ensemble's mean, taken in the model's frame)."""
+        return {i: p[:, 0] for i, p in self._predict(obs, positions, candidates, True).items()}
+
+    def predict_members(
+        self, obs: Observation, positions: dict[int, XY], candidates: tuple[Candidate, ...]
+    ) -> dict[int, np.ndarray]:
+        """``{id: (A, S, 2) slope cm}``: :meth:`predict` per ensemble member (S = 1 for a
+        single model); member ``s`` of every obstacle is one joint outcome."""
+        return self._predict(obs, positions, candidates, False)
+
+    def _predict(
+        self,
+        obs: Observation,
+        positions: dict[int, XY],
+        candidates: tuple[Candidate, ...],
+        mean: bool,
+    ) -> dict[int, np.ndarray]:
+        """``{id: (A, S, 2) slope cm}``, S = 1 with ``mean``."""
         if not positions or not candidates:
-            return {i: np.zeros((len(candidates), 2)) for i in positions}
+            return {i: np.zeros((len(candidates), 1, 2)) for i in positions}
         t0 = time.perf_counter()
         if obs.x_t.shape[:2] != (self._size, self._size):
             raise PolicyError(
@@ -269,10 +287,13 @@ class ModelPredictor:
         if self.threads is not None and torch.get_num_threads() != self.threads:
             torch.set_num_threads(self.threads)
         t1 = time.perf_counter()
-        out = inference.decide(self._model, torch.from_numpy(x), pos, act, axy)  # (K, A, 2)
+        out = inference.decide_members(self._model, torch.from_numpy(x), pos, act, axy)
+        if mean:
+            out = out.mean(0, keepdim=True)  # (1, K, A, 2)
         self.calls += 1
         t2 = time.perf_counter()
-        pred = self.from_model_frame(out.numpy().astype(np.float64))  # (K, A, 2) slope cm
+        # (S, K, A, 2) model frame -> (K, A, S, 2) slope cm
+        pred = self.from_model_frame(out.permute(1, 2, 0, 3).numpy().astype(np.float64))
         t3 = time.perf_counter()
         self.last_timing_ms = {
             "inputs_ms": (t1 - t0) * 1e3,

@@ -11,9 +11,12 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from grainctl.trials.evaluate import EVAL_ONLY_METHODS
 from grainctl.trials.tasks import TASKS
 
-ALL_METHODS = ("grain", "vector", "baseline", "grain-plus")
+ALL_METHODS = ("grain", "vector", "baseline", "grain-plus", "grain-plan")
+# what --method accepts: also the evaluation's own ceiling
+EVAL_METHODS = ALL_METHODS + EVAL_ONLY_METHODS
 
 
 def _names(text: str, allowed: tuple[str, ...], what: str) -> tuple[str, ...]:
@@ -47,7 +50,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     try:
         config = EvaluateConfig(
             tasks=_names(args.task, TASKS, "--task"),
-            methods=_names(args.method, ALL_METHODS, "--method"),
+            methods=_names(args.method, EVAL_METHODS, "--method"),
             trials=args.trials,
             seed=args.seed,
             max_steps=args.max_steps,
@@ -103,7 +106,8 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--method",
         default=",".join(ALL_METHODS),
-        help="comma-separated methods (default: all four)",
+        help=f"comma-separated methods of {', '.join(EVAL_METHODS)} (default: "
+        f"{', '.join(ALL_METHODS)}; oracle plans with copies of the simulated world)",
     )
     p.add_argument("--trials", type=int, default=20, help="trials per method and task (20)")
     p.add_argument("--seed", type=int, default=0, help="seed of the order and placements (0)")

@@ -47,12 +47,14 @@ import numpy as np
 
 from drivers.faults import DeviceFault
 from grainctl.errors import GrainctlError
+from grainctl.trials.runner import TrialRequest, known_methods
 from grainctl.trials.tasks import SPECS, TASKS
 
 if TYPE_CHECKING:
     from grainctl.config import Settings
     from grainctl.perception import Calibration
     from grainctl.policy.base import Policy
+    from grainctl.rig import Rig
     from grainctl.store import StepRecord, TrialStore
     from grainctl.trials.runner import TrialOutcome, TrialRunner
 
@@ -70,7 +72,19 @@ METHOD_LABELS = {
     "vector": "Vector representation",
     "baseline": "Baseline",
     "grain-plus": "GRAIN+",
+    "grain-plan": "GRAIN-plan",
+    "oracle": "Oracle (perfect model)",
 }
+# methods only the evaluation offers: they read the simulator
+EVAL_ONLY_METHODS = ("oracle",)
+
+
+class EvalRequest(TrialRequest):
+    """A trial request of the evaluation, which may name its own methods too."""
+
+    @classmethod
+    def methods(cls) -> tuple[str, ...]:
+        return known_methods() + EVAL_ONLY_METHODS
 
 
 class EvaluateError(GrainctlError):
@@ -97,8 +111,6 @@ class EvaluateConfig:
     max_faults: int = 20
 
     def __post_init__(self) -> None:
-        from grainctl.trials.runner import known_methods
-
         if not self.tasks:
             raise ValueError("tasks must name at least one task")
         for t in self.tasks:
@@ -107,8 +119,10 @@ class EvaluateConfig:
         if not self.methods:
             raise ValueError("methods must name at least one method")
         for m in self.methods:
-            if m not in known_methods():
-                raise ValueError(f"methods: {m!r} is not one of {', '.join(known_methods())}")
+            if m not in known_methods() + EVAL_ONLY_METHODS:
+                raise ValueError(
+                    f"methods: {m!r} is not one of {', '.join(known_methods() + EVAL_ONLY_METHODS)}"
+                )
         if len(set(self.methods)) != len(self.methods):
             raise ValueError("methods must not repeat")
         if not 1 <= self.trials <= 10_000:
@@ -411,7 +425,7 @@ def _missing(path: Path, what: str) -> EvaluateError:
 def check_checkpoints(config: EvaluateConfig) -> None:
     """:class:`EvaluateError` naming a checkpoint the methods need that is missing."""
     for m in config.methods:
-        if m == "baseline":
+        if m in ("baseline", *EVAL_ONLY_METHODS):
             continue
         what = "vector" if m == "vector" else "image"
         path = config.vector_checkpoint if what == "vector" else config.checkpoint
@@ -420,10 +434,11 @@ def check_checkpoints(config: EvaluateConfig) -> None:
 
 
 def build_policies(
-    config: EvaluateConfig, calib: Calibration, precision: str = "auto"
+    config: EvaluateConfig, calib: Calibration, precision: str = "auto", rig: Rig | None = None
 ) -> dict[str, Policy]:
     """One policy per method; the learned ones share a predictor per checkpoint, its
-    model in ``precision`` (:func:`grainctl.model.precision.inference_path`)."""
+    model in ``precision`` (:func:`grainctl.model.precision.inference_path`); the oracle
+    digs in copies of ``rig``'s simulated world."""
     from grainctl.policy import make_policy
 
     preds: dict[str, Any] = {}
@@ -431,6 +446,9 @@ def build_policies(
     for m in config.methods:
         if m == "baseline":
             out[m] = make_policy(m)
+            continue
+        if m == "oracle":
+            out[m] = _oracle(rig, calib)
             continue
         key = "vector" if m == "vector" else "image"
         if key not in preds:
@@ -441,6 +459,17 @@ def build_policies(
         except ValueError as err:
             raise EvaluateError(f"{m}: {err}") from None
     return out
+
+
+def _oracle(rig: Rig | None, calib: Calibration) -> Policy:
+    from grainctl.trials.oracle import gantry_digger, leg_digger, oracle_policy
+
+    if rig is None or rig.sim is None:
+        raise EvaluateError("the oracle needs the simulated rig's world")
+    if rig.gantry is None:
+        return oracle_policy(rig.sim.world, leg_digger)
+    grid = [(float(x), float(y)) for x, y in calib.grid_gantry_mm()]
+    return oracle_policy(rig.sim.world, gantry_digger(grid, rig.settings.legs.node_ids[0]))
 
 
 async def evaluate(
@@ -457,12 +486,12 @@ async def evaluate(
     from grainctl.stepping import FaultLatch
     from grainctl.store import TrialStore
     from grainctl.trials.profiles import quadruped_settings, trial_sim_settings
-    from grainctl.trials.runner import TrialRequest, TrialRunner, calibrate_on_rig
+    from grainctl.trials.runner import TrialRunner, calibrate_on_rig
 
     if settings.rig.backend != "sim":
         raise EvaluateError("evaluate runs on the simulated rig (rig.backend = 'sim')")
     check_checkpoints(config)  # before anything opens: a missing model is named at once
-    if any(m != "baseline" for m in config.methods):
+    if any(m not in ("baseline", *EVAL_ONLY_METHODS) for m in config.methods):
         # torch's import holds the GIL for seconds: done in a worker thread while the legs
         # are armed, it would starve the loop that feeds their watchdog
         import grainctl.policy.predictor  # noqa: F401
@@ -483,7 +512,7 @@ async def evaluate(
                 async with (DirectRig if config.fast else Rig)(s, on_fault=faults) as rig:
                     calib = await calibrate_on_rig(rig)
                     policies = await asyncio.to_thread(
-                        build_policies, config, calib, settings.rig.model_dtype
+                        build_policies, config, calib, settings.rig.model_dtype, rig
                     )
                     runner = TrialRunner(
                         rig, store, calib, policies[config.methods[0]], faults=faults
@@ -491,7 +520,7 @@ async def evaluate(
                     while i < len(todo):
                         method, trial_seed = todo[i]
                         runner.policy = policies[method]
-                        req = TrialRequest(
+                        req = EvalRequest(
                             task=task, method=method, seed=trial_seed, max_steps=config.max_steps
                         )
                         try:

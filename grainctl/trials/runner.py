@@ -93,7 +93,7 @@ logger = logging.getLogger(__name__)
 DEFAULT_MAX_STEPS = 20
 SUCCESS_CM = 2.5  # the paper's threshold: the obstacle's radius
 _PULL_CM = 16.0  # obstacles this far above a dig in its column may slide down to the leg
-FALLBACK_METHODS = ("grain", "vector", "baseline", "grain-plus")
+FALLBACK_METHODS = ("grain", "vector", "baseline", "grain-plus", "grain-plan")
 
 StepHook = Callable[
     ["TrialRecord", "StepRecord", "Decision | None", "Observation"], "Awaitable[None] | None"
@@ -139,9 +139,14 @@ class TrialRequest:
     max_steps: int = DEFAULT_MAX_STEPS
     seed: int = 0
 
+    @classmethod
+    def methods(cls) -> tuple[str, ...]:
+        """The methods a request may name."""
+        return known_methods()
+
     def __post_init__(self) -> None:
         spec = spec_of(self.task)
-        methods = known_methods()
+        methods = self.methods()
         if self.method not in methods:
             raise ValueError(f"method must be one of {', '.join(methods)}, not {self.method!r}")
         k = self.k

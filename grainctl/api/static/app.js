@@ -7,6 +7,7 @@ const METHODS = {
   manipulate: [
     ["grain", "grain: learned model, image actions"],
     ["grain-plus", "grain-plus: summed distance to targets"],
+    ["grain-plan", "grain-plan: chance of placing every obstacle, two digs ahead"],
     ["vector", "vector: learned model, vector actions"],
     ["baseline", "baseline: dig at the location nearest the target"],
   ],

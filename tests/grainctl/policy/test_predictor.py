@@ -26,6 +26,8 @@ from grainctl.policy import (
     DecisionInput,
     GrainPlusPolicy,
     GreedyPolicy,
+    ModelOutcomes,
+    PlanPolicy,
     PolicyError,
     make_policy,
 )
@@ -75,10 +77,10 @@ def _grid(calib: Calibration) -> tuple[Candidate, ...]:
 
 @pytest.fixture
 def spy(monkeypatch: pytest.MonkeyPatch) -> Iterator[list[tuple[torch.Tensor, ...]]]:
-    """Every outermost call of inference.decide, with its tensors (an ensemble's
+    """Every outermost call of inference.decide_members, with its tensors (an ensemble's
     members are decided inside that one call)."""
     calls: list[tuple[torch.Tensor, ...]] = []
-    real = inference.decide
+    real = inference.decide_members
     depth = [0]
 
     def counting(model: Any, *args: torch.Tensor) -> torch.Tensor:
@@ -90,7 +92,7 @@ def spy(monkeypatch: pytest.MonkeyPatch) -> Iterator[list[tuple[torch.Tensor, ..
         finally:
             depth[0] -= 1
 
-    monkeypatch.setattr(inference, "decide", counting)
+    monkeypatch.setattr(inference, "decide_members", counting)
     yield calls
 
 
@@ -266,8 +268,11 @@ def test_grain_on_the_model_decides_with_predictions_for_every_obstacle(
 
 
 def test_make_policy_methods_and_errors(predictor: ModelPredictor) -> None:
-    assert METHODS == ("grain", "vector", "baseline", "grain-plus")
+    assert METHODS == ("grain", "vector", "baseline", "grain-plus", "grain-plan")
     assert isinstance(make_policy("baseline"), BaselinePolicy)
+    plan = make_policy("grain-plan", predictor)
+    assert isinstance(plan, PlanPolicy) and plan.name == "grain-plan"
+    assert isinstance(plan.outcomes, ModelOutcomes) and plan.outcomes.predictor is predictor
     assert isinstance(make_policy("grain-plus", predictor), GrainPlusPolicy)
     grain = make_policy("grain", predictor)
     assert isinstance(grain, GreedyPolicy) and grain.name == "grain"
@@ -277,6 +282,8 @@ def test_make_policy_methods_and_errors(predictor: ModelPredictor) -> None:
         make_policy("grain")
     with pytest.raises(ValueError, match="vector actions"):
         make_policy("vector", predictor)
+    with pytest.raises(ValueError, match="'oracle'"):  # the evaluation's own, never here
+        make_policy("oracle", predictor)
 
 
 def test_an_obstacle_perception_lost_is_still_predicted_and_masked(
@@ -319,3 +326,19 @@ def test_the_model_runs_on_the_configured_threads_in_the_thread_that_predicts(
     torch.set_num_threads(main_threads)  # and keeps the last count for new threads
     with pytest.raises(ValueError, match="threads"):
         ModelPredictor(SMALL, calib, threads=0)
+
+
+def test_each_ensemble_member_gives_one_joint_outcome(
+    predictor: ModelPredictor, calib: Calibration, obs2: Observation
+) -> None:
+    cands = _grid(calib)
+    positions = obs2.centres_cm()
+    members = predictor.predict_members(obs2, positions, cands)
+    mean = predictor.predict(obs2, positions, cands)
+    n = getattr(predictor.checkpoint.config, "size", 1)
+    assert n == 3  # the shipped model: an ensemble of three
+    for ident, samples in members.items():
+        assert samples.shape == (15, n, 2) and np.isfinite(samples).all()
+        # the mean is taken in the model's frame, nearly affine to the slope's here
+        np.testing.assert_allclose(samples.mean(1), mean[ident], atol=0.02)
+        assert samples.std(1).max() > 1e-3  # the members differ
