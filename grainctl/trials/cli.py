@@ -60,6 +60,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             plots=not args.no_plots,
             max_faults=args.max_faults,
             fast=args.fast,
+            feasible=() if args.feasible == "none" else _names(args.feasible, TASKS, "--feasible"),
         )
     except (ValueError, argparse.ArgumentTypeError) as err:
         raise EvaluateError(f"evaluate: {err}") from None
@@ -123,6 +124,12 @@ def register(subparsers: Any) -> None:
         action="store_true",
         help="excavate the simulated world directly (no device emulators): the same tasks, "
         "perception, models and policies, bit-reproducible per seed and much faster",
+    )
+    p.add_argument(
+        "--feasible",
+        default="quadruped",
+        help="comma-separated tasks (or all, none) whose drawn placements the oracle tries "
+        "first, drawing again those it cannot complete (default: quadruped)",
     )
     p.add_argument("--json", action="store_true", help="print {task: {method: {...}}} as JSON")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -56,6 +56,7 @@ if TYPE_CHECKING:
     from grainctl.policy.base import Policy
     from grainctl.rig import Rig
     from grainctl.store import StepRecord, TrialStore
+    from grainctl.trials.feasible import Feasibility
     from grainctl.trials.runner import TrialOutcome, TrialRunner
 
 logger = logging.getLogger(__name__)
@@ -105,6 +106,9 @@ class EvaluateConfig:
     # the world excavated directly (grainctl.rig.DirectRig: no device emulators, nothing in
     # the background), bit-reproducible per seed; else the wire-level simulated rig
     fast: bool = False
+    # tasks whose drawn placements are first tried by the oracle and drawn again when it
+    # cannot complete them (grainctl.trials.feasible)
+    feasible: tuple[str, ...] = ("quadruped",)
     # a trial ending in a device fault (on the simulator: an emulator thread starved
     # under load) is kept in the store; the rig is opened again and the trial runs again,
     # up to this many times per evaluation
@@ -135,6 +139,9 @@ class EvaluateConfig:
             raise ValueError("speedup must be within (0, 1000]")
         if not 0 <= self.max_faults <= 1000:
             raise ValueError("max_faults must be within 0-1000")
+        for t in self.feasible:
+            if t not in TASKS:
+                raise ValueError(f"feasible: {t!r} is not one of {', '.join(TASKS)}")
 
 
 def schedule(config: EvaluateConfig, task: str) -> list[tuple[str, int]]:
@@ -397,6 +404,8 @@ class EvaluateResult:
     idle_faults: list[str] = field(default_factory=list)  # latched between trials
     wall_s: float = 0.0
     sim_s: float = 0.0
+    # per task of config.feasible: {"checked": draws tried by the oracle, "rejected": ...}
+    feasibility: dict[str, dict[str, int]] = field(default_factory=dict)
 
     def summary(self) -> dict[str, dict[str, dict[str, Any]]]:
         return summarize(self.outcomes)
@@ -448,7 +457,7 @@ def build_policies(
             out[m] = make_policy(m)
             continue
         if m == "oracle":
-            out[m] = _oracle(rig, calib)
+            out[m] = oracle_for(rig, calib)
             continue
         key = "vector" if m == "vector" else "image"
         if key not in preds:
@@ -461,7 +470,8 @@ def build_policies(
     return out
 
 
-def _oracle(rig: Rig | None, calib: Calibration) -> Policy:
+def oracle_for(rig: Rig | None, calib: Calibration) -> Policy:
+    """The oracle policy on ``rig``'s simulated world (gantry or quadruped)."""
     from grainctl.trials.oracle import gantry_digger, leg_digger, oracle_policy
 
     if rig is None or rig.sim is None:
@@ -481,12 +491,10 @@ async def evaluate(
     on_trial: Callable[[TrialOutcome], None] | None = None,
 ) -> EvaluateResult:
     """Run the evaluation on the simulated rig: trials into the store ``out/store``, a
-    trajectory plot per trial into ``out/plots`` (``config.plots``)."""
-    from grainctl.rig import DirectRig, Rig
-    from grainctl.stepping import FaultLatch
+    trajectory plot per trial into ``out/plots`` (``config.plots``); the oracle's checks
+    of drawn placements (``config.feasible``) into ``out/feasibility``."""
     from grainctl.store import TrialStore
-    from grainctl.trials.profiles import quadruped_settings, trial_sim_settings
-    from grainctl.trials.runner import TrialRunner, calibrate_on_rig
+    from grainctl.trials.feasible import Feasibility
 
     if settings.rig.backend != "sim":
         raise EvaluateError("evaluate runs on the simulated rig (rig.backend = 'sim')")
@@ -499,76 +507,103 @@ async def evaluate(
     store_dir = out / "store"
     t0 = time.monotonic()
     with TrialStore(store_dir) as store:
-        for task in config.tasks:
-            s = trial_sim_settings(settings, FAST_SPEEDUP if config.fast else config.speedup)
-            if SPECS[task].quadruped:
-                s = quadruped_settings(s)
-            if progress is not None:
-                progress.start_task(task)
-            todo = schedule(config, task)
-            i = 0
-            while i < len(todo):
-                faults = FaultLatch()
-                async with (DirectRig if config.fast else Rig)(s, on_fault=faults) as rig:
-                    calib = await calibrate_on_rig(rig)
-                    policies = await asyncio.to_thread(
-                        build_policies, config, calib, settings.rig.model_dtype, rig
-                    )
-                    runner = TrialRunner(
-                        rig, store, calib, policies[config.methods[0]], faults=faults
-                    )
-                    while i < len(todo):
-                        method, trial_seed = todo[i]
-                        runner.policy = policies[method]
-                        req = EvalRequest(
-                            task=task, method=method, seed=trial_seed, max_steps=config.max_steps
-                        )
-                        try:
-                            res = await runner.run(req)
-                        except DeviceFault as fault:  # latched between trials: none recorded
-                            result.idle_faults.append(f"{type(fault).__name__}: {fault}")
-                            if len(result.idle_faults) + len(result.faulted) > config.max_faults:
-                                raise EvaluateError(
-                                    f"the simulated rig latched a fault between trials: {fault}"
-                                ) from fault
-                            logger.warning(
-                                "fault between trials (%s); opening the rig again", fault
-                            )
-                            break
-                        if res.status == "fault":
-                            result.faulted.append(res)
-                            if len(result.faulted) + len(result.idle_faults) > config.max_faults:
-                                raise EvaluateError(
-                                    f"trial {res.trial_id} ({task}, {method}) ended in a fault: "
-                                    f"{res.reason}; {len(result.faulted)} faults in this "
-                                    f"evaluation, more than {config.max_faults}. The trials so "
-                                    f"far are in {store_dir}."
-                                )
-                            logger.warning(
-                                "trial %d (%s, %s) ended in a fault (%s); the simulated rig is "
-                                "opened again and the trial runs again",
-                                res.trial_id,
-                                task,
-                                method,
-                                res.reason,
-                            )
-                            break
-                        if res.status != "completed":
-                            raise EvaluateError(
-                                f"trial {res.trial_id} ({task}, {method}) ended {res.status}: "
-                                f"{res.reason}. The trials so far are in {store_dir}."
-                            )
-                        result.outcomes.append(res)
-                        result.sim_s += res.sim_s or 0.0
-                        if config.plots:
-                            await asyncio.to_thread(plot_trial, store, res, runner, out / "plots")
-                        if on_trial is not None:
-                            on_trial(res)
-                        if progress is not None:
-                            progress.trial_done(method, bool(res.success))
-                        i += 1
+        async with Feasibility(settings, out / "feasibility") as feasible:
+            for task in config.tasks:
+                if task in config.feasible:
+                    await feasible.open(task)
+                await _evaluate_task(
+                    settings, config, task, store, feasible, result, out, progress, on_trial
+                )
+            result.feasibility = {
+                t: {"checked": feasible.checked[t], "rejected": feasible.rejected[t]}
+                for t in feasible.checked
+            }
     result.wall_s = time.monotonic() - t0
     return result
+
+
+async def _evaluate_task(
+    settings: Settings,
+    config: EvaluateConfig,
+    task: str,
+    store: TrialStore,
+    feasible: Feasibility,
+    result: EvaluateResult,
+    out: Path,
+    progress: EvalProgress | None,
+    on_trial: Callable[[TrialOutcome], None] | None,
+) -> None:
+    from grainctl.rig import DirectRig, Rig
+    from grainctl.stepping import FaultLatch
+    from grainctl.trials.profiles import quadruped_settings, trial_sim_settings
+    from grainctl.trials.runner import TrialRunner, calibrate_on_rig
+
+    store_dir = out / "store"
+    s = trial_sim_settings(settings, FAST_SPEEDUP if config.fast else config.speedup)
+    if SPECS[task].quadruped:
+        s = quadruped_settings(s)
+    if progress is not None:
+        progress.start_task(task)
+    todo = schedule(config, task)
+    i = 0
+    while i < len(todo):
+        faults = FaultLatch()
+        async with (DirectRig if config.fast else Rig)(s, on_fault=faults) as rig:
+            calib = await calibrate_on_rig(rig)
+            policies = await asyncio.to_thread(
+                build_policies, config, calib, settings.rig.model_dtype, rig
+            )
+            runner = TrialRunner(rig, store, calib, policies[config.methods[0]], faults=faults)
+            while i < len(todo):
+                method, trial_seed = todo[i]
+                runner.policy = policies[method]
+                req = EvalRequest(
+                    task=task, method=method, seed=trial_seed, max_steps=config.max_steps
+                )
+                if task in config.feasible:
+                    req = await feasible.request(req)
+                try:
+                    res = await runner.run(req)
+                except DeviceFault as fault:  # latched between trials: none recorded
+                    result.idle_faults.append(f"{type(fault).__name__}: {fault}")
+                    if len(result.idle_faults) + len(result.faulted) > config.max_faults:
+                        raise EvaluateError(
+                            f"the simulated rig latched a fault between trials: {fault}"
+                        ) from fault
+                    logger.warning("fault between trials (%s); opening the rig again", fault)
+                    break
+                if res.status == "fault":
+                    result.faulted.append(res)
+                    if len(result.faulted) + len(result.idle_faults) > config.max_faults:
+                        raise EvaluateError(
+                            f"trial {res.trial_id} ({task}, {method}) ended in a fault: "
+                            f"{res.reason}; {len(result.faulted)} faults in this "
+                            f"evaluation, more than {config.max_faults}. The trials so "
+                            f"far are in {store_dir}."
+                        )
+                    logger.warning(
+                        "trial %d (%s, %s) ended in a fault (%s); the simulated rig is "
+                        "opened again and the trial runs again",
+                        res.trial_id,
+                        task,
+                        method,
+                        res.reason,
+                    )
+                    break
+                if res.status != "completed":
+                    raise EvaluateError(
+                        f"trial {res.trial_id} ({task}, {method}) ended {res.status}: "
+                        f"{res.reason}. The trials so far are in {store_dir}."
+                    )
+                result.outcomes.append(res)
+                result.sim_s += res.sim_s or 0.0
+                if config.plots:
+                    await asyncio.to_thread(plot_trial, store, res, runner, out / "plots")
+                if on_trial is not None:
+                    on_trial(res)
+                if progress is not None:
+                    progress.trial_done(method, bool(res.success))
+                i += 1
 
 
 def write_report(result: EvaluateResult, out: Path) -> dict[str, Any]:
@@ -581,6 +616,8 @@ def write_report(result: EvaluateResult, out: Path) -> dict[str, Any]:
         "sim_s": result.sim_s,
         "sim_speedup": result.sim_s / result.wall_s if result.wall_s > 0 else None,
         "faults_between_trials": result.idle_faults,
+        # per task whose draws the oracle checks: draws tried and rejected
+        "feasibility": result.feasibility,
         "faulted_trials": [
             {"trial_id": o.trial_id, "task": o.task, "method": o.method, "reason": o.reason}
             for o in result.faulted
@@ -610,15 +647,22 @@ def write_report(result: EvaluateResult, out: Path) -> dict[str, Any]:
     from grainctl.store.records import jsonable
 
     (out / "report.json").write_text(json.dumps(jsonable(doc), indent=2) + "\n")
+    cfg = result.config
+    rig = "the world excavated directly (--fast)" if cfg.fast else f"speedup {cfg.speedup:g}"
     md = [
         "# Manipulation on the simulated rig",
         "",
-        f"{result.config.trials} trials per method and task, seed {result.config.seed}, "
-        f"speedup {result.config.speedup:g}, at most {result.config.max_steps} excavations.",
+        f"{cfg.trials} trials per method and task, seed {cfg.seed}, {rig}, at most "
+        f"{cfg.max_steps} excavations.",
         "",
-        markdown_table(summary, result.config.methods),
+        markdown_table(summary, cfg.methods),
         "",
     ]
+    for task, f in result.feasibility.items():
+        md.append(
+            f"{task}: the oracle completed {f['checked'] - f['rejected']} of {f['checked']} "
+            f"drawn placements; the {f['rejected']} others were drawn again."
+        )
     (out / "report.md").write_text("\n".join(md))
     return doc
 
