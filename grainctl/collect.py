@@ -767,15 +767,18 @@ async def collect(
     progress: Progress | None = None,
     on_step: StepHook | None = None,
     limit: int | None = None,
+    fast: bool = False,
 ) -> CollectResult:
     """Open the store and the rig, calibrate, run the plan, export: the whole command.
 
     ``settings`` are used as given (see :func:`sim_settings` for the collection's
-    simulator defaults). Returns the result; raises :class:`CollectError` on a fault.
+    simulator defaults). ``fast``: the simulated world excavated directly
+    (:class:`grainctl.rig.DirectRig`), the same steps and records, reproducible per seed.
+    Returns the result; raises :class:`CollectError` on a fault.
     """
     from grainctl.collect_plan import build_plan
     from grainctl.perception import Calibration, calibrate
-    from grainctl.rig import Rig
+    from grainctl.rig import DirectRig, Rig
     from grainctl.store import ExportConfig, TrialStatus, TrialStore, export_release
     from grainctl.store.export import LABEL_CSV
 
@@ -793,7 +796,9 @@ async def collect(
                 progress.skip(len(done))
         else:
             faults = FaultLatch()
-            async with Rig(settings, on_fault=faults) as rig:
+            if fast and settings.rig.backend != "sim":
+                raise CollectError("--fast collects on the simulated rig (rig.backend = 'sim')")
+            async with (DirectRig if fast else Rig)(settings, on_fault=faults) as rig:
                 if calib is None:
                     frame = await calibration_frame(rig)
                     calib = await asyncio.to_thread(calibrate, frame, settings.perception)
@@ -898,12 +903,15 @@ def _run_main(coro: Awaitable[Any]) -> Any:
 
 def _cmd_collect(args: argparse.Namespace) -> int:
     from grainctl.collect_plan import PlanConfig
+    from grainctl.rig import DIRECT_SPEEDUP
     from grainctl.trials.profiles import QUADRUPED_LEG_LOCATIONS, quadruped_settings
 
     settings, base = _load(args)
     if args.quadruped:
         settings = quadruped_settings(settings)
-    settings = sim_settings(settings, args.speedup)
+    if args.fast and args.speedup is not None:
+        raise CollectError("--fast excavates the world directly: --speedup does not apply")
+    settings = sim_settings(settings, DIRECT_SPEEDUP if args.fast else args.speedup)
     if args.speedup is not None and settings.rig.backend != "sim":
         raise CollectError("--speedup applies to the simulated rig only")
     try:
@@ -934,6 +942,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
                 export=args.export,
                 calibration=args.calibration,
                 progress=progress,
+                fast=args.fast,
             )
         )
     except (KeyboardInterrupt, asyncio.CancelledError):
@@ -1011,6 +1020,12 @@ def register(subparsers: Any) -> None:
         action="store_true",
         help="the config's rig as the quadruped (its two front legs dig where they stand; "
         "a config with rig.mode = 'quadruped' needs no flag)",
+    )
+    p.add_argument(
+        "--fast",
+        action="store_true",
+        help="simulated rig: excavate the world directly (no device emulators), the same "
+        "steps and records, reproducible per seed and much faster",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_collect)

@@ -178,6 +178,11 @@ class Rig:
                     await asyncio.to_thread(self.sim.close)
 
 
+# On a direct rig the waits of trials and collection (settling, pacing), in the rig's
+# seconds, are divided by this: nothing moves meanwhile, so they only cost wall time.
+DIRECT_SPEEDUP = 1000.0
+
+
 class DirectRig(Rig):
     """The simulated rig with devices that act on the world at once
     (:mod:`drivers.sim.direct`): no wire protocols, no threads, nothing in the

@@ -65,9 +65,6 @@ ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_CHECKPOINT = ROOT / "models" / "grain-sim-small.pt"
 DEFAULT_VECTOR_CHECKPOINT = ROOT / "models" / "grain-sim-vector.pt"
 EVAL_SIM_SPEEDUP = 50.0
-# --fast: the runner's waits (settling, pacing) in the rig's seconds divided by this; with
-# the direct devices nothing moves meanwhile, so they only cost wall time
-FAST_SPEEDUP = 1000.0
 METHOD_LABELS = {
     "grain": "GRAIN",
     "vector": "Vector representation",
@@ -533,13 +530,13 @@ async def _evaluate_task(
     progress: EvalProgress | None,
     on_trial: Callable[[TrialOutcome], None] | None,
 ) -> None:
-    from grainctl.rig import DirectRig, Rig
+    from grainctl.rig import DIRECT_SPEEDUP, DirectRig, Rig
     from grainctl.stepping import FaultLatch
     from grainctl.trials.profiles import quadruped_settings, trial_sim_settings
     from grainctl.trials.runner import TrialRunner, calibrate_on_rig
 
     store_dir = out / "store"
-    s = trial_sim_settings(settings, FAST_SPEEDUP if config.fast else config.speedup)
+    s = trial_sim_settings(settings, DIRECT_SPEEDUP if config.fast else config.speedup)
     if SPECS[task].quadruped:
         s = quadruped_settings(s)
     if progress is not None:

@@ -76,13 +76,13 @@ class Feasibility:
 
     async def open(self, task: str) -> None:
         """The directly excavated rig of ``task`` (gantry or quadruped), calibrated."""
-        from grainctl.rig import DirectRig
-        from grainctl.trials.evaluate import FAST_SPEEDUP, oracle_for
+        from grainctl.rig import DIRECT_SPEEDUP, DirectRig
+        from grainctl.trials.evaluate import oracle_for
         from grainctl.trials.profiles import quadruped_settings, trial_sim_settings
         from grainctl.trials.runner import TrialRunner, calibrate_on_rig
 
         await self._close_rig()
-        s = trial_sim_settings(self.settings, FAST_SPEEDUP)
+        s = trial_sim_settings(self.settings, DIRECT_SPEEDUP)
         if spec_of(task).quadruped:
             s = quadruped_settings(s)
         rig = DirectRig(s)

@@ -465,3 +465,33 @@ def test_sigkill_loses_no_completed_step(
     assert killed_entry not in result.skipped
     assert done[killed_entry] in result.trial_ids
     assert set(result.counts) == set(GROUPS)
+
+
+async def test_a_fast_collection_records_the_same_steps_as_another_of_its_seed(
+    tmp_path: Path, small: Small
+) -> None:
+    """--fast: the world excavated directly; the plan's steps, reproducible per seed,
+    and exported like a wire-level collection."""
+    runs = []
+    for name in ("a", "b"):
+        result = await collect(
+            sim_settings(_settings(), 1000.0),
+            small.plan_config,
+            tmp_path / name,
+            export=tmp_path / f"{name}-export",
+            fast=True,
+        )
+        assert result.steps == 6 and len(result.completed) == 2 and result.undetected == 0
+        with TrialStore(tmp_path / name, readonly=True) as store:
+            trials = sorted(store.list_trials(), key=lambda t: t.id)
+            runs.append(
+                [
+                    [(s.action_index, s.frame_sha256, s.obstacles_after) for s in store.steps(t.id)]
+                    for t in trials
+                ]
+            )
+    assert runs[0] == runs[1]
+    plan = build_plan(small.plan_config)
+    assert [[a for a, _, _ in t] for t in runs[0]] == [[*e.actions, None] for e in plan.entries]
+    data = read_release(tmp_path / "a-export")
+    assert data.report.n_rows == 6 and data.report.n_samples == 4
