@@ -17,6 +17,8 @@ from grainctl.model.ensemble import EnsembleConfig, EnsembleDynamics
 from grainctl.model.vit import ViTConfig, ViTDynamics
 
 ModelConfig = ViTConfig | CNNConfig | EnsembleConfig
+# the midpoints of five equally likely bins: as samples, each stands for a fifth
+QUANTILE_LEVELS = (0.1, 0.3, 0.5, 0.7, 0.9)
 
 PRESETS: dict[str, ModelConfig] = {
     # The paper's model: 7x128x128, absolute next position.
@@ -33,6 +35,10 @@ PRESETS: dict[str, ModelConfig] = {
     # It trains as an ensemble of 3 (TRAIN_OVERRIDES), which a 60-candidate decision
     # runs well within 20 ms; see docs/MODEL.md for the comparison.
     "small": CNNConfig(pool=2, channels=(16, 32, 64)),
+    # The same CNN predicting the outcome's distribution: per axis its quantiles at five
+    # equally likely levels (the planner's samples; 0.1 and 0.9 bound the 80 % interval),
+    # trained by the quantile loss.
+    "small-quantile": CNNConfig(pool=2, channels=(16, 32, 64), quantiles=QUANTILE_LEVELS),
     "small-absolute": CNNConfig(
         pool=2, channels=(16, 32, 64), target="absolute", pos_channel=False, out_scale_cm=40.0
     ),
@@ -78,7 +84,7 @@ TRAIN_DEFAULTS: dict[str, dict[str, Any]] = {
 # of 3 with stronger weight decay (chosen on the release's validation trials).
 TRAIN_OVERRIDES: dict[str, dict[str, Any]] = {
     name: {"weight_decay": 5e-2, "ensemble": 3}
-    for name in ("small", "small-absolute", "small-vector")
+    for name in ("small", "small-absolute", "small-vector", "small-quantile")
 }
 
 

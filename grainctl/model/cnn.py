@@ -14,6 +14,7 @@ position (displacement formulation) and the action vector (vector ablation).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -23,7 +24,9 @@ from torch import nn
 from grainctl.model.common import (
     RegressionHead,
     check_common,
+    check_levels,
     head_extras,
+    monotone_levels,
     n_extra_inputs,
     per_candidate,
     to_position,
@@ -60,9 +63,13 @@ class CNNConfig:
     target: str = "displacement"
     pos_scale_cm: float = 40.0
     out_scale_cm: float = 4.0
+    # quantile levels of the outcome per axis (empty: the median only, by L1); the model's
+    # point prediction is the 0.5 level
+    quantiles: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         check_common(self, self.in_channels)
+        check_levels(self.quantiles)
         if not self.channels or any(c <= 0 for c in self.channels):
             raise ValueError("channels must be a non-empty tuple of positive ints")
         if self.pool <= 0 or self.image_size % self.pool:
@@ -133,7 +140,11 @@ class CNNDynamics(nn.Module):
         self.stages = nn.ModuleList(stages)
         n_extra = n_extra_inputs(cfg) + (2 if self._action_scalars else 0)
         n_feat = c_in * (3 if cfg.readout == "roi" else 1)
-        self.head = RegressionHead(n_feat + n_extra, cfg.head_hidden, cfg.dropout)
+        self.levels = cfg.quantiles or (0.5,)
+        self.median = self.levels.index(0.5)
+        self.head = RegressionHead(
+            n_feat + n_extra, cfg.head_hidden, cfg.dropout, 2 * len(self.levels)
+        )
         s = cfg.image_size // cfg.pool
         ramp = (torch.arange(s, dtype=torch.float32) + 0.5) / s * 2.0 - 1.0  # (S,) in [-1, 1]
         # (1, 2, S, S): x then y coordinate planes.
@@ -141,6 +152,12 @@ class CNNDynamics(nn.Module):
         self.register_buffer("grid", grid, persistent=False)
         nn.init.zeros_(self.head.fc2.weight)
         nn.init.zeros_(self.head.fc2.bias)
+        if len(self.levels) > 1:  # levels a tenth of out_scale_cm apart, the median at 0
+            step = 0.1
+            with torch.no_grad():
+                bias = self.head.fc2.bias.view(2, len(self.levels))
+                bias[:, 0] = -step * self.median
+                bias[:, 1:] = math.log(math.expm1(step))
 
     @property
     def _action_scalars(self) -> bool:
@@ -218,7 +235,7 @@ class CNNDynamics(nn.Module):
         action_xy: torch.Tensor,
     ) -> torch.Tensor:
         """From :meth:`trunk`'s output ``(B, C_k, h, w)`` and the action image ``(B, H, W)``
-        (late fusion only) to the next centre ``(B, 2)`` cm."""
+        (late fusion only) to the next centre's levels ``(B, L, 2)`` cm."""
         feats = self._rest_features(h, action_img, pos_cm, action_xy)
         return self._head(feats, pos_cm, action_xy)
 
@@ -246,15 +263,23 @@ class CNNDynamics(nn.Module):
         extras = head_extras(self.cfg, pos_cm, action_xy, h.dtype)  # each (B, 2)
         if self._action_scalars:
             extras.append((action_xy / self.cfg.image_size).to(h.dtype))
-        out = self.head(torch.cat([h, *extras], dim=1) if extras else h)  # (B, 2)
-        return to_position(self.cfg, out, pos_cm)  # (B, 2) cm
+        out = self.head(torch.cat([h, *extras], dim=1) if extras else h)  # (B, 2 L)
+        out = monotone_levels(out.view(-1, 2, len(self.levels)))  # (B, L, 2)
+        return to_position(self.cfg, out, pos_cm[:, None])  # (B, L, 2) cm
 
     def forward(
-        self, images: torch.Tensor, pos_cm: torch.Tensor, action_xy: torch.Tensor
+        self,
+        images: torch.Tensor,
+        pos_cm: torch.Tensor,
+        action_xy: torch.Tensor,
+        levels: bool = False,
     ) -> torch.Tensor:
+        """The next centre ``(B, 2)`` cm (the median); with ``levels`` its quantiles at
+        :attr:`levels`, ``(B, L, 2)`` cm."""
         h = self.trunk(images, pos_cm)
         action_img = images[:, 6] if self.cfg.late_action else None  # (B, H, W)
-        return self.rest(h, action_img, pos_cm, action_xy)
+        out = self.rest(h, action_img, pos_cm, action_xy)  # (B, L, 2)
+        return out if levels else out[:, self.median]
 
     def fold_batch_norms(self) -> None:
         """For inference: each eval-mode batch norm folded into the convolution before it
@@ -282,8 +307,20 @@ class CNNDynamics(nn.Module):
         action_imgs: torch.Tensor,
         action_xy: torch.Tensor,
     ) -> torch.Tensor:
+        """Every action for every obstacle: ``(K, A, 2)`` cm, the median of
+        :meth:`decide_levels`."""
+        return self.decide_levels(obs, pos_cm, action_imgs, action_xy)[:, :, self.median]
+
+    def decide_levels(
+        self,
+        obs: torch.Tensor,
+        pos_cm: torch.Tensor,
+        action_imgs: torch.Tensor,
+        action_xy: torch.Tensor,
+    ) -> torch.Tensor:
         """Every action for every obstacle: ``obs (K, 6, H, W)`` (Δx, x; others masked),
-        ``pos_cm (K, 2)``, ``action_imgs (A, H, W)``, ``action_xy (A, 2)`` -> ``(K, A, 2)`` cm.
+        ``pos_cm (K, 2)``, ``action_imgs (A, H, W)``, ``action_xy (A, 2)`` -> the next
+        centre's levels ``(K, A, L, 2)`` cm.
 
         The same numbers as one forward per candidate, computed without repeating what
         does not depend on the action: with the action at the input, the first
@@ -296,7 +333,7 @@ class CNNDynamics(nn.Module):
         pos, axy = per_candidate(pos_cm, action_xy)  # (K * A, 2) each
         if self.cfg.action_input == "vector":
             feats = self._rest_features(self.trunk(obs, pos_cm), None, pos_cm, action_xy[:1])
-            out = self._head(feats.repeat_interleave(a, dim=0), pos, axy)  # (K * A, 2)
+            out = self._head(feats.repeat_interleave(a, dim=0), pos, axy)  # (K * A, L, 2)
         elif self.cfg.late_action:
             h = self.trunk(obs, pos_cm).repeat_interleave(a, dim=0)  # (K * A, C, h, w)
             out = self.rest(h, action_imgs.repeat(k, 1, 1), pos, axy)
@@ -308,7 +345,7 @@ class CNNDynamics(nn.Module):
                     x = stage(x)  # (K * A, C, h, w)
                 local = self._readout(x, pos, axy)  # (K * A, C)
             out = self._head(local, pos, axy)
-        return out.view(k, a, 2)
+        return out.view(k, a, len(self.levels), 2)
 
     def _local_features(
         self, obs: torch.Tensor, pos_cm: torch.Tensor, action_imgs: torch.Tensor

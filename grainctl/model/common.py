@@ -17,6 +17,7 @@ from __future__ import annotations
 from typing import Protocol
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 TARGETS = ("absolute", "displacement")
@@ -82,22 +83,50 @@ def per_candidate(
 
 
 def to_position(cfg: DynamicsConfig, out: torch.Tensor, pos_cm: torch.Tensor) -> torch.Tensor:
-    """Head output ``(B, 2)`` -> next centre in cm ``(B, 2)`` (float32)."""
+    """Head output ``(B, ..., 2)`` -> next centre in cm ``(B, ..., 2)`` (float32); ``pos_cm``
+    broadcasts against it."""
     pred = out.float() * cfg.out_scale_cm
     if cfg.target == "displacement":
         pred = pred + pos_cm.float()
     return pred
 
 
-class RegressionHead(nn.Module):
-    """``(B, d_in)`` -> ``(B, 2)``: Linear -> GELU -> dropout -> Linear."""
+def check_levels(levels: tuple[float, ...]) -> None:
+    """Quantile levels: empty (a point model), or increasing in (0, 1) with 0.5 among them."""
+    if not levels:
+        return
+    if any(not 0.0 < t < 1.0 for t in levels) or list(levels) != sorted(set(levels)):
+        raise ValueError("quantiles must be increasing levels within (0, 1)")
+    if 0.5 not in levels:
+        raise ValueError("quantiles must include the median, 0.5")
 
-    def __init__(self, d_in: int, hidden: int, dropout: float) -> None:
+
+def monotone_levels(raw: torch.Tensor) -> torch.Tensor:
+    """``(B, 2, L)`` head outputs -> ``(B, L, 2)`` quantiles increasing in the level: the
+    lowest, then softplus steps (quantiles never cross)."""
+    steps = F.softplus(raw[:, :, 1:])  # (B, 2, L - 1)
+    q = torch.cat([raw[:, :, :1], raw[:, :, :1] + steps.cumsum(-1)], dim=-1)  # (B, 2, L)
+    return q.transpose(1, 2)
+
+
+def pinball_loss(levels_cm: torch.Tensor, target: torch.Tensor, taus: torch.Tensor) -> torch.Tensor:
+    """Mean quantile (pinball) loss, cm: ``levels_cm (B, L, 2)``, ``target (B, 2)``,
+    ``taus (L,)``. For one level at 0.5 it is half the L1 loss; averaged over many levels
+    it approximates half the CRPS."""
+    err = target[:, None, :] - levels_cm  # (B, L, 2)
+    t = taus.view(1, -1, 1)
+    return torch.maximum(t * err, (t - 1.0) * err).mean()
+
+
+class RegressionHead(nn.Module):
+    """``(B, d_in)`` -> ``(B, n_out)``: Linear -> GELU -> dropout -> Linear."""
+
+    def __init__(self, d_in: int, hidden: int, dropout: float, n_out: int = 2) -> None:
         super().__init__()
         self.fc1 = nn.Linear(d_in, hidden)
         self.act = nn.GELU()
         self.drop = nn.Dropout(dropout)
-        self.fc2 = nn.Linear(hidden, 2)
+        self.fc2 = nn.Linear(hidden, n_out)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.fc2(self.drop(self.act(self.fc1(x))))

@@ -67,7 +67,16 @@ class EnsembleDynamics(nn.Module):
         self.members = nn.ModuleList(make(cfg.member) for _ in range(cfg.size))  # type: ignore[arg-type]
 
     def forward(
-        self, images: torch.Tensor, pos_cm: torch.Tensor, action_xy: torch.Tensor
+        self,
+        images: torch.Tensor,
+        pos_cm: torch.Tensor,
+        action_xy: torch.Tensor,
+        levels: bool = False,
     ) -> torch.Tensor:
-        outs = [m(images, pos_cm, action_xy).float() for m in self.members]  # each (B, 2)
+        """The members' mean ``(B, 2)``; with ``levels`` (CNN members), the mean of their
+        quantiles at each level ``(B, L, 2)`` (quantile averaging)."""
+        if levels:
+            outs = [m(images, pos_cm, action_xy, levels=True).float() for m in self.members]
+        else:
+            outs = [m(images, pos_cm, action_xy).float() for m in self.members]  # each (B, 2)
         return torch.stack(outs).mean(0)

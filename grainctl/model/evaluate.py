@@ -32,8 +32,10 @@ def predict(
     batch_size: int = 64,
     device: str | torch.device = "cpu",
     bf16: bool = False,
+    levels: bool = False,
 ) -> np.ndarray:
-    """``(N, 2)`` predicted next centres in cm, in dataset order (model in eval mode)."""
+    """``(N, 2)`` predicted next centres in cm, in dataset order (model in eval mode);
+    with ``levels``, a quantile model's ``(N, L, 2)``."""
     device = torch.device(device)
     was_training = model.training
     model.eval()
@@ -43,9 +45,27 @@ def predict(
         pos = dataset.pos_cm[i : i + batch_size].to(device)  # (B, 2)
         axy = dataset.action_xy[i : i + batch_size].to(device)  # (B, 2)
         with _autocast(device, bf16):
-            out.append(model(images, pos, axy).float().cpu())
+            kw = {"levels": True} if levels else {}
+            out.append(model(images, pos, axy, **kw).float().cpu())
     model.train(was_training)
     return torch.cat(out).numpy() if out else np.zeros((0, 2), np.float32)
+
+
+def level_metrics(
+    levels_cm: np.ndarray, taus: tuple[float, ...], truth: np.ndarray
+) -> dict[str, float]:
+    """Of a quantile model's predictions ``(N, L, 2)`` at ``taus`` against ``truth (N, 2)``:
+    ``coverage_80`` (the share of coordinates within the 0.1-0.9 interval, target 0.8)
+    and ``crps_cm`` (per coordinate, twice the mean quantile loss over the levels: for
+    equally spaced levels, the midpoint rule of the CRPS integral; a point prediction's
+    CRPS is its absolute error, ``mae_cm``)."""
+    t = np.asarray(taus)[None, :, None]
+    err = truth[:, None, :] - levels_cm  # (N, L, 2)
+    out = {"crps_cm": float(2.0 * np.maximum(t * err, (t - 1.0) * err).mean())}
+    if 0.1 in taus and 0.9 in taus:
+        lo, hi = levels_cm[:, taus.index(0.1)], levels_cm[:, taus.index(0.9)]
+        out["coverage_80"] = float(((truth >= lo) & (truth <= hi)).mean())
+    return out
 
 
 def _errors(pred: np.ndarray, truth: np.ndarray) -> dict[str, float]:
@@ -162,9 +182,22 @@ def evaluate(
     :func:`action_spread_cm` (one prediction per grid action for every observation)."""
     pred = predict(model, dataset, batch_size=batch_size, device=device, bf16=bf16)
     out = metrics(pred, dataset, median_displacement_cm)
+    taus = _quantile_levels(model)
+    if taus and len(dataset):
+        q = predict(model, dataset, batch_size, device, bf16, levels=True)  # (N, L, 2)
+        out.update(level_metrics(q, taus, dataset.target_cm.numpy()))
+    else:
+        out["crps_cm"] = out["mae_cm"]  # a point prediction's CRPS: its absolute error
     if spread:
         out["action_spread_cm"] = action_spread_cm(model, dataset, device=device, bf16=bf16)
     return out
+
+
+def _quantile_levels(model: nn.Module) -> tuple[float, ...]:
+    """The levels of a quantile model (empty for a point model)."""
+    cfg = getattr(model, "cfg", None)
+    member = getattr(cfg, "member", cfg)
+    return tuple(getattr(member, "quantiles", ()))
 
 
 # BGR colours of the 5 grid columns (one per action in a row), as in the paper's figure.

@@ -128,15 +128,42 @@ def decide_members(
 ) -> torch.Tensor:
     """:func:`decide` per ensemble member: ``(S, K, A, 2)`` cm, S the members (1 for a
     single model)."""
+    out = decide_levels(model, obs, pos_cm, action_imgs, action_xy)  # (S, K, A, L, 2)
+    return out[:, :, :, median_level(model)]
+
+
+def levels_of(model: nn.Module) -> tuple[float, ...]:
+    """The quantile levels a model predicts (``(0.5,)``: the median only)."""
+    if isinstance(model, EnsembleDynamics):
+        return levels_of(model.members[0])
+    return tuple(getattr(model, "levels", (0.5,)))
+
+
+def median_level(model: nn.Module) -> int:
+    return levels_of(model).index(0.5)
+
+
+@torch.inference_mode()
+def decide_levels(
+    model: nn.Module,
+    obs: torch.Tensor,
+    pos_cm: torch.Tensor,
+    action_imgs: torch.Tensor,
+    action_xy: torch.Tensor,
+) -> torch.Tensor:
+    """:func:`decide_members` at every quantile level :func:`levels_of` the model:
+    ``(S, K, A, L, 2)`` cm."""
     if isinstance(model, EnsembleDynamics):
         dtype = _dtype(model)  # the members' inputs converted once
         o, a = _as_input(obs, dtype), _as_input(action_imgs, dtype)
-        return torch.cat([decide_members(m, o, pos_cm, a, action_xy) for m in model.members])
+        return torch.cat([decide_levels(m, o, pos_cm, a, action_xy) for m in model.members])
     dtype = _dtype(model)
     o = _as_input(obs, dtype)  # (K, 6, H, W)
     a = _as_input(action_imgs, dtype)  # (A, H, W)
-    assert isinstance(model, CNNDynamics | ViTDynamics)
-    return model.decide(o, pos_cm.float(), a, action_xy.float()).float()[None]
+    if isinstance(model, CNNDynamics):
+        return model.decide_levels(o, pos_cm.float(), a, action_xy.float()).float()[None]
+    assert isinstance(model, ViTDynamics)
+    return model.decide(o, pos_cm.float(), a, action_xy.float()).float()[None, :, :, None]
 
 
 def decision_inputs(

@@ -39,6 +39,7 @@ from grainctl.model import (
     with_formulation,
 )
 from grainctl.model.checkpoint import Checkpoint, CheckpointError, load_checkpoint, save_checkpoint
+from grainctl.model.common import pinball_loss
 from grainctl.model.evaluate import evaluate
 from grainctl.model.precision import PRECISIONS, inference_path
 from grainctl.representations import Preprocessing
@@ -265,16 +266,19 @@ def _median_displacement(ds: DynamicsDataset) -> tuple[float, float]:
 
 
 def _init_output_bias(model: nn.Module, ds: DynamicsDataset) -> None:
-    """Start from the training set's median: next position (absolute) or displacement."""
+    """Start from the training set's median (and quantiles, for a quantile model): next
+    position (absolute) or displacement."""
     cfg = getattr(model, "cfg")  # noqa: B009
     if len(ds) == 0:
         return
-    if cfg.target == "displacement":
-        med = np.median(ds.displacement_cm(), axis=0)
-    else:
-        med = np.median(ds.target_cm.numpy(), axis=0)
+    y = ds.displacement_cm() if cfg.target == "displacement" else ds.target_cm.numpy()
+    levels = getattr(cfg, "quantiles", ()) or (0.5,)
+    q = np.quantile(y, levels, axis=0).T / cfg.out_scale_cm  # (2, L)
+    # the head's raw outputs: the lowest level, then the softplus inverse of each step
+    steps = np.maximum(np.diff(q, axis=1), 1e-3)
+    raw = np.concatenate([q[:, :1], np.log(np.expm1(steps))], axis=1)  # (2, L)
     with torch.no_grad():
-        model.head.fc2.bias.copy_(torch.from_numpy(med / cfg.out_scale_cm).float())  # type: ignore[union-attr,operator]
+        model.head.fc2.bias.copy_(torch.from_numpy(raw.reshape(-1)).float())  # type: ignore[union-attr,operator]
 
 
 def _split(ds: DynamicsDataset, cfg: TrainConfig) -> tuple[list[str], list[str], list[str]]:
@@ -389,6 +393,8 @@ def _train(
     else:
         _init_output_bias(model, train_ds)
     model.to(ctx.device)
+    levels = getattr(model.cfg, "quantiles", ())
+    taus = torch.tensor(levels, device=ctx.device) if levels else None
     path = inference_path(cfg.precision, ctx.device)
     bf16 = path.name == "bf16"
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -455,8 +461,12 @@ def _train(
             pos, axy = pos.to(ctx.device), axy.to(ctx.device)  # (B, 2) each
             target = target.to(ctx.device)  # (B, 2)
             with torch.autocast(ctx.device.type, dtype=torch.bfloat16, enabled=bf16):
-                pred = net(images, pos, axy)  # (B, 2) cm
-            loss = (pred.float() - target).abs().mean()
+                # (B, 2) cm; a quantile model's (B, L, 2) levels
+                pred = net(images, pos, axy, **({} if taus is None else {"levels": True}))
+            if taus is None:
+                loss = (pred.float() - target).abs().mean()
+            else:  # twice the pinball loss: the L1 loss for the median alone
+                loss = 2.0 * pinball_loss(pred.float(), target, taus)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()

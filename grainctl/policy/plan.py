@@ -260,7 +260,7 @@ class ModelOutcomes:
         return PlanState({i: inp.positions[i] for i in stages}, stages, inp.obs)
 
     def sample(self, state: PlanState, candidates: Sequence[Candidate]) -> list[list[PlanState]]:
-        preds = self.predictor.predict_members(
+        preds = self.predictor.predict_samples(
             state.handle, dict(state.positions), tuple(candidates)
         )
         ids = list(state.positions)

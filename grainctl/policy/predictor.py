@@ -97,6 +97,8 @@ class ModelPredictor:
         self._check_representations(ckpt, calibration)
         self.inference: InferencePath = inference_path(precision)
         self._model = inference.prepare_for_inference(model, self.inference.dtype)
+        # the quantile levels it predicts ((0.5,): the median only)
+        self.levels: tuple[float, ...] = inference.levels_of(self._model)
         pre = ckpt.preprocessing
         self._size = pre.image_size
         self._side = pre.action_side
@@ -236,26 +238,39 @@ class ModelPredictor:
         self, obs: Observation, positions: dict[int, XY], candidates: tuple[Candidate, ...]
     ) -> dict[int, np.ndarray]:
         """``{id: (A, 2) slope cm}``: every obstacle of ``positions`` after each candidate
-        (an ensemble's mean, taken in the model's frame)."""
-        return {i: p[:, 0] for i, p in self._predict(obs, positions, candidates, True).items()}
+        (the median; an ensemble's mean of its members', taken in the model's frame)."""
+        out = self._predict(obs, positions, candidates, True)
+        return {i: p[:, 0, 0] for i, p in out.items()}
 
-    def predict_members(
+    def predict_samples(
         self, obs: Observation, positions: dict[int, XY], candidates: tuple[Candidate, ...]
     ) -> dict[int, np.ndarray]:
-        """``{id: (A, S, 2) slope cm}``: :meth:`predict` per ensemble member (S = 1 for a
-        single model); member ``s`` of every obstacle is one joint outcome."""
-        return self._predict(obs, positions, candidates, False)
+        """``{id: (A, N, 2) slope cm}``: N joint outcomes of every obstacle per candidate,
+        equally likely. Each ensemble member contributes its quantile levels (the median
+        alone for a point model): sample ``j`` of a member takes level ``j`` downhill for
+        every obstacle (one dig's avalanche carries all of them farther or less far) and
+        level ``(3 j + 1) mod L`` across the slope (sideways drift does not follow it)."""
+        out = self._predict(obs, positions, candidates, False)  # {id: (A, S, L, 2)}
+        n_levels = len(self.levels)
+        across = [(3 * j + 1) % n_levels if n_levels > 2 else j for j in range(n_levels)]
+        samples = {}
+        for i, p in out.items():
+            v = p[:, :, :, 1]  # (A, S, L)
+            u = p[:, :, across, 0]
+            samples[i] = np.stack([u, v], -1).reshape(p.shape[0], -1, 2)  # (A, S * L, 2)
+        return samples
 
     def _predict(
         self,
         obs: Observation,
         positions: dict[int, XY],
         candidates: tuple[Candidate, ...],
-        mean: bool,
+        median: bool,
     ) -> dict[int, np.ndarray]:
-        """``{id: (A, S, 2) slope cm}``, S = 1 with ``mean``."""
+        """``{id: (A, S, L, 2) slope cm}``: members by quantile levels; with ``median``
+        the members' mean at the median ``(A, 1, 1, 2)``."""
         if not positions or not candidates:
-            return {i: np.zeros((len(candidates), 1, 2)) for i in positions}
+            return {i: np.zeros((len(candidates), 1, 1, 2)) for i in positions}
         t0 = time.perf_counter()
         if obs.x_t.shape[:2] != (self._size, self._size):
             raise PolicyError(
@@ -287,13 +302,14 @@ class ModelPredictor:
         if self.threads is not None and torch.get_num_threads() != self.threads:
             torch.set_num_threads(self.threads)
         t1 = time.perf_counter()
-        out = inference.decide_members(self._model, torch.from_numpy(x), pos, act, axy)
-        if mean:
-            out = out.mean(0, keepdim=True)  # (1, K, A, 2)
+        out = inference.decide_levels(self._model, torch.from_numpy(x), pos, act, axy)
+        if median:  # (S, K, A, L, 2) -> (1, K, A, 1, 2)
+            m = self.levels.index(0.5)
+            out = out[:, :, :, m : m + 1].mean(0, keepdim=True)
         self.calls += 1
         t2 = time.perf_counter()
-        # (S, K, A, 2) model frame -> (K, A, S, 2) slope cm
-        pred = self.from_model_frame(out.permute(1, 2, 0, 3).numpy().astype(np.float64))
+        # (S, K, A, L, 2) model frame -> (K, A, S, L, 2) slope cm
+        pred = self.from_model_frame(out.permute(1, 2, 0, 3, 4).numpy().astype(np.float64))
         t3 = time.perf_counter()
         self.last_timing_ms = {
             "inputs_ms": (t1 - t0) * 1e3,

@@ -349,3 +349,58 @@ def test_a_cnn_decision_computes_only_where_each_action_reaches(cfg: CNNConfig) 
     torch.testing.assert_close(
         decide(model, obs, pos, imgs, axy).reshape(-1, 2), ref, atol=1e-4, rtol=1e-5
     )
+
+
+def test_a_quantile_model_s_levels_never_cross_and_its_decision_matches_its_forward() -> None:
+    from grainctl.model import QUANTILE_LEVELS
+    from grainctl.model.inference import decide_levels, levels_of, median_level
+
+    cfg = preset("small-quantile")
+    assert isinstance(cfg, CNNConfig) and cfg.quantiles == QUANTILE_LEVELS
+    model = _trained_like(cfg)
+    images, pos, axy = _inputs(6)
+    with torch.inference_mode():
+        q = model(images, pos, axy, levels=True)  # (B, L, 2)
+        assert q.shape == (6, 5, 2) and (q.diff(dim=1) > 0).all()
+        torch.testing.assert_close(model(images, pos, axy), q[:, 2])  # the point: the median
+    assert levels_of(model) == QUANTILE_LEVELS and median_level(model) == 2
+    grid = ActionGrid()
+    obs = (images[:3, :6] * 255).to(torch.uint8)
+    acts, centres = torch.from_numpy(action_images(grid)), torch.from_numpy(grid.centers())
+    out = decide_levels(model, obs, pos[:3], acts, centres)  # (1, K, A, L, 2)
+    imgs = torch.cat([obs.repeat_interleave(15, 0), acts.repeat(3, 1, 1)[:, None]], dim=1)
+    with torch.inference_mode():
+        ref = model(
+            imgs.float() / 255, pos[:3].repeat_interleave(15, 0), centres.repeat(3, 1), levels=True
+        )
+    torch.testing.assert_close(out[0].reshape(-1, 5, 2), ref, atol=1e-4, rtol=1e-5)
+    with pytest.raises(ValueError, match="median"):
+        CNNConfig(quantiles=(0.1, 0.9))
+    with pytest.raises(ValueError, match="increasing"):
+        CNNConfig(quantiles=(0.5, 0.3))
+    assert config_from_dict(json.loads(json.dumps(config_to_dict(cfg)))) == cfg
+
+
+def test_the_quantile_loss_and_the_scores_of_a_distribution() -> None:
+    from grainctl.model.common import pinball_loss
+    from grainctl.model.evaluate import level_metrics
+
+    target = torch.tensor([[1.0, -2.0]])
+    med = torch.tensor([[[0.0, 0.0]]])  # (B, L = 1, 2)
+    # at the median alone the quantile loss is half the L1 loss
+    assert pinball_loss(med, target, torch.tensor([0.5])).item() == pytest.approx(0.75)
+    rng = np.random.default_rng(0)
+    truth = rng.normal(size=(20000, 2))
+    taus = (0.1, 0.3, 0.5, 0.7, 0.9)
+    from statistics import NormalDist
+
+    exact = np.array([NormalDist().inv_cdf(t) for t in taus])
+    calibrated = np.broadcast_to(exact[None, :, None], (len(truth), 5, 2))
+    good = level_metrics(calibrated, taus, truth)
+    assert abs(good["coverage_80"] - 0.8) < 0.01
+    narrow = level_metrics(calibrated * 0.3, taus, truth)
+    assert narrow["coverage_80"] < 0.4 and narrow["crps_cm"] > good["crps_cm"]
+    point = np.abs(truth).mean()  # the CRPS of a point prediction at 0: its absolute error
+    assert good["crps_cm"] < point
+    # a calibrated normal forecast's mean CRPS is 1/sqrt(pi) (a point at 0: E|X| = 0.798)
+    assert good["crps_cm"] == pytest.approx(1 / np.sqrt(np.pi), abs=0.05)

@@ -77,10 +77,10 @@ def _grid(calib: Calibration) -> tuple[Candidate, ...]:
 
 @pytest.fixture
 def spy(monkeypatch: pytest.MonkeyPatch) -> Iterator[list[tuple[torch.Tensor, ...]]]:
-    """Every outermost call of inference.decide_members, with its tensors (an ensemble's
+    """Every outermost call of inference.decide_levels, with its tensors (an ensemble's
     members are decided inside that one call)."""
     calls: list[tuple[torch.Tensor, ...]] = []
-    real = inference.decide_members
+    real = inference.decide_levels
     depth = [0]
 
     def counting(model: Any, *args: torch.Tensor) -> torch.Tensor:
@@ -92,7 +92,7 @@ def spy(monkeypatch: pytest.MonkeyPatch) -> Iterator[list[tuple[torch.Tensor, ..
         finally:
             depth[0] -= 1
 
-    monkeypatch.setattr(inference, "decide_members", counting)
+    monkeypatch.setattr(inference, "decide_levels", counting)
     yield calls
 
 
@@ -328,12 +328,12 @@ def test_the_model_runs_on_the_configured_threads_in_the_thread_that_predicts(
         ModelPredictor(SMALL, calib, threads=0)
 
 
-def test_each_ensemble_member_gives_one_joint_outcome(
+def test_each_ensemble_member_of_a_point_model_gives_one_joint_outcome(
     predictor: ModelPredictor, calib: Calibration, obs2: Observation
 ) -> None:
     cands = _grid(calib)
     positions = obs2.centres_cm()
-    members = predictor.predict_members(obs2, positions, cands)
+    members = predictor.predict_samples(obs2, positions, cands)
     mean = predictor.predict(obs2, positions, cands)
     n = getattr(predictor.checkpoint.config, "size", 1)
     assert n == 3  # the shipped model: an ensemble of three
