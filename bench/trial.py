@@ -15,7 +15,10 @@ perception, the small model's grain policy, the store with fsyncs).
   trials (reset, first frame and final record included);
 - ``step_wall_ms_p50``: wall time of a whole step; ``speedup``: the emulators';
   ``moves_per_step``; ``checkpoint``: the model used (``models/grain-sim-small.pt``,
-  else the shipped ``models/grain-release-small.pt``).
+  else the shipped ``models/grain-release-small.pt``);
+- ``plan_decide_ms_p50`` / ``_p90``: a grain-plan decision (two digs ahead) over the same
+  model, made after the trials on every decision input they gave the grain policy (which
+  they follow), with the predictor's threads (torch's default here); ``plan_decisions``.
 
 Trials: ``single`` and ``multi`` (K = 4, the largest decision), seeded.
 """
@@ -48,6 +51,7 @@ def _pct(values: list[float], q: float) -> float | None:
 async def _run(quick: bool, speedup: float | None) -> dict[str, Any]:
     from grainctl.config import load_settings
     from grainctl.policy import make_policy
+    from grainctl.policy.base import Decision, DecisionInput, Policy
     from grainctl.policy.predictor import ModelPredictor  # torch, before the legs are armed
     from grainctl.rig import Rig
     from grainctl.stepping import FaultLatch
@@ -55,6 +59,22 @@ async def _run(quick: bool, speedup: float | None) -> dict[str, Any]:
     from grainctl.trials.evaluate import EVAL_SIM_SPEEDUP
     from grainctl.trials.profiles import trial_sim_settings
     from grainctl.trials.runner import TrialRequest, TrialRunner, calibrate_on_rig
+
+    class Recording:
+        """The grain policy, keeping every decision input it was given."""
+
+        name = "grain"
+
+        def __init__(self, inner: Policy) -> None:
+            self.inner = inner
+            self.inputs: list[DecisionInput] = []
+
+        def reset(self, seed: int) -> None:
+            self.inner.reset(seed)
+
+        def decide(self, inp: DecisionInput) -> Decision:
+            self.inputs.append(inp)
+            return self.inner.decide(inp)
 
     ckpt = next((p for p in CHECKPOINTS if p.is_file()), None)
     if ckpt is None:
@@ -71,7 +91,7 @@ async def _run(quick: bool, speedup: float | None) -> dict[str, Any]:
         async with Rig(settings, on_fault=faults) as rig:
             calib = await calibrate_on_rig(rig)
             predictor = await asyncio.to_thread(ModelPredictor, ckpt, calib)
-            policy = make_policy("grain", predictor)
+            policy = Recording(make_policy("grain", predictor))
             with TrialStore(Path(tmp) / "store") as store:
                 runner = TrialRunner(rig, store, calib, policy, faults=faults)
                 for task, seed, steps in plan:
@@ -86,6 +106,12 @@ async def _run(quick: bool, speedup: float | None) -> dict[str, Any]:
                         counts[k] = counts.get(k, 0) + n
                     wall += out.wall_s
                     sim += out.sim_s or 0.0
+    planner = make_policy("grain-plan", predictor)  # the rig closed: nothing to feed meanwhile
+    plan_ms = []
+    for inp in policy.inputs:
+        t = time.perf_counter()
+        planner.decide(inp)
+        plan_ms.append((time.perf_counter() - t) * 1000.0)
     overhead = [sum(t.get(p, 0.0) for p in OVERHEAD_PHASES) for t in timings]
     compute = [sum(t.get(p, 0.0) for p in ("observe", "decide", "record")) for t in timings]
     result: dict[str, Any] = {
@@ -103,6 +129,9 @@ async def _run(quick: bool, speedup: float | None) -> dict[str, Any]:
             for o in outcomes
         ],
         "checkpoint": str(ckpt.relative_to(ROOT)),
+        "plan_decide_ms_p50": _pct(plan_ms, 0.5),
+        "plan_decide_ms_p90": _pct(plan_ms, 0.9),
+        "plan_decisions": len(plan_ms),
         "wall_s": wall,
         "sim_s": sim,
     }
