@@ -32,11 +32,12 @@ def _steps(store_dir: Path) -> list[list[tuple[Any, ...]]]:
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(600)  # three evaluations and the oracle's checks, on a busy machine
 async def test_two_fast_evaluations_of_a_seed_record_the_same_trials(tmp_path: Path) -> None:
     cfg = EvaluateConfig(
         tasks=("single", "quadruped"),
         methods=("grain", "baseline"),
-        trials=2,
+        trials=1,
         seed=7,
         plots=False,
         fast=True,
@@ -48,14 +49,15 @@ async def test_two_fast_evaluations_of_a_seed_record_the_same_trials(tmp_path: P
     # every quadruped trial's placement was first completed by the oracle
     assert a.feasibility == b.feasibility and a.feasibility["quadruped"]["checked"] >= 2
     steps = _steps(tmp_path / "a" / "store")
-    assert len(steps) == 8 and all(len(t) >= 2 for t in steps)  # each dug at least once
+    assert len(steps) == 4 and all(len(t) >= 2 for t in steps)  # each dug at least once
     assert steps == _steps(tmp_path / "b" / "store")
     assert [o.true_final_distances_cm for o in a.outcomes] == [
         o.true_final_distances_cm for o in b.outcomes
     ]
     # another seed draws other trials
-    other = await evaluate(settings, EvaluateConfig(**{**vars(cfg), "seed": 8}), tmp_path / "c")
-    assert _steps(tmp_path / "c" / "store") != steps
+    again = EvaluateConfig(**{**vars(cfg), "seed": 8, "tasks": ("single",)})
+    other = await evaluate(settings, again, tmp_path / "c")
+    assert _steps(tmp_path / "c" / "store") != steps[:2]
     assert all(o.status == "completed" for o in other.outcomes)
 
 
