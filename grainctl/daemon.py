@@ -67,7 +67,7 @@ from grainctl.errors import GrainctlError
 from grainctl.events import EventBus
 from grainctl.perception import Calibration, Observation, PerceptionError, calibrate, observe
 from grainctl.perception.config import PerceptionConfig
-from grainctl.policy import MODEL_ACTION_INPUT, make_policy
+from grainctl.policy import METHOD_MODEL, make_policy
 from grainctl.representations import depth_to_jet
 from grainctl.rig import Rig
 from grainctl.store import (
@@ -89,16 +89,23 @@ if TYPE_CHECKING:
 logger = logging.getLogger(__name__)
 
 CALIBRATION_FILE = "calibration.json"
-# the dynamics models of the learned policies, by the action input they take:
-# ``grain`` and ``grain-plus`` the image-action model (trained on the simulated rig's
-# data for the simulated rig, fine-tuned on the release for hardware), ``vector`` the
-# vector-action ablation (trained on simulated data only)
+# the dynamics models of the learned policies (grainctl.policy.METHOD_MODEL): ``grain``
+# and ``grain-plus`` the image-action model (trained on the simulated rig's data for the
+# simulated rig, fine-tuned on the release for hardware), ``vector`` the vector-action
+# ablation (trained on simulated data only), ``grain-plan`` the quantile model of the
+# outcome on the simulated rig (on hardware, until one is trained on the release, the
+# image-action ensemble, its members as the samples)
 _MODELS = DEFAULT_CONFIG.parent / "models"
 DEFAULT_CHECKPOINTS: dict[str, dict[str, Path]] = {
-    "sim": {"image": _MODELS / "grain-sim-small.pt", "vector": _MODELS / "grain-sim-vector.pt"},
+    "sim": {
+        "image": _MODELS / "grain-sim-small.pt",
+        "vector": _MODELS / "grain-sim-vector.pt",
+        "plan": _MODELS / "grain-sim-quantile.pt",
+    },
     "hardware": {
         "image": _MODELS / "grain-release-small.pt",
         "vector": _MODELS / "grain-sim-vector.pt",
+        "plan": _MODELS / "grain-release-small.pt",
     },
 }
 MAX_OBSTACLES = 4  # K: obstacles in one trial
@@ -484,7 +491,8 @@ class Daemon:
     folder) holds the trial store and ``calibration.json``; ``checkpoint`` and
     ``vector_checkpoint`` are the dynamics models of the learned policies, image-action
     and vector-action (default: the shipped ones for the backend,
-    :data:`DEFAULT_CHECKPOINTS`). ``preload_model`` imports
+    :data:`DEFAULT_CHECKPOINTS`; grain-plan takes the shipped planner's model, or
+    ``checkpoint`` when one is given). ``preload_model`` imports
     the model's libraries (torch) at start, before the devices open: imported during a
     trial, they would take the CPU from the drivers' keep-alive traffic.
     """
@@ -524,6 +532,8 @@ class Daemon:
         self.vector_checkpoint = (
             vector_checkpoint if vector_checkpoint is not None else shipped["vector"]
         )
+        # grain-plan's model: the shipped one, or the image checkpoint given instead
+        self.plan_checkpoint = shipped["plan"] if checkpoint is None else self.checkpoint
         self._predictors: dict[Path | str, Any] = {}  # by checkpoint, loaded on first use
         # the model's number format (InferencePath.to_json()), once torch is imported
         self.inference: dict[str, Any] | None = None
@@ -1017,9 +1027,12 @@ class Daemon:
         """The policy of ``method``; learned ones share the predictor of their model's
         checkpoint, loaded (off the event loop) on first use."""
         predictor = None
-        if method in MODEL_ACTION_INPUT:
-            vector = MODEL_ACTION_INPUT[method] == "vector"
-            checkpoint = self.vector_checkpoint if vector else self.checkpoint
+        if method in METHOD_MODEL:
+            checkpoint = {
+                "image": self.checkpoint,
+                "vector": self.vector_checkpoint,
+                "plan": self.plan_checkpoint,
+            }[METHOD_MODEL[method]]
             predictor = self._predictors.get(checkpoint)
             if predictor is None:
                 try:

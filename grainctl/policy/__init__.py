@@ -38,6 +38,9 @@ if TYPE_CHECKING:
     from grainctl.policy.predictor import ModelPredictor
 
 METHODS = ("grain", "vector", "baseline", "grain-plus", "grain-plan")
+# which shipped model each learned method takes: the image-action model, the vector
+# ablation, or the planner's (a distribution over outcomes where one is shipped)
+METHOD_MODEL = {"grain": "image", "vector": "vector", "grain-plus": "image", "grain-plan": "plan"}
 # the action input of the model each learned method takes
 MODEL_ACTION_INPUT = {
     "grain": "image",
@@ -80,6 +83,7 @@ def __getattr__(name: str) -> Any:
 
 __all__ = [
     "METHODS",
+    "METHOD_MODEL",
     "MODEL_ACTION_INPUT",
     "XY",
     "BaselinePolicy",

@@ -35,6 +35,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from grainctl.config import DEFAULT_CONFIG, load_settings
     from grainctl.trials.evaluate import (
         DEFAULT_CHECKPOINT,
+        DEFAULT_PLAN_CHECKPOINT,
         DEFAULT_VECTOR_CHECKPOINT,
         EVAL_SIM_SPEEDUP,
         EvalProgress,
@@ -56,6 +57,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             max_steps=args.max_steps,
             checkpoint=args.checkpoint or DEFAULT_CHECKPOINT,
             vector_checkpoint=args.vector_checkpoint or DEFAULT_VECTOR_CHECKPOINT,
+            plan_checkpoint=args.plan_checkpoint or DEFAULT_PLAN_CHECKPOINT,
             speedup=EVAL_SIM_SPEEDUP if args.speedup is None else args.speedup,
             plots=not args.no_plots,
             max_faults=args.max_faults,
@@ -116,6 +118,12 @@ def register(subparsers: Any) -> None:
     p.add_argument("--checkpoint", type=Path, default=None, help="image-action model checkpoint")
     p.add_argument(
         "--vector-checkpoint", type=Path, default=None, help="vector-action model checkpoint"
+    )
+    p.add_argument(
+        "--plan-checkpoint",
+        type=Path,
+        default=None,
+        help="grain-plan's model (default: models/grain-sim-quantile.pt)",
     )
     p.add_argument("--out", type=Path, default=None, help="folder (default: <data dir>/evaluate)")
     p.add_argument("--speedup", type=float, default=None, help="simulated time speedup (50)")

@@ -63,6 +63,7 @@ logger = logging.getLogger(__name__)
 
 ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_CHECKPOINT = ROOT / "models" / "grain-sim-small.pt"
+DEFAULT_PLAN_CHECKPOINT = ROOT / "models" / "grain-sim-quantile.pt"
 DEFAULT_VECTOR_CHECKPOINT = ROOT / "models" / "grain-sim-vector.pt"
 EVAL_SIM_SPEEDUP = 50.0
 METHOD_LABELS = {
@@ -98,6 +99,7 @@ class EvaluateConfig:
     max_steps: int = 20
     checkpoint: Path = DEFAULT_CHECKPOINT
     vector_checkpoint: Path = DEFAULT_VECTOR_CHECKPOINT
+    plan_checkpoint: Path = DEFAULT_PLAN_CHECKPOINT  # grain-plan's
     speedup: float = EVAL_SIM_SPEEDUP
     plots: bool = True
     # the world excavated directly (grainctl.rig.DirectRig: no device emulators, nothing in
@@ -421,11 +423,20 @@ def _predictor(path: Path, calib: Calibration, what: str, precision: str) -> Any
 
 
 def _missing(path: Path, what: str) -> EvaluateError:
-    flag = "--vector-checkpoint" if what == "vector" else "--checkpoint"
+    flag = {"vector": "--vector-checkpoint", "plan": "--plan-checkpoint"}.get(what, "--checkpoint")
     return EvaluateError(
         f"{what} checkpoint {path} does not exist; train one on simulated collection data "
         f"(grainctl collect, then grainctl train) or pass its path with {flag}"
     )
+
+
+def _checkpoint(config: EvaluateConfig, method: str) -> tuple[str, Path]:
+    """The model a learned method takes (:data:`grainctl.policy.METHOD_MODEL`) and its path."""
+    from grainctl.policy import METHOD_MODEL
+
+    what = METHOD_MODEL[method]
+    paths = {"image": config.checkpoint, "vector": config.vector_checkpoint}
+    return what, paths.get(what, config.plan_checkpoint)
 
 
 def check_checkpoints(config: EvaluateConfig) -> None:
@@ -433,8 +444,7 @@ def check_checkpoints(config: EvaluateConfig) -> None:
     for m in config.methods:
         if m in ("baseline", *EVAL_ONLY_METHODS):
             continue
-        what = "vector" if m == "vector" else "image"
-        path = config.vector_checkpoint if what == "vector" else config.checkpoint
+        what, path = _checkpoint(config, m)
         if not Path(path).is_file():
             raise _missing(path, what)
 
@@ -447,7 +457,7 @@ def build_policies(
     digs in copies of ``rig``'s simulated world."""
     from grainctl.policy import make_policy
 
-    preds: dict[str, Any] = {}
+    preds: dict[Path, Any] = {}  # by checkpoint
     out: dict[str, Policy] = {}
     for m in config.methods:
         if m == "baseline":
@@ -456,12 +466,11 @@ def build_policies(
         if m == "oracle":
             out[m] = oracle_for(rig, calib)
             continue
-        key = "vector" if m == "vector" else "image"
-        if key not in preds:
-            path = config.vector_checkpoint if key == "vector" else config.checkpoint
-            preds[key] = _predictor(path, calib, key, precision)
+        what, path = _checkpoint(config, m)
+        if path not in preds:
+            preds[path] = _predictor(path, calib, what, precision)
         try:
-            out[m] = make_policy(m, preds[key])
+            out[m] = make_policy(m, preds[path])
         except ValueError as err:
             raise EvaluateError(f"{m}: {err}") from None
     return out

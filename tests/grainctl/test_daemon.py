@@ -242,3 +242,18 @@ async def test_concurrent_trial_list_requests_share_one_read(
         assert page["total"] == 4 and [t["seed"] for t in page["trials"]] == [3, 2]
     finally:
         d.store.close()
+
+
+def test_each_learned_method_takes_its_shipped_model_or_the_one_given(tmp_path: Path) -> None:
+    from grainctl.daemon import DEFAULT_CHECKPOINTS
+
+    d = Daemon(sim_settings(), data_dir=tmp_path, preload_model=False)
+    shipped = DEFAULT_CHECKPOINTS["sim"]
+    assert (d.checkpoint, d.vector_checkpoint, d.plan_checkpoint) == (
+        shipped["image"],
+        shipped["vector"],
+        shipped["plan"],
+    )
+    assert shipped["plan"].is_file() and shipped["plan"] != shipped["image"]
+    given = Daemon(sim_settings(), data_dir=tmp_path / "b", preload_model=False, checkpoint="m.pt")
+    assert given.plan_checkpoint == given.checkpoint == "m.pt"

@@ -15,6 +15,7 @@ from grainctl.trials.evaluate import (
     EvaluateConfig,
     EvaluateError,
     build_policies,
+    check_checkpoints,
     markdown_table,
     schedule,
     summarize,
@@ -99,6 +100,10 @@ def test_a_missing_checkpoint_is_named() -> None:
     cfg = EvaluateConfig(methods=("grain",), checkpoint=Path("models/nope.pt"))
     with pytest.raises(EvaluateError, match=r"models/nope\.pt does not exist"):
         build_policies(cfg, calib=None)  # type: ignore[arg-type]
+    # grain-plan takes its own model: the image checkpoint does not stand in for it
+    plan = EvaluateConfig(methods=("grain", "grain-plan"), plan_checkpoint=Path("models/q.pt"))
+    with pytest.raises(EvaluateError, match=r"plan checkpoint models/q\.pt .*--plan-checkpoint"):
+        check_checkpoints(plan)
 
 
 @pytest.mark.skipif(not SHIPPED.is_file(), reason="the shipped small checkpoint is absent")
