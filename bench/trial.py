@@ -16,9 +16,10 @@ perception, the small model's grain policy, the store with fsyncs).
 - ``step_wall_ms_p50``: wall time of a whole step; ``speedup``: the emulators';
   ``moves_per_step``; ``checkpoint``: the model used (``models/grain-sim-small.pt``,
   else the shipped ``models/grain-release-small.pt``);
-- ``plan_decide_ms_p50`` / ``_p90``: a grain-plan decision (two digs ahead) over the same
-  model, made after the trials on every decision input they gave the grain policy (which
-  they follow), with the predictor's threads (torch's default here); ``plan_decisions``.
+- ``plan_decide_ms_p50`` / ``_p90``: a grain-plan decision (two digs ahead) over its own
+  model (``plan_checkpoint``: ``models/grain-sim-quantile.pt`` where present, else the
+  grain model), made after the trials on every decision input they gave the grain policy
+  (which they follow), with torch's default threads; ``plan_decisions``.
 
 Trials: ``single`` and ``multi`` (K = 4, the largest decision), seeded.
 """
@@ -36,6 +37,7 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 CHECKPOINTS = (ROOT / "models" / "grain-sim-small.pt", ROOT / "models" / "grain-release-small.pt")
+PLAN_CHECKPOINT = ROOT / "models" / "grain-sim-quantile.pt"
 OVERHEAD_PHASES = ("frame", "observe", "decide", "record")
 
 logger = logging.getLogger(__name__)
@@ -106,7 +108,9 @@ async def _run(quick: bool, speedup: float | None) -> dict[str, Any]:
                         counts[k] = counts.get(k, 0) + n
                     wall += out.wall_s
                     sim += out.sim_s or 0.0
-    planner = make_policy("grain-plan", predictor)  # the rig closed: nothing to feed meanwhile
+    # the rig closed: nothing to feed meanwhile
+    plan_ckpt = PLAN_CHECKPOINT if PLAN_CHECKPOINT.is_file() else ckpt
+    planner = make_policy("grain-plan", ModelPredictor(plan_ckpt, calib))
     plan_ms = []
     for inp in policy.inputs:
         t = time.perf_counter()
@@ -129,6 +133,7 @@ async def _run(quick: bool, speedup: float | None) -> dict[str, Any]:
             for o in outcomes
         ],
         "checkpoint": str(ckpt.relative_to(ROOT)),
+        "plan_checkpoint": str(plan_ckpt.relative_to(ROOT)),
         "plan_decide_ms_p50": _pct(plan_ms, 0.5),
         "plan_decide_ms_p90": _pct(plan_ms, 0.9),
         "plan_decisions": len(plan_ms),

@@ -69,6 +69,7 @@ class Outcomes(Protocol):
 class PlanConfig:
     depth: int = 2  # digs looked ahead (1 or 2)
     width: int = 4  # first digs expanded at depth 2, the best by their one-dig value
+    branch: int = 5  # outcomes of a first dig expanded at depth 2, evenly spaced among its samples
     success_cm: float = SUCCESS_RADIUS_CM
     gamma: float = 0.9  # an obstacle not yet placed is worth at most this
     horizon_cm: float = 15.0  # the distance over which an obstacle's value falls by 1/e
@@ -83,6 +84,8 @@ class PlanConfig:
             raise ValueError("depth must be 1 or 2")
         if self.width < 1:
             raise ValueError("width must be >= 1")
+        if self.branch < 1:
+            raise ValueError("branch must be >= 1")
         if not self.success_cm > 0:
             raise ValueError("success_cm must be > 0")
         if not 0 < self.gamma < 1:
@@ -199,7 +202,7 @@ class PlanPolicy:
         q = q1.copy()
         if self.config.depth >= 2:
             for a in np.argsort(-q1, kind="stable")[: self.config.width]:
-                q[a] = np.mean([self._best_after(s, cands) for s in first[a]])
+                q[a] = np.mean([self._best_after(s, cands) for s in self._branch(first[a])])
         best = int(np.argmax(q))
         predictions = {
             i: np.array([np.mean([s.positions[i] for s in row], axis=0) for row in first])
@@ -223,6 +226,15 @@ class PlanPolicy:
             f"{100 * lost:.0f} % lost; depth {self.config.depth}; {self.outcomes.name})"
         )
         return Decision(cand, scores, predictions, reason)
+
+    def _branch(self, outcomes: list[PlanState]) -> list[PlanState]:
+        """At most ``branch`` of a dig's sampled outcomes, evenly spaced (in the model's
+        order: members by level, so that each keeps a spread)."""
+        n = len(outcomes)
+        if n <= self.config.branch:
+            return outcomes
+        picks = np.linspace(0, n - 1, self.config.branch).round().astype(int)
+        return [outcomes[i] for i in picks]
 
     def _best_after(self, state: PlanState, cands: tuple[Candidate, ...]) -> float:
         """max(V(s), the best second dig's expected value) from ``state``."""
