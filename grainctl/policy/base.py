@@ -13,6 +13,8 @@ obstacle for every candidate.
 
 from __future__ import annotations
 
+import math
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Protocol
 
@@ -40,6 +42,21 @@ class StepSummary:
     action: int
     before: dict[int, XY]
     after: dict[int, XY]
+
+
+def movements(step: StepSummary) -> dict[int, float]:
+    """How far each obstacle seen before and after ``step`` moved in it (cm)."""
+    return {i: math.dist(p, step.after[i]) for i, p in step.before.items() if i in step.after}
+
+
+def still(moves: Sequence[dict[int, float]], ids: Iterable[int], still_cm: float, n: int) -> bool:
+    """The trial's rule (ii): over the last ``n`` excavations (``moves``, oldest first, each
+    obstacle's movement in one), every obstacle of ``ids`` moved at most ``still_cm`` in
+    total; False with fewer than ``n``."""
+    if len(moves) < n:
+        return False
+    last = moves[-n:]
+    return all(sum(m.get(i, 0.0) for m in last) <= still_cm for i in ids)
 
 
 @dataclass(frozen=True, eq=False)

@@ -31,7 +31,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from grainctl.policy.base import XY, Candidate, Decision, DecisionInput
+from grainctl.policy.base import XY, Candidate, Decision, DecisionInput, movements, still
 from grainctl.policy.errors import PolicyError
 
 SUCCESS_RADIUS_CM = 2.5
@@ -172,11 +172,8 @@ class PlanPolicy:
     def _still(self, state: PlanState) -> bool:
         """Rule (ii): every obstacle moved at most ``still_cm`` in total over the last
         ``still_steps`` excavations."""
-        n = self.config.still_steps
-        if len(state.moves) < n:
-            return False
-        last = state.moves[-n:]
-        return all(sum(m.get(i, 0.0) for m in last) <= self.config.still_cm for i in self._targets)
+        c = self.config
+        return still(state.moves, self._targets, c.still_cm, c.still_steps)
 
     # --- deciding --------------------------------------------------------------------
 
@@ -194,7 +191,7 @@ class PlanPolicy:
                 raise PolicyError(f"obstacle {ident}'s target is not among its targets")
             self._targets[ident] = ts
             stages[ident] = ts.index(inp.targets[ident])
-        root = replace(self.outcomes.root(inp, stages), moves=self._history_moves(inp, ids))
+        root = replace(self.outcomes.root(inp, stages), moves=self._history_moves(inp))
         now = self.value(root)
         cands = tuple(inp.candidates)
         first = [[self.child(root, s) for s in row] for row in self.outcomes.sample(root, cands)]
@@ -245,16 +242,9 @@ class PlanPolicy:
         best = max(np.mean([self.value(self.child(state, s)) for s in row]) for row in second)
         return max(v, float(best))
 
-    def _history_moves(self, inp: DecisionInput, ids: list[int]) -> tuple[dict[int, float], ...]:
+    def _history_moves(self, inp: DecisionInput) -> tuple[dict[int, float], ...]:
         """The movements of the trial's last excavations (perceived)."""
-        return tuple(
-            {
-                i: math.dist(step.before[i], step.after[i])
-                for i in ids
-                if i in step.before and i in step.after
-            }
-            for step in inp.history[-self.config.still_steps :]
-        )
+        return tuple(movements(s) for s in inp.history[-self.config.still_steps :])
 
 
 class ModelOutcomes:

@@ -55,7 +55,15 @@ import numpy as np
 
 from drivers.faults import DeviceFault
 from grainctl.errors import GrainctlError
-from grainctl.policy.base import Candidate, Decision, DecisionInput, Policy, StepSummary
+from grainctl.policy.base import (
+    Candidate,
+    Decision,
+    DecisionInput,
+    Policy,
+    StepSummary,
+    movements,
+    still,
+)
 from grainctl.stepping import (
     HOME_MM,
     FaultLatch,
@@ -750,19 +758,9 @@ class TrialRunner:
     def _still(self, run: _Run) -> bool:
         """Rule (ii): every obstacle moved at most ``still_cm`` in total over the last
         ``still_steps`` excavations."""
-        n = self.options.still_steps
-        if len(run.history) < n:
-            return False
-        last = run.history[-n:]
-        for ident in run.ids:
-            moved = sum(
-                math.dist(s.before[ident], s.after[ident])
-                for s in last
-                if ident in s.before and ident in s.after
-            )
-            if moved > self.options.still_cm:
-                return False
-        return True
+        o = self.options
+        moves = [movements(s) for s in run.history[-o.still_steps :]]
+        return still(moves, run.ids, o.still_cm, o.still_steps)
 
     def _success(self, run: _Run) -> bool:
         tol = self.options.success_cm
