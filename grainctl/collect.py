@@ -837,6 +837,8 @@ async def collect(
                     near_mm=calib.config.near_mm,
                     far_mm=calib.config.far_mm,
                     crop=calib.config.crop,
+                    # several obstacles: a row per obstacle, the others masked (Alg. 2)
+                    every_obstacle=plan_config.obstacles > 1,
                 ),
                 to_release=calib.to_release,
                 blank=blank,

@@ -35,6 +35,7 @@ from grainctl.representations import (
     action_image,
     delta_image,
     depth_to_jet,
+    mask_obstacles,
     release_view,
 )
 from grainctl.store.db import TrialStore
@@ -68,6 +69,12 @@ class ExportConfig:
     cm_per_unit: float = 40.0
     # Obstacle whose centre label.csv gives; -1: the lowest id seen in the trial's first step.
     obstacle_id: int = -1
+    # Every obstacle of the trial's first step as a trial of its own (named
+    # <prefix>_<trial id>-o<obstacle id>), the others masked as a decision masks them
+    # (Alg. 2: the window mean in x_t, zero in Δx_t); obstacle_id is then not used.
+    every_obstacle: bool = False
+    # the obstacles' radius for that mask, slope cm (the standard hemisphere's)
+    mask_radius_cm: float = 2.5
     overwrite: bool = False
 
     def __post_init__(self) -> None:
@@ -167,6 +174,87 @@ def _trials(store: TrialStore, trial_ids: Sequence[int] | None) -> list[TrialRec
     return sorted(out, key=lambda t: t.id)
 
 
+def _export_obstacle(
+    store: TrialStore,
+    trial: TrialRecord,
+    steps: Sequence[StepRecord],
+    ident: int,
+    tname: str,
+    out: Path,
+    cfg: ExportConfig,
+    grid: ActionGrid,
+    centre_of: CentreMap,
+    blank: np.ndarray | None,
+    rows: list[tuple[str, float, float, int]],
+    skipped: list[str],
+    warnings: list[str],
+    names: list[str],
+) -> None:
+    """The rows of obstacle ``ident`` of one trial, as trial ``tname`` (appended to
+    ``rows``, ``skipped``, ``warnings`` and ``names``)."""
+    prev_x: np.ndarray | None = None
+    prev_index = -1
+    n_before = len(rows)
+    for st in steps:
+        where = f"trial {trial.id} step {st.index}"
+        if st.frame_path is None:
+            skipped.append(f"{where}: no frame")
+            continue
+        try:
+            depth = store.load_frame(st)
+        except StoreError as err:
+            skipped.append(f"{where}: {err}")
+            continue
+        if blank is not None:
+            depth = np.where(blank, 0, depth).astype(depth.dtype)
+        this_prev = prev_x if prev_index == st.index - 1 else None
+        has_prev = st.index == 0 or this_prev is not None
+        ob = _centre(st.obstacles_before, ident)
+        why = None
+        if st.action_index is None:
+            why = "no action"
+        elif ob is None:
+            why = f"obstacle {ident} not detected"
+        elif not has_prev:
+            why = "previous frame unavailable, so Δx is unknown"
+        if why is not None or ob is None or st.action_index is None:
+            skipped.append(f"{where}: {why}")
+            prev_x, prev_index = render_view(depth, cfg), st.index
+            continue
+        x, dx, act = render_step(depth, this_prev, st.action_index, cfg, grid)
+        prev_x, prev_index = x, st.index  # Δx of the next step: from the unmasked view
+        others = [o for o in st.obstacles_before if o.id != ident]
+        if cfg.every_obstacle and others:
+            x, dx = _mask_others(x, dx, others, ob, cfg, centre_of)
+        name = f"{tname}_{st.index}.png"
+        _write(out / RAW_DIR / name, _png(x))
+        _write(out / DELTA_DIR / name, _png(dx))
+        _write(out / ACTION_DIR / f"{tname}_{st.index}_action.png", _png(act, bilevel=True))
+        cx, cy = centre_of(ob.x_cm, ob.y_cm)
+        if not (0.0 < cx < 1.0 and 0.0 < cy < 1.0):
+            warnings.append(f"{where}: centre ({cx:.4f}, {cy:.4f}) is outside the view")
+        rows.append((name, float(cx), float(cy), int(st.action_index)))
+    if len(rows) > n_before:
+        names.append(tname)
+
+
+def _mask_others(
+    x: np.ndarray,
+    dx: np.ndarray,
+    others: Sequence[ObstaclePos],
+    ob: ObstaclePos,
+    cfg: ExportConfig,
+    centre_of: CentreMap,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Alg. 2 on the release view: the ``others`` hidden from ``x`` and ``dx`` (400x400)."""
+    side = x.shape[1]
+    cx, cy = centre_of(ob.x_cm, ob.y_cm)
+    rx, ry = centre_of(ob.x_cm + cfg.mask_radius_cm, ob.y_cm + cfg.mask_radius_cm)
+    radius_px = 0.5 * (abs(rx - cx) + abs(ry - cy)) * side  # view px
+    centres = [tuple(c * side for c in centre_of(o.x_cm, o.y_cm)) for o in others]
+    return mask_obstacles(x, dx, centres, radius_px)  # type: ignore[arg-type]
+
+
 def export_release(
     store: TrialStore,
     out_dir: Path | str,
@@ -200,57 +288,36 @@ def export_release(
     warnings: list[str] = []
     names: list[str] = []
     for trial in _trials(store, trial_ids):
-        tname = f"{cfg.prefix}_{trial.id}"
         steps: list[StepRecord] = store.steps(trial.id)
-        ident = cfg.obstacle_id
-        if ident < 0:
-            first = steps[0].obstacles_before if steps else ()
+        first = steps[0].obstacles_before if steps else ()
+        if cfg.every_obstacle or cfg.obstacle_id < 0:
             if not first:
                 if steps:
                     skipped.append(f"trial {trial.id}: no obstacle in its first step; not exported")
                 continue
-            ident = min(o.id for o in first)
-        prev_x: np.ndarray | None = None
-        prev_index = -1
-        n_before = len(rows)
-        for st in steps:
-            where = f"trial {trial.id} step {st.index}"
-            if st.frame_path is None:
-                skipped.append(f"{where}: no frame")
-                continue
-            try:
-                depth = store.load_frame(st)
-            except StoreError as err:
-                skipped.append(f"{where}: {err}")
-                continue
-            if blank is not None:
-                depth = np.where(blank, 0, depth).astype(depth.dtype)
-            this_prev = prev_x if prev_index == st.index - 1 else None
-            has_prev = st.index == 0 or this_prev is not None
-            ob = _centre(st.obstacles_before, ident)
-            why = None
-            if st.action_index is None:
-                why = "no action"
-            elif ob is None:
-                why = f"obstacle {ident} not detected"
-            elif not has_prev:
-                why = "previous frame unavailable, so Δx is unknown"
-            if why is not None or ob is None or st.action_index is None:
-                skipped.append(f"{where}: {why}")
-                prev_x, prev_index = render_view(depth, cfg), st.index
-                continue
-            x, dx, act = render_step(depth, this_prev, st.action_index, cfg, grid)
-            prev_x, prev_index = x, st.index
-            name = f"{tname}_{st.index}.png"
-            _write(out / RAW_DIR / name, _png(x))
-            _write(out / DELTA_DIR / name, _png(dx))
-            _write(out / ACTION_DIR / f"{tname}_{st.index}_action.png", _png(act, bilevel=True))
-            cx, cy = centre_of(ob.x_cm, ob.y_cm)
-            if not (0.0 < cx < 1.0 and 0.0 < cy < 1.0):
-                warnings.append(f"{where}: centre ({cx:.4f}, {cy:.4f}) is outside the view")
-            rows.append((name, float(cx), float(cy), int(st.action_index)))
-        if len(rows) > n_before:
-            names.append(tname)
+            idents = (
+                sorted(o.id for o in first) if cfg.every_obstacle else [min(o.id for o in first)]
+            )
+        else:
+            idents = [cfg.obstacle_id]
+        for ident in idents:
+            tname = f"{cfg.prefix}_{trial.id}" + (f"-o{ident}" if cfg.every_obstacle else "")
+            _export_obstacle(
+                store,
+                trial,
+                steps,
+                ident,
+                tname,
+                out,
+                cfg,
+                grid,
+                centre_of,
+                blank,
+                rows,
+                skipped,
+                warnings,
+                names,
+            )
 
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")

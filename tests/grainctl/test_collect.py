@@ -37,7 +37,7 @@ from grainctl.collect import (
 from grainctl.collect_plan import GROUPS, PlanConfig, apportion, build_plan
 from grainctl.config import Settings, parse_settings
 from grainctl.data.release import read_release
-from grainctl.perception import calibrate
+from grainctl.perception import Calibration, calibrate
 from grainctl.perception.config import PerceptionConfig
 from grainctl.rig import Rig
 from grainctl.store import TrialStatus, TrialStore
@@ -495,3 +495,30 @@ async def test_a_fast_collection_records_the_same_steps_as_another_of_its_seed(
     assert [[a for a, _, _ in t] for t in runs[0]] == [[*e.actions, None] for e in plan.entries]
     data = read_release(tmp_path / "a-export")
     assert data.report.n_rows == 6 and data.report.n_samples == 4
+
+
+async def test_several_obstacles_export_a_row_each_with_the_others_masked(tmp_path: Path) -> None:
+    import cv2
+
+    cfg = PlanConfig(trials=1, steps=2, seed=4, obstacles=2)
+    result = await collect(
+        sim_settings(_settings(), 1000.0), cfg, tmp_path / "s", export=tmp_path / "e", fast=True
+    )
+    assert result.export is not None and result.export["rows"] == 4  # 2 obstacles x 2 steps
+    data = read_release(tmp_path / "e")
+    assert data.report.n_trials == 2 and data.report.n_samples == 2  # one pair each
+    with TrialStore(tmp_path / "s", readonly=True) as store:
+        trial = store.list_trials()[0]
+        first = store.steps(trial.id)[0]
+        calib = Calibration.from_dict(trial.config["calibration"])
+    obs = {o.id: calib.to_release(o.x_cm, o.y_cm) for o in first.obstacles_before}
+    assert len(obs) == 2
+    for ident, other in ((0, 1), (1, 0)):
+        x = cv2.imread(str(tmp_path / "e" / "train_images(RawD)" / f"grainctl_1-o{ident}_0.png"))
+        dx = cv2.imread(str(tmp_path / "e" / "train_images(D)" / f"grainctl_1-o{ident}_1.png"))
+        ox, oy = (round(c * 400) for c in obs[other])
+        sx, sy = (round(c * 400) for c in obs[ident])
+        hidden, shown = x[oy - 6 : oy + 7, ox - 6 : ox + 7], x[sy - 6 : sy + 7, sx - 6 : sx + 7]
+        spread = [a.reshape(-1, 3).std(0).max() for a in (hidden, shown)]
+        assert spread[0] < 1.0 < spread[1]  # the other one: one flat colour
+        assert dx[oy - 6 : oy + 7, ox - 6 : ox + 7].max() == 0  # no change where it is hidden
