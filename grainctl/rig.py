@@ -38,15 +38,19 @@ def freeze_heap() -> None:
     gc.freeze()
 
 
-def build_world(settings: Settings) -> World:
-    """The simulated scene named by ``sim.world``, seen by a camera matching ``camera``."""
+def build_world(settings: Settings, *, streamed: bool = False) -> World:
+    """The simulated scene named by ``sim.world``, seen by a camera matching ``camera``.
+    ``streamed``: for the camera twin's stream, which sends a still scene's first frames
+    again instead of rendering it anew 15 times a second (an idle rig's CPU)."""
     cam = settings.camera
     model = DepthCameraModel(width=cam.width, height=cam.height, fps=cam.fps)
     if settings.sim.world == "flat":
         return FlatWorld(model)
     from drivers.sim.granular import GranularWorld
 
-    return GranularWorld(settings.world, camera=model, seed=settings.sim.seed)
+    return GranularWorld(
+        settings.world, camera=model, seed=settings.sim.seed, reuse_still_frames=streamed
+    )
 
 
 class Rig:
@@ -104,7 +108,7 @@ class Rig:
         source = None
         try:
             if s.rig.backend == "sim":
-                world = self._world if self._world is not None else build_world(s)
+                world = self._world if self._world is not None else build_world(s, streamed=True)
                 self.sim = SimRig(
                     s.sim, gantry=gantry_cfg, legs=legs_cfg, camera=s.camera, world=world
                 )

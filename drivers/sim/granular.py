@@ -484,6 +484,7 @@ _ARM_CM = 9.0  # top of the gantry arm above the prepared surface
 _LEG_THICK_CM = 0.6
 _HUB_CM = 1.5  # half-length along v of the parked leg and its hub
 _STEP_BUDGET_S = 0.003  # avalanche work per turn_leg / render_depth call while one runs
+STILL_FRAMES = 8  # frames of a still scene rendered (each its own noise) before reuse
 
 
 @dataclass
@@ -525,7 +526,13 @@ class GranularWorld:
         camera: DepthCameraModel | None = None,
         seed: int = 0,
         render: RenderConfig | None = None,
+        *,
+        reuse_still_frames: bool = False,
     ) -> None:
+        """``reuse_still_frames``: while nothing in the scene changes, :meth:`render_depth`
+        renders :data:`STILL_FRAMES` frames of it and then sends those again in turn (a
+        streaming camera's idle cost; the frames, and so the noise, are no longer drawn
+        anew, so leave it off where frames must follow the seed's draws)."""
         self.config = config or GranularConfig()
         self.camera = camera or DepthCameraModel()
         cfg = self.config
@@ -558,6 +565,11 @@ class GranularWorld:
         self._frozen: np.ndarray | None = None
         self._job: Generator[None, None, DigReport] | None = None
         self.digs = 0
+        self._reuse_still = reuse_still_frames
+        # the still scene's frames: (scene array, its boxes, frames rendered, next sent)
+        self._still: tuple[np.ndarray, list[SceneBox], list[np.ndarray]] | None = None
+        self._still_next = 0
+        self.still_frames_sent = 0  # frames sent again instead of rendered
         self._rng = np.random.default_rng(seed)
         self.reset(seed)
 
@@ -707,6 +719,8 @@ class GranularWorld:
             # obstacles that reach it: on the rig it is over long before the gantry
             # leaves (a trial settles 2 s after a dig), whatever the simulation's CPU.
             self._finish()
+        if to == self.gantry_mm:
+            return
         self.gantry_mm = to
         ou, ov = self.config.gantry_origin_cm
         for leg in self._legs.values():
@@ -729,7 +743,23 @@ class GranularWorld:
 
     def render_depth(self) -> np.ndarray:
         self._advance(_STEP_BUDGET_S)
-        return self._renderer.render(self._visible_scene(), self._render_rng, self.scene_boxes())
+        scene, boxes = self._visible_scene(), self.scene_boxes()
+        if not self._reuse_still or self._job is not None:
+            self._still = None
+            return self._renderer.render(scene, self._render_rng, boxes)
+        still = self._still
+        # _compose() returns the same array until something in the scene changes
+        if still is None or still[0] is not scene or still[1] != boxes:
+            still = self._still = (scene, boxes, [])
+            self._still_next = 0
+        frames = still[2]
+        if len(frames) < STILL_FRAMES:
+            frame = self._renderer.render(scene, self._render_rng, boxes)
+            frames.append(frame)
+            return frame.copy()
+        self._still_next = (self._still_next + 1) % STILL_FRAMES
+        self.still_frames_sent += 1
+        return frames[self._still_next].copy()
 
     def exact_depth_mm(self) -> np.ndarray:
         """The frame without sensor effects, settled: float32 mm, ``(height, width)``."""
