@@ -49,6 +49,12 @@ class GantryAlarm(GantryFault):
         self.code = code
 
 
+class GantryHomingFailed(GantryAlarm):
+    """``$H`` did not home the gantry (ALARM:8/9, no answer, or an axis left unhomed);
+    the message names the firmware option and the settings to check. ``code`` is the
+    alarm (0 when none came)."""
+
+
 class GantryReset(GantryFault):
     """A banner arrived mid-session: the board reset and its position is lost."""
 

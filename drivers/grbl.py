@@ -53,6 +53,7 @@ from drivers.faults import (
     GantryAlarm,
     GantryError,
     GantryFault,
+    GantryHomingFailed,
     GantryRejected,
     GantryReset,
     GantrySilent,
@@ -67,6 +68,52 @@ logger = logging.getLogger(__name__)
 _ALARM_PAUSE_S = 0.5
 _MAX_POLL_HZ = 5.0
 _REQUERY_S = 0.25  # a status query unanswered this long is asked again
+# A 0x18 that nothing answers (no banner, no ALARM line) this long was dropped: by a
+# board in the 500 ms after ALARM:1/2 (protocol.c clears a reset received then) or by
+# a bootloader. It is sent once more.
+_RESEND_S = _ALARM_PAUSE_S + 0.25
+_MAX_RESENDS = 2
+# At open, a running board answers '?' within a round trip; one that is booting
+# (reset by the port's DTR) answers nothing until its banner.
+_PROBE_S = 0.3
+_HOMING_HINT = (
+    "stock GRBL homes Z first (config.h HOMING_CYCLE_0 is Z, HOMING_CYCLE_1 X|Y): a "
+    "2-axis gantry without a Z switch needs firmware built with "
+    "'#define HOMING_CYCLE_0 ((1<<X_AXIS)|(1<<Y_AXIS))' and no HOMING_CYCLE_1; check "
+    "the switches, $22=1 (homing), $23 (homing direction), $25/$24 (seek/feed rate), "
+    "$27 (pull-off), $130/$131 (max travel); see docs/HARDWARE.md"
+)
+
+
+@dataclass(frozen=True)
+class BoardFrame:
+    """The board's machine frame, learned after homing. Lengths in mm.
+
+    ``machine = slope + offset`` per axis (the slope frame's axes run as the board's),
+    and the board accepts machine targets within ``travel`` (limits.c: ``[-$13N, 0]``,
+    or ``[0, $13N]`` for an axis homing toward its minimum with
+    ``HOMING_FORCE_SET_ORIGIN``).
+    """
+
+    offset: tuple[float, float]
+    travel: tuple[tuple[float, float], tuple[float, float]]
+    homed_machine: tuple[float, float]
+    force_set_origin: bool
+
+    def to_machine(self, x: float, y: float) -> tuple[float, float]:
+        return (x + self.offset[0], y + self.offset[1])
+
+    def to_slope(self, x: float, y: float) -> tuple[float, float]:
+        return (x - self.offset[0], y - self.offset[1])
+
+    def slope_travel(self, axis: int) -> tuple[float, float]:
+        lo, hi = self.travel[axis]
+        return (lo - self.offset[axis], hi - self.offset[axis])
+
+
+_IDENTITY = BoardFrame(
+    (0.0, 0.0), ((-math.inf, math.inf), (-math.inf, math.inf)), (0.0, 0.0), False
+)
 
 
 @dataclass(frozen=True)
@@ -79,6 +126,12 @@ class GrblConfig:
     soft_limit_x_mm: tuple[float, float] = (0.0, 600.0)
     soft_limit_y_mm: tuple[float, float] = (0.0, 600.0)
     feed_mm_min: float = 3000.0
+    # Where the carriage stands after homing, in the slope frame (mm): the driver maps
+    # the slope frame onto the board's machine frame from it and the homed MPos.
+    home_mm: tuple[float, float] = (0.0, 0.0)
+    # A board that resets when the port opens (DTR on Arduino-type boards) prints its
+    # power-up banner this long after the open at most (bootloader, 0.5-2 s).
+    boot_timeout_s: float = 2.5
     status_poll_hz: float = 5.0
     silence_timeout_s: float = 1.0
     reply_timeout_s: float = 2.0
@@ -100,6 +153,10 @@ class GrblConfig:
                 raise ValueError(f"{name} must be (min, max) with min < max")
         if not (math.isfinite(self.feed_mm_min) and self.feed_mm_min > 0):
             raise ValueError("feed_mm_min must be > 0")
+        if len(self.home_mm) != 2 or not all(math.isfinite(v) for v in self.home_mm):
+            raise ValueError("home_mm must be (x, y), finite")
+        if not (math.isfinite(self.boot_timeout_s) and 0 <= self.boot_timeout_s <= 10):
+            raise ValueError("boot_timeout_s must be in [0, 10]")
         if not (math.isfinite(self.time_scale) and 1.0 <= self.time_scale <= 1000.0):
             raise ValueError("time_scale must be in [1, 1000]")
         if not 0 < self.status_poll_hz <= _MAX_POLL_HZ:
@@ -129,10 +186,18 @@ class GantryStatus:
     rx_free: int | None
     received_at: float  # time.monotonic()
     report: grbl.Status
+    # machine position (GRBL's MPos); x_mm, y_mm are in the slope frame
+    machine_x_mm: float = math.nan
+    machine_y_mm: float = math.nan
 
     @property
     def position_mm(self) -> tuple[float, float]:
+        """Position in the slope frame (mm)."""
         return (self.x_mm, self.y_mm)
+
+    @property
+    def machine_mm(self) -> tuple[float, float]:
+        return (self.machine_x_mm, self.machine_y_mm)
 
     @property
     def state_text(self) -> str:
@@ -156,6 +221,8 @@ class _Counters:
     lost_answers: int = 0
     status_reports: int = 0
     estops: int = 0
+    resets_resent: int = 0
+    boot_banners: int = 0
     messages: list[str] = field(default_factory=list)
 
 
@@ -187,6 +254,11 @@ class GrblGantry:
         self._critical_lock = False
         self._board_locked = False
         self._awaiting_banner = False
+        self._awaiting_boot = False
+        self._frame = _IDENTITY
+        self._critical_alarm_t: float | None = None  # an ALARM:1/2 whose lock message is due
+        self._heard_since_reset = False
+        self._resends = 0
         self._reset_sent_at: float | None = None
         self._resets_sent = 0
         self._banners_seen = 0
@@ -227,15 +299,18 @@ class GrblGantry:
         self._loop = asyncio.get_running_loop()
         await self._open_port()
         try:
-            await self._soft_reset()
+            if not await self._wait_boot():
+                await self._soft_reset()
             status = await self.query_status()
             if self.config.homing:
                 await self._home()
+                await self._command(grbl.mm_absolute())
+                await self._learn_frame()
             else:
                 if status.state == "Alarm":
                     await self._command(grbl.unlock())
                 self._homed = True
-            await self._command(grbl.mm_absolute())
+                await self._command(grbl.mm_absolute())
             await self.query_status()
         except BaseException:
             await self.close()
@@ -321,8 +396,14 @@ class GrblGantry:
         return self._fault
 
     @property
+    def frame(self) -> BoardFrame | None:
+        """The board's machine frame as learned after homing (None before, or without
+        homing: then the slope frame is the machine frame)."""
+        return None if self._frame is _IDENTITY else self._frame
+
+    @property
     def position_mm(self) -> tuple[float, float]:
-        """Machine position (x, y) in mm from the last status report."""
+        """Position (x, y) in the slope frame, mm, from the last status report."""
         if self._status is None:
             raise GantryRejected(self.device, "no status report yet")
         return self._status.position_mm
@@ -382,6 +463,7 @@ class GrblGantry:
         async with self._motion_lock:
             await self._home()
             await self._command(grbl.mm_absolute())
+            await self._learn_frame()
         await self.query_status()
 
     async def stop(self) -> None:
@@ -427,16 +509,101 @@ class GrblGantry:
 
     async def read_settings(self) -> dict[int, str]:
         """``$$``: GRBL's settings as printed (``{110: "6000.000", ...}``)."""
+        collected = await self._collect(grbl.settings_dump())
+        return {m.number: m.value for m in collected if isinstance(m, grbl.Setting)}
+
+    async def _collect(self, line: str) -> list[grbl.Message]:
+        """Send ``line``; the pushed lines that came before its ``ok``."""
         self._raise_if_fault()
         async with self._tx_lock:
             self._collector = []
             collected = self._collector
         try:
-            fut = await self._send_line(grbl.settings_dump(), latch=False)
+            fut = await self._send_line(line, latch=False)
             await self._await_answer(fut)
         finally:
             self._collector = None
-        return {m.number: m.value for m in collected if isinstance(m, grbl.Setting)}
+        return collected
+
+    async def _learn_frame(self) -> None:
+        """After ``$H``: the build ($I), the settings ($$), the offsets ($#) and the homed
+        MPos give the board's frame; an axis not at its homed position was not homed."""
+        options = [m for m in await self._collect(grbl.build_info()) if isinstance(m, grbl.Options)]
+        force = bool(options) and "Z" in options[0].codes
+        settings = {
+            m.number: m.float_value
+            for m in await self._collect(grbl.settings_dump())
+            if isinstance(m, grbl.Setting)
+        }
+        params = {
+            m.name: m.values
+            for m in await self._collect(grbl.parameters())
+            if isinstance(m, grbl.Parameter)
+        }
+        # $10 bit 0 clear: reports carry WPos; seed the offset they add (G54 + G92).
+        if "G54" in params and "G92" in params:
+            self._wco = tuple(a + b for a, b in zip(params["G54"], params["G92"], strict=False))
+        status = await self.query_status()
+        dirs = int(settings.get(23, 0))
+        pulloff = settings.get(27, 1.0)
+        homed = status.machine_mm
+        travel: list[tuple[float, float]] = []
+        unhomed: list[str] = []
+        for axis, name in enumerate("XY"):
+            span = settings.get(130 + axis)
+            if span is None:
+                raise GantryHomingFailed(self.device, 0, f"${130 + axis} missing from '$$'")
+            negative = bool(dirs >> axis & 1)
+            if force:
+                expect = 0.0
+                travel.append((0.0, span) if negative else (-span, 0.0))
+            else:
+                expect = -span + pulloff if negative else -pulloff
+                travel.append((-span, 0.0))
+            steps = settings.get(100 + axis, 0.0)
+            tol = max(0.01, 2.0 / steps) if steps > 0 else 0.01
+            if not abs(homed[axis] - expect) <= tol:
+                unhomed.append(f"{name} at {homed[axis]:g}, not {expect:g}")
+        if unhomed:
+            fault = GantryHomingFailed(
+                self.device,
+                0,
+                f"'$H' left {', '.join(unhomed)} mm (machine): the firmware's homing "
+                f"cycles (config.h HOMING_CYCLE_0/1) do not home every gantry axis; "
+                + _HOMING_HINT,
+            )
+            self._homed = False
+            self._latch(fault)
+            raise fault
+        offset = (homed[0] - self.config.home_mm[0], homed[1] - self.config.home_mm[1])
+        frame = BoardFrame(offset, (travel[0], travel[1]), (homed[0], homed[1]), force)
+        self._frame = frame
+        self._planned_end = None
+        for axis, name in enumerate(("soft_limit_x_mm", "soft_limit_y_mm")):
+            lo, hi = getattr(self.config, name)
+            blo, bhi = frame.slope_travel(axis)
+            if lo < blo - 1e-6 or hi > bhi + 1e-6:
+                logger.warning(
+                    "%s: %s %g..%g reaches beyond the board's travel %g..%g (slope frame; "
+                    "$13%d, $23, HOMING_FORCE_SET_ORIGIN, gantry.home_mm): targets beyond "
+                    "it are refused",
+                    self.device,
+                    name,
+                    lo,
+                    hi,
+                    blo,
+                    bhi,
+                    axis,
+                )
+        logger.info(
+            "%s: board frame: machine = slope + (%g, %g) mm, travel X %g..%g Y %g..%g (machine)%s",
+            self.device,
+            offset[0],
+            offset[1],
+            *travel[0],
+            *travel[1],
+            ", HOMING_FORCE_SET_ORIGIN" if force else "",
+        )
 
     # --- checks -----------------------------------------------------------------------------
 
@@ -469,6 +636,19 @@ class GrblGantry:
             raise GantryRejected(self.device, f"feed_mm_min must be > 0, got {feed:g}")
         if not self._homed:
             raise GantryRejected(self.device, "not homed: call home() first")
+        # The board's own travel, in its frame, as the line will carry the target.
+        frame = self._frame
+        m = frame.to_machine(x_mm, y_mm)
+        for axis, name in enumerate("XY"):
+            v = float(grbl.format_number(m[axis]))
+            lo, hi = frame.travel[axis]
+            if not lo <= v <= hi:
+                raise GantryRejected(
+                    self.device,
+                    f"target ({x_mm:g}, {y_mm:g}) mm is machine {name}{v:g}, outside the "
+                    f"board's travel {name} {lo:g}..{hi:g} ($13{axis}, $23, "
+                    f"HOMING_FORCE_SET_ORIGIN; gantry.home_mm)",
+                )
 
     def _fault_or_silent(self) -> GantryFault:
         return self._fault or GantrySilent(self.device, "no reply")
@@ -668,8 +848,53 @@ class GrblGantry:
 
     # --- sequences --------------------------------------------------------------------------
 
+    async def _wait_boot(self) -> bool:
+        """Right after the port opened: True if the board printed a power-up banner (it
+        reset when the port opened), False if it is running and needs our reset.
+
+        A running board answers ``?`` at once. A board reset by DTR is in its bootloader
+        for 0.5-2 s and then prints its banner; a 0x18 sent meanwhile may be lost or
+        handled after that banner (a second banner), so none is sent until the board
+        has spoken. A board that answers nothing (the ALARM:1/2 lock, homing, a board
+        that is off) gets its 0x18 after ``boot_timeout_s``.
+        """
+        assert self._loop is not None
+        banner: asyncio.Future[None] = self._loop.create_future()
+        status: asyncio.Future[GantryStatus] = self._loop.create_future()
+        self._banner_waiters.append(banner)
+        self._status_waiters.append(status)
+        self._awaiting_boot = True
+        self._notify()
+        try:
+            self._send_query()
+            t0 = time.monotonic()
+            either: set[asyncio.Future[Any]] = {banner, status}
+            done, _ = await asyncio.wait(either, timeout=_PROBE_S)
+            if status in done and not status.exception():
+                return False
+            left = self.config.boot_timeout_s - (time.monotonic() - t0)
+            if banner not in done and left > 0:
+                await asyncio.wait({banner}, timeout=left)
+            if banner.done() and not banner.exception():
+                self.counters.boot_banners += 1
+                logger.info("%s: board reset when the port opened (DTR)", self.device)
+                return True
+            self._raise_if_fault()
+            return False
+        finally:
+            self._awaiting_boot = False
+            self._first_unanswered_t = None
+            for fut in (banner, status):
+                if not fut.done():
+                    fut.cancel()
+            if banner in self._banner_waiters:
+                self._banner_waiters.remove(banner)
+            if status in self._status_waiters:
+                self._status_waiters.remove(status)
+
     async def _soft_reset(self) -> None:
         assert self._loop is not None
+        await self._wait_lock_message()
         fut: asyncio.Future[None] = self._loop.create_future()
         self._banner_waiters.append(fut)
         self._reset_sent()
@@ -685,6 +910,23 @@ class GrblGantry:
             if fut in self._banner_waiters:
                 self._banner_waiters.remove(fut)
 
+    async def _wait_lock_message(self) -> None:
+        # After ALARM:1/2 GRBL pauses 500 ms, prints "[MSG:Reset to continue]" and only
+        # then listens for a reset: one sent before is dropped. Wait for the message
+        # (or, if it never parses, the end of the pause).
+        t_alarm = self._critical_alarm_t
+        if t_alarm is None:
+            return
+        deadline = t_alarm + _ALARM_PAUSE_S + 0.25
+        while self._critical_alarm_t is not None:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            self._require_transport()
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(left):
+                    await self._wait_change()
+
     def _reset_sent(self) -> None:
         # Each 0x18 is answered by one banner, but GRBL may fold a second 0x18 into a
         # reset already under way: banners are expected while fewer have come than
@@ -692,6 +934,22 @@ class GrblGantry:
         self._awaiting_banner = True
         self._reset_sent_at = time.monotonic()
         self._resets_sent += 1
+        self._heard_since_reset = False
+        self._resends = 0
+
+    def _resend_reset(self, why: str) -> None:
+        """A 0x18 was dropped by the board: send it again (realtime, at once)."""
+        if not (self._transport_ok and self._fd >= 0):
+            return
+        resends = self._resends
+        self._reset_sent()
+        self._resends = resends + 1
+        self.counters.resets_resent += 1
+        logger.warning("%s: soft reset dropped (%s); sent again", self.device, why)
+        try:
+            self._write_realtime(Realtime.SOFT_RESET)
+        except GantryFault:
+            return
 
     def _banner_window(self) -> float:
         return self.config.reply_timeout_s + _ALARM_PAUSE_S
@@ -745,7 +1003,12 @@ class GrblGantry:
                         break
                     await self._wait_change()
                 self._check_epoch(epoch)
-                futures.append(await self._send_line(grbl.linear(x=p[0], y=p[1], feed_mm_min=feed)))
+                mx, my = self._frame.to_machine(*p)
+                line = grbl.linear(x=mx, y=my, feed_mm_min=feed)
+                if self._frame is not _IDENTITY:
+                    # G53: machine coordinates, whatever work offsets the board holds
+                    line = "G53 " + line
+                futures.append(await self._send_line(line))
                 self._planned_end = p
                 for fut in futures:
                     if fut.done():
@@ -764,7 +1027,13 @@ class GrblGantry:
     # --- status poll ------------------------------------------------------------------------
 
     def _silence_tolerated(self) -> bool:
-        return self._homing or self._critical_lock or self._awaiting_banner
+        return (
+            self._homing
+            or self._critical_lock
+            or self._awaiting_banner
+            or self._awaiting_boot
+            or self._critical_alarm_t is not None
+        )
 
     async def _poll_loop(self) -> None:
         # status_poll_hz is in machine time; at most 100 polls per wall second
@@ -801,9 +1070,26 @@ class GrblGantry:
                     return
 
     def _check_deadlines(self, now: float) -> None:
+        t_alarm = self._critical_alarm_t
+        if t_alarm is not None and now - t_alarm > _ALARM_PAUSE_S + 0.5:
+            # "[MSG:Reset to continue]" never parsed: the pause is over all the same.
+            self._critical_alarm_t = None
+            if self._awaiting_banner and (self._reset_sent_at or -math.inf) >= t_alarm:
+                self._resend_reset("sent in the pause after an ALARM:1/2")
+                return
         started = self._reset_sent_at
         if started is not None and now - started > self._banner_window() + _ALARM_PAUSE_S:
             self._banners_seen = self._resets_sent
+        if (
+            self._awaiting_banner
+            and started is not None
+            and not self._heard_since_reset
+            and self._critical_alarm_t is None
+            and self._resends < _MAX_RESENDS
+            and now - started > _RESEND_S
+        ):
+            self._resend_reset(f"nothing answered it within {_RESEND_S:g} s")
+            return
         if self._awaiting_banner and started is not None and now - started > self._banner_window():
             self._awaiting_banner = False
             self._latch(GantrySilent(self.device, "no banner after a soft reset"))
@@ -811,7 +1097,17 @@ class GrblGantry:
         if self._pending and not self._awaiting_banner and not self._critical_lock:
             p = self._pending[0]
             if now > p.deadline and not p.future.done():
-                self._latch(GantrySilent(self.device, f"no answer to {p.line!r}"))
+                if p.line == grbl.home():
+                    self._latch(
+                        GantryHomingFailed(
+                            self.device,
+                            0,
+                            f"no answer to '$H' within {self.config.homing_timeout_s:g} s: "
+                            "homing did not finish; " + _HOMING_HINT,
+                        )
+                    )
+                else:
+                    self._latch(GantrySilent(self.device, f"no answer to {p.line!r}"))
 
     # --- reading ----------------------------------------------------------------------------
 
@@ -858,6 +1154,16 @@ class GrblGantry:
             logger.info("%s: [MSG:%s]", self.device, msg.text)
             if msg.reset_to_continue:
                 self._critical_lock = True
+                t_alarm, self._critical_alarm_t = self._critical_alarm_t, None
+                # The board has just dropped any reset it got during its pause (an
+                # e-stop that came with the fault, a reset() right after it).
+                if (
+                    self._awaiting_banner
+                    and t_alarm is not None
+                    and self._reset_sent_at is not None
+                    and self._reset_sent_at >= t_alarm
+                ):
+                    self._resend_reset("sent in the pause after an ALARM:1/2")
             elif msg.alarm_lock:
                 self._board_locked = True
             elif msg.text == "Caution: Unlocked":
@@ -875,21 +1181,25 @@ class GrblGantry:
         pos = report.machine_position(self._wco)
         if pos is None:
             pos = (
-                (*self._status.position_mm, self._status.z_mm)
+                (*self._status.machine_mm, self._status.z_mm)
                 if self._status
                 else (math.nan, math.nan, math.nan)
             )
+        mx, my = pos[0], pos[1] if len(pos) > 1 else math.nan
+        sx, sy = self._frame.to_slope(mx, my)
         status = GantryStatus(
             state=report.state,
             substate=report.substate,
-            x_mm=pos[0],
-            y_mm=pos[1] if len(pos) > 1 else math.nan,
+            x_mm=sx,
+            y_mm=sy,
             z_mm=pos[2] if len(pos) > 2 else 0.0,
             feed_mm_min=report.feed,
             planner_free=report.buffer[0] if report.buffer else None,
             rx_free=report.buffer[1] if report.buffer else None,
             received_at=t,
             report=report,
+            machine_x_mm=mx,
+            machine_y_mm=my,
         )
         query_t = self._first_unanswered_t
         if query_t is None:
@@ -951,10 +1261,18 @@ class GrblGantry:
         self._fail_future(p.future, exc)
 
     def _on_alarm(self, alarm: grbl.Alarm, t: float) -> None:
+        self._heard_since_reset = True
         if alarm.position_lost:
             self._homed = False
+            self._frame = _IDENTITY
         if alarm.critical:
             self._critical_lock = True
+            self._critical_alarm_t = t
+        if self._homing and alarm.code in (8, 9):
+            self._latch(
+                GantryHomingFailed(self.device, alarm.code, f"{alarm.message}; {_HOMING_HINT}")
+            )
+            return
         expected = (
             self._awaiting_banner
             and self._reset_sent_at is not None
@@ -968,12 +1286,15 @@ class GrblGantry:
 
     def _on_banner(self, banner: grbl.Banner, t: float) -> None:
         started = self._reset_sent_at
-        expected = (
+        self._heard_since_reset = True
+        self._critical_alarm_t = None
+        boot = self._awaiting_boot
+        expected = boot or (
             self._banners_seen < self._resets_sent
             and started is not None
             and t - started < self._banner_window() + _ALARM_PAUSE_S
         )
-        if expected:
+        if expected and not boot:
             self._banners_seen += 1
         self._critical_lock = False
         self._board_locked = False
@@ -996,4 +1317,5 @@ class GrblGantry:
                     fut.set_result(None)
             return
         self._homed = False
+        self._frame = _IDENTITY
         self._latch(GantryReset(self.device, f"unexpected banner {banner.text!r}: board reset"))

@@ -14,11 +14,17 @@ thread "sim-grbl" plays the board:
   ``$120`` acceleration, blending collinear blocks; ``speedup`` scales simulated time;
 - states Idle, Run, Hold:0/1, Jog, Alarm, Home, Check, Sleep, Door:0/2; with homing
   enabled it boots in Alarm (``[MSG:'$H'|'$X' to unlock]``) and G-code gets error:9;
-- ``$H`` homes to the minimum corner (no status replies meanwhile), ``$X`` unlocks,
-  soft limits (``$20=1``) throw ALARM:2 with the "Reset to continue" lock (no status
-  replies, only ``0x18`` is heard), a reset in motion throws ALARM:3, GRBL pauses
-  ``alarm_pause_s`` (wall clock) after every ALARM line, and after a reset in the
-  lock the ``ok`` of the offending line arrives before the banner;
+- ``$H`` runs the build's homing cycles (no status replies meanwhile) toward the
+  switches ``$23`` names and sets the machine position as ``limits_go_home()`` does;
+  a cycle with an axis that has no switch ends in ALARM:9 after the search distance;
+  ``$X`` unlocks; soft limits (``$20=1``) are checked in the machine frame and throw
+  ALARM:2 with the "Reset to continue" lock (no status replies, only ``0x18`` is
+  heard), a reset in motion throws ALARM:3, GRBL pauses ``alarm_pause_s`` (wall
+  clock) after every ALARM line, and after a reset in the lock the ``ok`` of the
+  offending line arrives before the banner;
+- the firmware build and the board around it are a :class:`GrblBuild` (config.h
+  options, DTR auto-reset, baud rate): :meth:`GrblBuild.stock` is GRBL 1.1h as most
+  boards are flashed, the default is a build made for this rig;
 - lines of 80 or more significant characters get error:11; ``$$``, ``$N=V``, ``$G``,
   ``$I``, ``$#``, ``$N``, ``$C``, ``$SLP``, ``$RST=`` and ``$J=`` jogs behave as on GRBL.
 
@@ -104,6 +110,19 @@ class _Block:
     line_number: int | None = None
 
 
+@dataclass
+class _Homing:
+    """One homing cycle under way (physical positions, mm; times monotonic s)."""
+
+    axes: str
+    later: list[str]  # the cycles still to run after this one
+    t0: float
+    t1: float
+    start: tuple[float, float, float]
+    end: tuple[float, float, float]
+    fails: bool  # an axis of the cycle has no switch: ALARM:9 at the search's end
+
+
 class _Wait(Exception):
     """The parser cannot take this line yet (planner full, sync): leave it buffered."""
 
@@ -140,7 +159,7 @@ def _default_settings(
         20: 1 if homing else 0,
         21: 0,
         22: 1 if homing else 0,
-        23: 0,
+        23: 3,  # X and Y home toward their minimum (the switches' end)
         24: 25.0,
         25: 500.0,
         26: 250,
@@ -163,8 +182,81 @@ def _default_settings(
     }
 
 
+_AXES = "XYZ"
+# limits.c: the search phase runs 1.5 x max travel ($13N) at the seek rate ($25).
+_HOMING_SEARCH_SCALAR = 1.5
+
+
+@dataclass(frozen=True)
+class GrblBuild:
+    """What a board was flashed with (config.h) and how it sits on the serial line.
+
+    The defaults are a build made for a 2-axis gantry: ``HOMING_FORCE_SET_ORIGIN``
+    (machine zero where homing ends), one X|Y homing cycle, a board that does not reset
+    when the port opens, no byte time. :meth:`stock` is GRBL 1.1h with config.h as
+    shipped, on an Arduino-type board.
+    """
+
+    # config.h HOMING_FORCE_SET_ORIGIN: homing sets machine zero; without it machine
+    # space is negative (MPos -max_travel + pull-off, or -pull-off, after $H).
+    homing_force_set_origin: bool = True
+    # config.h HOMING_CYCLE_0, _1, _2: the axes each cycle homes together, in order.
+    homing_cycles: tuple[str, ...] = ("XY",)
+    # The axes wired to a homing switch (a 2-axis gantry has none on Z).
+    limit_switches: str = "XY"
+    # DTR auto-reset: opening the port resets the board, and its bootloader runs
+    # ``boot_delay_s`` (wall clock) before GRBL prints its banner.
+    reset_on_open: bool = False
+    boot_delay_s: float = 1.0
+    # Bytes the host sends while the board boots: kept (the USB-serial bridge hands
+    # them over once GRBL runs) or dropped (eaten by the bootloader).
+    boot_keeps_input: bool = True
+    # Serial line rate: each byte takes 10 bit times (8N1) each way; None: no byte time.
+    baudrate: int | None = None
+
+    def __post_init__(self) -> None:
+        if not self.homing_cycles or any(
+            not c or any(a not in _AXES for a in c) for c in self.homing_cycles
+        ):
+            raise ValueError("homing_cycles must be non-empty strings of X, Y, Z")
+        if any(a not in _AXES for a in self.limit_switches):
+            raise ValueError("limit_switches must be letters of X, Y, Z")
+        if not (math.isfinite(self.boot_delay_s) and self.boot_delay_s >= 0):
+            raise ValueError("boot_delay_s must be >= 0")
+        if self.baudrate is not None and not self.baudrate > 0:
+            raise ValueError("baudrate must be > 0")
+
+    @classmethod
+    def stock(cls, **changes: object) -> GrblBuild:
+        """GRBL 1.1h, config.h unchanged (Z homes first, negative machine space), on an
+        Arduino that resets when the port opens, at 115200 baud."""
+        kw: dict[str, object] = {
+            "homing_force_set_origin": False,
+            "homing_cycles": ("Z", "XY"),
+            "reset_on_open": True,
+            "baudrate": 115200,
+        }
+        kw.update(changes)
+        return cls(**kw)  # type: ignore[arg-type]
+
+    @property
+    def byte_time_s(self) -> float:
+        return 0.0 if self.baudrate is None else 10.0 / self.baudrate
+
+    @property
+    def option_codes(self) -> str:
+        """``$I``'s ``[OPT:...]`` letters (report.c): V variable spindle, Z force origin."""
+        return "V" + ("Z" if self.homing_force_set_origin else "")
+
+
 class GrblEmulator:
-    """``with GrblEmulator(speedup=20) as emu: GrblGantry(GrblConfig(port=emu.path))``."""
+    """``with GrblEmulator(speedup=20) as emu: GrblGantry(GrblConfig(port=emu.path))``.
+
+    ``soft_limits`` is the carriage's physical travel in the world's frame (mm);
+    ``$130``/``$131`` are its widths. ``home_mm`` is where the carriage stands after
+    homing (default: the corner ``$23`` homes toward); ``position_mm`` is physical,
+    status reports give the machine position.
+    """
 
     def __init__(
         self,
@@ -179,6 +271,8 @@ class GrblEmulator:
         start_position_mm: tuple[float, float] = (0.0, 0.0),
         rx_buffer_size: int = grbl.RX_BUFFER_SIZE,
         planner_blocks: int = grbl.PLANNER_BLOCKS,
+        build: GrblBuild | None = None,
+        home_mm: tuple[float, float] | None = None,
     ) -> None:
         if not speedup > 0:
             raise ValueError("speedup must be > 0")
@@ -198,6 +292,8 @@ class GrblEmulator:
         self.soft_limits = ((float(x0), float(x1)), (float(y0), float(y1)))
         self.homing_time_s = homing_time_s
         self.alarm_pause_s = alarm_pause_s
+        self.build = build if build is not None else GrblBuild()
+        self.home_mm = None if home_mm is None else (float(home_mm[0]), float(home_mm[1]))
         self.rx_buffer_size = rx_buffer_size
         self.planner_blocks = planner_blocks
         self._defaults = _default_settings(homing, soft_limits, max_feed_mm_min, acceleration_mm_s2)
@@ -216,6 +312,14 @@ class GrblEmulator:
         self._wire: deque[WireEvent] = deque(maxlen=_WIRE_LOG_LENGTH)
         self._out: deque[tuple[float, bytes]] = deque()
         self._rx_line_log = bytearray()
+        # byte time: when the wire each way is next free, and bytes still on the wire in
+        self._tx_free_at = 0.0
+        self._rx_free_at = 0.0
+        self._rx_wire: deque[tuple[float, int]] = deque()
+        # DTR auto-reset: whether the host has the port open; the boot's end
+        self._host_open = False
+        self._boot_until: float | None = None
+        self.boots = 0
 
         # fault injection
         self._silent = False
@@ -230,7 +334,9 @@ class GrblEmulator:
         self.rx_overflows = 0
         self.lines_received = 0
 
-        self._pos = list(self._start_position)
+        # machine position (GRBL's sys_position, mm) and physical = machine + offset
+        self._pos = [0.0, 0.0, 0.0]
+        self._offset = list(self._start_position)
         self._power_on()
 
     # --- life cycle ---------------------------------------------------------------------
@@ -247,10 +353,18 @@ class GrblEmulator:
             os.set_blocking(self._wake_r, False)
             self.path = os.ttyname(self._slave)
             self._stop = False
-            # Power-up output sits in the pty before anyone opens it; pyserial's open
-            # flushes it, as a host opening a running board (DTR low) sees no banner.
-            self._print_welcome(time.monotonic())
-            self._flush_output(time.monotonic())
+            if self.build.reset_on_open:
+                # Without our own handle on the slave, the master reads POLLHUP until a
+                # host opens the port: that open is the DTR edge that resets the board.
+                os.close(self._slave)
+                self._slave = -1
+                self._hup_poll = select.poll()
+                self._hup_poll.register(self._master, select.POLLIN)
+            else:
+                # Power-up output sits in the pty before anyone opens it; pyserial's open
+                # flushes it, as a host opening a running board (DTR low) sees no banner.
+                self._print_welcome(time.monotonic())
+                self._flush_output(time.monotonic())
             self._thread = threading.Thread(target=self._run, name="sim-grbl", daemon=True)
             self._thread.start()
         logger.info("GRBL emulator on %s (speedup %.3g)", self.path, self.speedup)
@@ -289,8 +403,20 @@ class GrblEmulator:
 
     @property
     def position_mm(self) -> tuple[float, float]:
+        """Where the carriage physically is, in the world's frame (mm)."""
+        with self._lock:
+            return (self._pos[0] + self._offset[0], self._pos[1] + self._offset[1])
+
+    @property
+    def machine_position_mm(self) -> tuple[float, float]:
+        """GRBL's machine position (MPos, mm)."""
         with self._lock:
             return (self._pos[0], self._pos[1])
+
+    @property
+    def machine_z_mm(self) -> float:
+        with self._lock:
+            return self._pos[2]
 
     @property
     def state(self) -> str:
@@ -430,7 +556,10 @@ class GrblEmulator:
     # --- board state ----------------------------------------------------------------------
 
     def _power_on(self) -> None:
-        # The carriage stays where it is; the board forgets it was homed.
+        # The carriage stays where it is; the board forgets it was homed, and its
+        # machine position starts at 0 there.
+        self._offset = [self._pos[i] + self._offset[i] for i in range(3)]
+        self._pos = [0.0, 0.0, 0.0]
         self._homed = False
         self._state = "Alarm" if self.settings[22] else "Idle"
         self._reset_state()
@@ -448,10 +577,13 @@ class GrblEmulator:
         self._reset_requested = False
         self._reset_alarm: int | None = None
         self._reset_alarm_reported = False
+        self._lock_message_at: float | None = None
         self._soft_limit_hold = False
         self._jog_cancel = False
         self._stopping = False
-        self._homing: tuple[float, float, tuple[float, float, float]] | None = None
+        # homing: the cycles left, the current one's (start, end, start and end
+        # physical position, whether it fails for want of a switch)
+        self._homing: _Homing | None = None
         self._dwell_until: float | None = None
         self._pins = ""
         self._wco_counter = 0
@@ -488,11 +620,22 @@ class GrblEmulator:
                     return
                 if self._unplug_requested:
                     self._do_unplug()
+                if self.build.reset_on_open and self._master >= 0:
+                    self._check_host(time.monotonic())
                 busy = bool(self._blocks) or self._moving() or bool(self._out)
                 busy = busy or self._paused_until > last or self._dwell_until is not None
-                fds = [self._wake_r] + ([self._master] if self._master >= 0 else [])
+                busy = busy or bool(self._rx_wire) or self._boot_until is not None
+                busy = busy or self._lock_message_at is not None
+                tick = _BUSY_TICK_S if busy else _IDLE_TICK_S
+                due = [t for t in (self._out[0][0] if self._out else None,) if t is not None]
+                if self._rx_wire:
+                    due.append(self._rx_wire[0][0])
+                if due:
+                    tick = max(0.0, min(tick, min(due) - time.monotonic()))
+                listen = self._master >= 0 and (not self.build.reset_on_open or self._host_open)
+                fds = [self._wake_r] + ([self._master] if listen else [])
             try:
-                readable, _, _ = select.select(fds, [], [], _BUSY_TICK_S if busy else _IDLE_TICK_S)
+                readable, _, _ = select.select(fds, [], [], tick)
             except (OSError, ValueError):
                 readable = []
             with self._lock:
@@ -505,6 +648,7 @@ class GrblEmulator:
                 try:
                     if self._master >= 0 and self._master in readable:
                         self._read(now)
+                    self._take_input(now)
                     self._advance(now - last, now)
                     self._step(now)
                     self._flush_output(now)
@@ -531,24 +675,68 @@ class GrblEmulator:
             if exc.errno != errno.EIO:
                 logger.warning("GRBL emulator read failed: %s", exc)
             return  # EIO: nobody has the slave open
+        # Byte time: each byte reaches the board one byte time after the one before.
+        bt = self.build.byte_time_s
         for b in data:
-            if grbl.is_realtime(b):
-                self._wire.append(WireEvent(now, "rx", "realtime", bytes((b,))))
-                self._on_realtime(Realtime(b), now)
+            t = now
+            if bt:
+                t = max(now, self._rx_free_at)
+                self._rx_free_at = t + bt
+            self._rx_wire.append((t, b))
+
+    def _check_host(self, now: float) -> None:
+        """DTR auto-reset: a host opening the port resets the board (see GrblBuild)."""
+        hup = any(ev & select.POLLHUP for _, ev in self._hup_poll.poll(0))
+        if hup:
+            self._host_open = False
+            return
+        if self._host_open:
+            return
+        self._host_open = True
+        self.boots += 1
+        self._out.clear()
+        self._rx_wire.clear()
+        self._v = 0.0
+        self._power_on()
+        self._boot_until = now + self.build.boot_delay_s
+        logger.info(
+            "GRBL emulator: port opened, board resets (boot %.2f s)", self.build.boot_delay_s
+        )
+
+    def _booting(self, now: float) -> bool:
+        return self._boot_until is not None and now < self._boot_until
+
+    def _take_input(self, now: float) -> None:
+        taken = False
+        while self._rx_wire and self._rx_wire[0][0] <= now:
+            if self._booting(now):
+                if self.build.boot_keeps_input:
+                    break
+                self._rx_wire.popleft()
                 continue
-            if b >= 0x80:
-                continue
-            if b in (0x0A, 0x0D):
-                self._wire.append(WireEvent(now, "rx", "line", bytes(self._rx_line_log)))
-                self._rx_line_log.clear()
-                self.lines_received += 1
-            elif len(self._rx_line_log) < 4096:
-                self._rx_line_log.append(b)
-            if len(self._rx) < self.rx_buffer_size:
-                self._rx.append(b)
-            else:
-                self.rx_overflows += 1
-        self._wire_cv.notify_all()
+            t, b = self._rx_wire.popleft()
+            self._on_byte(t, b)
+            taken = True
+        if taken:
+            self._wire_cv.notify_all()
+
+    def _on_byte(self, now: float, b: int) -> None:
+        if grbl.is_realtime(b):
+            self._wire.append(WireEvent(now, "rx", "realtime", bytes((b,))))
+            self._on_realtime(Realtime(b), now)
+            return
+        if b >= 0x80:
+            return
+        if b in (0x0A, 0x0D):
+            self._wire.append(WireEvent(now, "rx", "line", bytes(self._rx_line_log)))
+            self._rx_line_log.clear()
+            self.lines_received += 1
+        elif len(self._rx_line_log) < 4096:
+            self._rx_line_log.append(b)
+        if len(self._rx) < self.rx_buffer_size:
+            self._rx.append(b)
+        else:
+            self.rx_overflows += 1
 
     # --- output ---------------------------------------------------------------------------
 
@@ -565,6 +753,11 @@ class GrblEmulator:
         release = now + self._reply_delay_s
         if self._out:
             release = max(release, self._out[-1][0])
+        bt = self.build.byte_time_s
+        if bt:
+            # the line is whole on the host's side once its last byte is through
+            release = max(release, self._tx_free_at) + (len(data) + 2) * bt
+            self._tx_free_at = release
         self._out.append((release, data + b"\r\n"))
 
     def _flush_output(self, now: float) -> None:
@@ -673,8 +866,10 @@ class GrblEmulator:
             self._homed = False
         self._emit(f"ALARM:{code}", now)
         if code in grbl.CRITICAL_ALARMS:
+            # "Reset to continue" comes after report_alarm_message()'s delay, and then a
+            # reset received meanwhile is dropped (_step).
             self._critical = True
-            self._emit("[MSG:Reset to continue]", now)
+            self._lock_message_at = now + self.alarm_pause_s
         self._paused_until = now + self.alarm_pause_s
 
     def _do_reset(self, now: float) -> None:
@@ -698,6 +893,18 @@ class GrblEmulator:
     # --- simulation step --------------------------------------------------------------------
 
     def _step(self, now: float) -> None:
+        if self._boot_until is not None:
+            if now < self._boot_until:
+                return
+            self._boot_until = None
+            self._print_welcome(now)
+        if self._lock_message_at is not None and now >= self._lock_message_at:
+            self._lock_message_at = None
+            # protocol.c, critical event: system_clear_exec_state_flag(EXEC_RESET) drops
+            # any reset that came during the pause, then it waits for a new one.
+            self._reset_requested = False
+            self._reset_alarm = None
+            self._emit("[MSG:Reset to continue]", now)
         if now < self._paused_until:
             return
         if self._reset_requested:
@@ -799,13 +1006,87 @@ class GrblEmulator:
             prev = blk.target
         return total
 
+    def _dir_negative(self, axis: int) -> bool:
+        """``$23`` bit set: the axis homes toward its minimum."""
+        return bool(int(self.settings[23]) >> axis & 1)
+
+    def _machine_travel(self, axis: int) -> tuple[float, float]:
+        """The machine-frame range GRBL's soft limits allow (limits.c)."""
+        travel = float(self.settings[130 + axis])
+        if self.build.homing_force_set_origin and self._dir_negative(axis):
+            return (0.0, travel)
+        return (-travel, 0.0)
+
+    def _homed_machine_position(self, axis: int) -> float:
+        """The machine position limits_go_home() sets on a homed axis (mm)."""
+        if self.build.homing_force_set_origin:
+            return 0.0
+        pulloff = float(self.settings[27])
+        if self._dir_negative(axis):
+            return -float(self.settings[130 + axis]) + pulloff
+        return -pulloff
+
+    def _home_physical(self, axis: int) -> float:
+        if axis == 2:
+            return 0.0
+        if self.home_mm is not None:
+            return self.home_mm[axis]
+        lo, hi = self.soft_limits[axis]
+        return lo if self._dir_negative(axis) else hi
+
+    def _start_homing_cycle(self, cycles: list[str], now: float) -> None:
+        axes = cycles.pop(0)
+        idx = [_AXES.index(a) for a in axes]
+        phys = (
+            self._pos[0] + self._offset[0],
+            self._pos[1] + self._offset[1],
+            self._pos[2] + self._offset[2],
+        )
+        end = list(phys)
+        fails = any(a not in self.build.limit_switches for a in axes)
+        if fails:
+            # The approach runs the whole search distance without finding a switch.
+            search = _HOMING_SEARCH_SCALAR * max(float(self.settings[130 + i]) for i in idx)
+            duration = search / float(self.settings[25]) * 60.0
+            for i in idx:
+                if _AXES[i] in self.build.limit_switches:
+                    end[i] = self._home_physical(i)
+                else:
+                    end[i] = phys[i] + (-search if self._dir_negative(i) else search)
+        else:
+            duration = self.homing_time_s / len(self.build.homing_cycles)
+            for i in idx:
+                end[i] = self._home_physical(i)
+        t1 = now + duration / self.speedup
+        self._homing = _Homing(axes, cycles, now, t1, phys, (end[0], end[1], end[2]), fails)
+
     def _advance_homing(self, now: float) -> None:
-        assert self._homing is not None
-        t0, t1, start = self._homing
-        home = (self.soft_limits[0][0], self.soft_limits[1][0], 0.0)
-        frac = 1.0 if t1 <= t0 else min(1.0, (now - t0) / (t1 - t0))
-        self._pos = [start[i] + (home[i] - start[i]) * frac for i in range(3)]
+        h = self._homing
+        assert h is not None
+        frac = 1.0 if h.t1 <= h.t0 else min(1.0, (now - h.t0) / (h.t1 - h.t0))
+        for i in range(3):
+            self._pos[i] = h.start[i] + (h.end[i] - h.start[i]) * frac - self._offset[i]
         self._report_position()
+        if frac < 1.0:
+            return
+        if h.fails:
+            # limits_go_home(): no switch within the search -> mc_reset() and ALARM:9;
+            # the reset completes after the alarm's pause: "$H"'s ok, then the banner.
+            self._homing = None
+            self._alarm(9, now)
+            self._homed = False
+            self._reset_requested = True
+            self._reset_alarm_reported = True
+            self._ok_before_banner = True
+            return
+        for a in h.axes:
+            i = _AXES.index(a)
+            m = self._homed_machine_position(i)
+            self._offset[i] = h.end[i] - m
+            self._pos[i] = m
+        if h.later:
+            self._start_homing_cycle(h.later, now)
+            return
         if frac >= 1.0:
             self._homing = None
             self._homed = True
@@ -819,18 +1100,21 @@ class GrblEmulator:
 
     def _report_position(self) -> None:
         try:
-            self.world.set_gantry(self._pos[0], self._pos[1])
+            self.world.set_gantry(self._pos[0] + self._offset[0], self._pos[1] + self._offset[1])
         except Exception:
             logger.exception("world.set_gantry failed")
 
     def _check_hard_limits(self, now: float) -> None:
         if not self.settings[21]:
             return
+        # The switches sit a pull-off beyond the physical travel.
+        pulloff = float(self.settings[27])
         (x0, x1), (y0, y1) = self.soft_limits
-        x, y = self._pos[0], self._pos[1]
+        x0, x1, y0, y1 = x0 - pulloff, x1 + pulloff, y0 - pulloff, y1 + pulloff
+        x, y = self._pos[0] + self._offset[0], self._pos[1] + self._offset[1]
         if x < x0 - _EPS_MM or x > x1 + _EPS_MM or y < y0 - _EPS_MM or y > y1 + _EPS_MM:
-            self._pos[0] = min(max(x, x0), x1)
-            self._pos[1] = min(max(y, y0), y1)
+            self._pos[0] = min(max(x, x0), x1) - self._offset[0]
+            self._pos[1] = min(max(y, y0), y1) - self._offset[1]
             self._pins = "X" if not x0 <= x <= x1 else "Y"
             self._alarm(1, now)
 
@@ -937,8 +1221,7 @@ class GrblEmulator:
             if not self.settings[22]:
                 raise _Refused(5)
             self._state, self._substate = "Home", None
-            duration = self.homing_time_s / self.speedup
-            self._homing = (now, now + duration, (self._pos[0], self._pos[1], self._pos[2]))
+            self._start_homing_cycle(list(self.build.homing_cycles), now)
             return None  # "ok" when homing completes
         if cmd == "#":
             for name in ("G54", "G55", "G56", "G57", "G58", "G59", "G28", "G30", "G92"):
@@ -948,7 +1231,8 @@ class GrblEmulator:
             return "ok"
         if cmd == "I":
             self._emit(f"[VER:{VERSION}.{BUILD_DATE}:]", now)
-            self._emit(f"[OPT:V,{self.planner_blocks},{self.rx_buffer_size}]", now)
+            codes = self.build.option_codes
+            self._emit(f"[OPT:{codes},{self.planner_blocks},{self.rx_buffer_size}]", now)
             return "ok"
         if cmd == "N":
             self._emit("$N0=", now)
@@ -1128,9 +1412,13 @@ class GrblEmulator:
         return (self._pos[0], self._pos[1], self._pos[2])
 
     def _within_limits(self, target: tuple[float, float, float]) -> bool:
-        (x0, x1), (y0, y1) = self.soft_limits
+        # limits_soft_check(), in the machine frame (X and Y: the gantry has no Z)
         eps = 1e-9
-        return x0 - eps <= target[0] <= x1 + eps and y0 - eps <= target[1] <= y1 + eps
+        for i in (0, 1):
+            lo, hi = self._machine_travel(i)
+            if not lo - eps <= target[i] <= hi + eps:
+                return False
+        return True
 
     def _soft_limit(self, now: float) -> None:
         # GRBL 1.1: feed hold to a controlled stop first, then reset and ALARM:2.

@@ -302,7 +302,7 @@ async def test_long_move_is_streamed_with_at_most_about_1s_queued() -> None:
             assert emu.position_mm == pytest.approx((400.0, 0.0))
             budget = 3000.0 / 60.0 * g.config.max_queued_motion_s  # mm in 1 s
             assert 0.4 * budget < max_queued <= budget * 1.01
-            segments = [ln for ln in rig.lines() if ln.startswith("G1")]
+            segments = [ln for ln in rig.lines() if ln.startswith(("G1", "G53 G1"))]
             assert len(segments) >= 400.0 / (budget / 2.0)
 
 
@@ -336,7 +336,7 @@ async def test_open_without_a_board_answering_is_silent(emu_rig: Rig) -> None:
     emu_rig.emulator.go_silent()
     t0 = time.monotonic()
     with pytest.raises(GantrySilent):
-        await emu_rig.gantry(reply_timeout_s=0.5).__aenter__()
+        await emu_rig.gantry(reply_timeout_s=0.5, boot_timeout_s=0.3).__aenter__()
     assert time.monotonic() - t0 < 2.0
 
 
@@ -420,13 +420,16 @@ async def test_alarm_latches_until_reset(emu_rig: Rig, code: int, retained: bool
 
 
 async def test_soft_limit_alarm_from_the_board() -> None:
-    # The driver's limits are wider than the board's: GRBL throws ALARM:2 and locks
-    # ("Reset to continue", no status replies), pausing 0.5 s after the ALARM line;
-    # after the reset GRBL sends the ok of the offending line before its banner.
+    # The board's travel shrank after the driver learned it ($130 written behind its
+    # back): GRBL throws ALARM:2 and locks ("Reset to continue", no status replies),
+    # pausing 0.5 s after the ALARM line; after the reset GRBL sends the ok of the
+    # offending line before its banner.
     with emulated(10.0, alarm_pause_s=0.5) as rig:
-        async with rig.gantry(soft_limit_x_mm=(0.0, 700.0)) as g:
+        async with rig.gantry() as g:
+            assert rig.emulator is not None
+            rig.emulator.settings[130] = 300.0
             with pytest.raises(GantryAlarm) as info:
-                await g.move_to(650.0, 10.0, feed_mm_min=60000.0)
+                await g.move_to(450.0, 10.0, feed_mm_min=60000.0)
                 await g.wait_idle()
             assert info.value.code == 2
             with pytest.raises(GantryAlarm):
@@ -494,7 +497,7 @@ async def test_error_reply_is_gantry_error_and_latches(emu_rig: Rig) -> None:
         emu.fail_next_line(20)
         with pytest.raises(GantryError) as info:
             await g.move_to(10.0, 12.0)
-        assert info.value.code == 20 and info.value.line == "G1 X10 Y12 F3000"
+        assert info.value.code == 20 and info.value.line == "G53 G1 X10 Y12 F3000"
         with pytest.raises(GantryError):
             await g.move_to(60.0, 60.0)
         await g.reset()
