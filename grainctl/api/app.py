@@ -13,12 +13,14 @@ from fastapi import FastAPI, Request, status
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
-from fastapi.responses import FileResponse, JSONResponse
+from fastapi.openapi.docs import get_swagger_ui_html
+from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
 
 from grainctl import __version__
 from grainctl.api import camera, events, system, trials
-from grainctl.api.auth import resolve_token
-from grainctl.config import Settings
+from grainctl.api.auth import ApiToken, resolve_token
+from grainctl.api.limits import BodyLimit
+from grainctl.config import DEFAULT_CONFIG, Settings
 from grainctl.daemon import Conflict, Daemon, NotFound, Unavailable
 
 logger = logging.getLogger(__name__)
@@ -61,15 +63,18 @@ def create_app(
     preload_model: bool = True,
 ) -> FastAPI:
     """Build the API around a new :class:`Daemon`; devices open in the lifespan.
-    ``data_dir`` overrides the settings' data directory (the store and calibration);
-    ``preload_model`` see :class:`Daemon`."""
-    api_token, generated = (token, False) if token else resolve_token(settings.api.token)
+    ``data_dir`` overrides the settings' data directory (the store, the calibration and
+    the generated API token); ``token`` is the API token (default: see
+    :func:`resolve_token`); ``preload_model`` see :class:`Daemon`."""
+    folder = Path(data_dir) if data_dir is not None else settings.data_dir(DEFAULT_CONFIG.parent)
+    resolved = ApiToken(token, "given") if token else resolve_token(settings.api.token, folder)
+    api_token = resolved.token
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        if generated:
-            # Printed once, for the operator; never logged again.
-            print(f"grainctl: API token (generated for this run): {api_token}", flush=True)
+        if resolved.source != "given":
+            # on stdout, before the devices' logs; the token itself only when new
+            print(resolved.describe(), flush=True)
         daemon = Daemon(settings, data_dir=data_dir, preload_model=preload_model)
         app.state.daemon = daemon
         try:
@@ -78,11 +83,14 @@ def create_app(
         finally:
             await daemon.shutdown()
 
-    # bodies over MAX_BODY_BYTES are refused with 413 before they are parsed
+    # /docs is served below from the package's own Swagger UI files; ReDoc would need a CDN
     app = FastAPI(
-        title="grainctl", version=__version__, lifespan=lifespan, max_body_size=MAX_BODY_BYTES
+        title="grainctl", version=__version__, lifespan=lifespan, docs_url=None, redoc_url=None
     )
     app.state.api_token = api_token
+    app.state.token_path = resolved.path
+    # bodies over MAX_BODY_BYTES are refused (413) before any handler runs
+    app.add_middleware(BodyLimit, max_bytes=MAX_BODY_BYTES)
     if settings.api.cors_origins:
         app.add_middleware(
             CORSMiddleware,
@@ -98,8 +106,27 @@ def create_app(
     app.include_router(events.router)
     app.include_router(trials.router)
     app.include_router(camera.router)
+    _mount_docs(app)
     _mount_dashboard(app)
     return app
+
+
+def _mount_docs(app: FastAPI) -> None:
+    """``/docs``: Swagger UI from the ``swagger-ui-bundle`` package, nothing from outside."""
+    from fastapi.staticfiles import StaticFiles
+    from swagger_ui_bundle import swagger_ui_path
+
+    app.mount("/static/swagger-ui", StaticFiles(directory=swagger_ui_path), name="swagger-ui")
+
+    @app.get("/docs", include_in_schema=False)
+    async def docs() -> HTMLResponse:
+        return get_swagger_ui_html(
+            openapi_url=app.openapi_url or "/openapi.json",
+            title=f"{app.title} API",
+            swagger_js_url="/static/swagger-ui/swagger-ui-bundle.js",
+            swagger_css_url="/static/swagger-ui/swagger-ui.css",
+            swagger_favicon_url="/static/swagger-ui/favicon-32x32.png",
+        )
 
 
 def _mount_dashboard(app: FastAPI) -> None:

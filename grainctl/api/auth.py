@@ -1,5 +1,10 @@
 """Bearer-token authentication of mutating endpoints (constant-time comparison), with
-failed checks rate-limited per client address."""
+failed checks rate-limited per client address.
+
+The limiter refuses (429) the wrong tokens of an address that failed too often; the
+right token is always accepted, so that a stale dashboard tab or a tunnel sharing the
+loopback address can never keep the operator from an e-stop, a reset or an abort.
+What it slows is guessing: a generated token has 192 random bits."""
 
 from __future__ import annotations
 
@@ -12,6 +17,8 @@ import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request, status
@@ -20,6 +27,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 logger = logging.getLogger(__name__)
 
 TOKEN_ENV = "GRAINCTL_API_TOKEN"
+TOKEN_FILE = "api_token"  # in the data folder, mode 0600, when neither env nor config give one
 MAX_FAILURES = 10
 WINDOW_S = 60.0
 MAX_CLIENTS = 4096
@@ -27,13 +35,60 @@ MAX_CLIENTS = 4096
 _bearer = HTTPBearer(auto_error=False)
 
 
-def resolve_token(configured: str) -> tuple[str, bool]:
-    """The API token: ``$GRAINCTL_API_TOKEN``, else the config's, else a fresh one.
-    The flag says whether it was generated (and so must be shown to the operator)."""
-    token = os.environ.get(TOKEN_ENV) or configured
-    if token:
-        return token, False
-    return secrets.token_urlsafe(24), True
+@dataclass(frozen=True)
+class ApiToken:
+    """The token and where it came from: ``environment``, ``config`` or ``file`` (then
+    ``path`` is the file and ``created`` says whether this start wrote it)."""
+
+    token: str
+    source: str
+    path: Path | None = None
+    created: bool = False
+
+    def describe(self) -> str:
+        """One line for the operator, printed at start."""
+        if self.source == "environment":
+            return f"grainctl: API token from ${TOKEN_ENV}"
+        if self.source == "config":
+            return "grainctl: API token from the config's api.token"
+        if self.created:
+            return (
+                f"grainctl: API token generated and stored in {self.path} (mode 0600): {self.token}"
+            )
+        return f"grainctl: API token stored in {self.path} (set ${TOKEN_ENV} to choose one)"
+
+
+def resolve_token(configured: str, data_dir: Path | None = None) -> ApiToken:
+    """The API token: ``$GRAINCTL_API_TOKEN``, else the config's, else the one kept in
+    ``<data_dir>/api_token``, generated there (mode 0600) the first time. Without a
+    ``data_dir`` a generated token lasts for this process only."""
+    env = os.environ.get(TOKEN_ENV)
+    if env:
+        return ApiToken(env, "environment")
+    if configured:
+        return ApiToken(configured, "config")
+    if data_dir is None:
+        return ApiToken(secrets.token_urlsafe(24), "generated", created=True)
+    return _token_file(Path(data_dir) / TOKEN_FILE)
+
+
+def _token_file(path: Path) -> ApiToken:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    token = secrets.token_urlsafe(24)
+    try:
+        # O_EXCL: of two daemons starting at once, one writes and the other reads
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    except FileExistsError:
+        kept = path.read_text(encoding="utf-8").strip()
+        if not kept:
+            raise OSError(f"{path} is empty: remove it to have a new token generated") from None
+        if path.stat().st_mode & 0o077:
+            logger.warning("%s was readable by others: now mode 0600", path)
+            path.chmod(0o600)
+        return ApiToken(kept, "file", path)
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        f.write(token + "\n")
+    return ApiToken(token, "file", path, created=True)
 
 
 class FailedAuthLimiter:
@@ -113,6 +168,14 @@ async def require_token(
     request: Request,
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
 ) -> None:
+    expected: str = request.app.state.api_token
+    given = credentials.credentials if credentials is not None else ""
+    if (
+        credentials is not None
+        and credentials.scheme.lower() == "bearer"
+        and hmac.compare_digest(given.encode(), expected.encode())
+    ):
+        return  # never rate-limited (see the module's doc)
     limiter = limiter_of(request)
     address = request.client.host if request.client is not None else ""
     wait_s = limiter.retry_after(address)
@@ -122,21 +185,14 @@ async def require_token(
             detail="too many failed authentication attempts; retry later",
             headers={"Retry-After": str(max(1, math.ceil(wait_s)))},
         )
-    expected: str = request.app.state.api_token
-    given = credentials.credentials if credentials is not None else ""
-    if not (
-        credentials is not None
-        and credentials.scheme.lower() == "bearer"
-        and hmac.compare_digest(given.encode(), expected.encode())
-    ):
-        limiter.failed(address)
-        if limiter.retry_after(address) > 0:
-            logger.warning("failed authentication from %s: rate-limited", address)
-        raise HTTPException(
-            status_code=status.HTTP_401_UNAUTHORIZED,
-            detail="missing or wrong bearer token",
-            headers={"WWW-Authenticate": "Bearer"},
-        )
+    limiter.failed(address)
+    if limiter.retry_after(address) > 0:
+        logger.warning("failed authentication from %s: rate-limited", address)
+    raise HTTPException(
+        status_code=status.HTTP_401_UNAUTHORIZED,
+        detail="missing or wrong bearer token",
+        headers={"WWW-Authenticate": "Bearer"},
+    )
 
 
 Authorized = Annotated[None, Depends(require_token)]

@@ -71,8 +71,10 @@ def test_failed_authentication_is_rate_limited_per_address(tmp_path: Path) -> No
         r = attacker.post("/api/estop", headers=BAD)
         assert r.status_code == 429
         assert 1 <= int(r.headers["Retry-After"]) <= 60
-        # blocked: even the right token is not checked for this address
-        assert attacker.post("/api/reset", headers=AUTH).status_code == 429
+        # blocked: wrong tokens are refused unchecked; the right one is always accepted
+        assert attacker.post("/api/estop", headers=BAD).status_code == 429
+        assert attacker.post("/api/estop", headers=AUTH).status_code == 200
+        assert attacker.post("/api/reset", headers=AUTH).status_code == 200
         # reads need no token and still answer
         assert attacker.get("/api/status").status_code == 200
         # another address is unaffected
@@ -117,7 +119,7 @@ def test_oversized_bodies_and_floods_do_not_disturb_a_running_trial(tmp_path: Pa
         assert r.status_code == 413
         flood = [
             ("POST", "/api/trials", {"kind": "nope"}, AUTH),
-            ("POST", "/api/trials", {"max_steps": -1}, AUTH),
+            ("POST", "/api/trials", {"kind": "collect", "method": None, "max_steps": -1}, AUTH),
             ("POST", "/api/trials/999999/abort", None, BAD),
             ("POST", "/api/estop", None, None),
             ("GET", "/api/trials/0", None, None),
