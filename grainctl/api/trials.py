@@ -13,7 +13,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from grainctl.api.auth import Authorized
 from grainctl.api.deps import DaemonDep
 from grainctl.daemon import CollectRequest, InvalidRequest, encode_json
-from grainctl.trials.runner import TrialRequest
+from grainctl.trials.runner import MAX_STEPS, TrialRequest
 from grainctl.trials.tasks import spec_of
 
 _MAX_ID = 2**63 - 1  # SQLite's integers
@@ -35,18 +35,24 @@ class SlopePoint(BaseModel):
 
 
 class TrialBody(BaseModel):
-    """``POST /api/trials``. ``manipulate``: ``method`` (a policy), ``task`` or explicit
-    ``targets``, ``max_steps``; ``collect``: one trial of the collection protocol
-    (``method`` is the plan group, ``seed`` the plan's). ``obstacles`` places the
-    obstacles on the simulated rig (``obstacle`` is their kind)."""
+    """``POST /api/trials``. ``kind`` and ``method`` are always named, and a
+    ``manipulate`` trial names its ``task``: nothing moves on a guessed default.
+    ``manipulate``: ``method`` (a policy), ``task``, explicit ``targets`` or drawn ones,
+    ``max_steps``; ``collect``: one trial of the collection protocol (``method`` is the
+    plan group, null to draw it as the paper's proportions; ``seed`` the plan's).
+    ``obstacles`` places the obstacles on the simulated rig (``obstacle`` is their
+    kind)."""
 
     model_config = ConfigDict(extra="forbid")
-    kind: Literal["manipulate", "collect"] = "manipulate"
-    method: str | None = Field(default=None, max_length=64)
-    task: str | None = Field(default=None, max_length=64)
+    kind: Literal["manipulate", "collect"]
+    method: str | None = Field(max_length=64)
+    task: str | None = Field(
+        default=None, max_length=64, description="required for manipulate; none for collect"
+    )
     obstacles: list[SlopePoint] | None = Field(default=None, max_length=64)
     targets: list[SlopePoint] | None = Field(default=None, max_length=64)
-    max_steps: int | None = Field(default=None, ge=0, le=100_000)
+    # the one rule for both kinds (the runner's, the dashboard's form)
+    max_steps: int | None = Field(default=None, ge=1, le=MAX_STEPS)
     seed: int | None = Field(default=None, ge=0, le=2**63 - 1)
     obstacle: str | None = Field(default=None, max_length=64)
     n_obstacles: int | None = Field(default=None, ge=0, le=64)
@@ -111,11 +117,11 @@ def manipulate_request(body: TrialBody) -> TrialRequest:
     for name in ("confirm_reset", "n_obstacles"):
         if getattr(body, name) is not None:
             raise InvalidRequest(name, f"{name}: only for collect trials")
-    kwargs: dict[str, Any] = {}
-    if body.method is not None:
-        kwargs["method"] = body.method
-    if body.task is not None:
-        kwargs["task"] = body.task
+    if body.task is None:
+        raise InvalidRequest("task", "task: a manipulate trial names its task")
+    if body.method is None:
+        raise InvalidRequest("method", "method: a manipulate trial names its method (policy)")
+    kwargs: dict[str, Any] = {"method": body.method, "task": body.task}
     if body.k is not None:
         kwargs["k"] = body.k
     if body.targets is not None:
@@ -127,7 +133,7 @@ def manipulate_request(body: TrialBody) -> TrialRequest:
         kwargs["targets"] = tuple(tuple(groups[i]) for i in range(len(groups)))
     if body.obstacles is not None:
         try:
-            kind = body.obstacle or spec_of(body.task or "single").kind
+            kind = body.obstacle or spec_of(body.task).kind
         except ValueError as err:
             raise InvalidRequest("task", str(err)) from None
         kwargs["obstacles"] = tuple((kind, o.x_cm, o.y_cm) for o in body.obstacles)

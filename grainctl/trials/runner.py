@@ -99,6 +99,7 @@ if TYPE_CHECKING:
 logger = logging.getLogger(__name__)
 
 DEFAULT_MAX_STEPS = 20
+MAX_STEPS = 500  # excavations of one trial, at most (the API's schema states the same)
 SUCCESS_CM = 2.5  # the paper's threshold: the obstacle's radius
 _PULL_CM = 16.0  # obstacles this far above a dig in its column may slide down to the leg
 FALLBACK_METHODS = ("grain", "vector", "baseline", "grain-plus", "grain-plan")
@@ -166,8 +167,8 @@ class TrialRequest:
         object.__setattr__(self, "k", k)
         if isinstance(self.max_steps, bool) or not isinstance(self.max_steps, int):
             raise ValueError("max_steps must be an integer")
-        if not 1 <= self.max_steps <= 500:
-            raise ValueError("max_steps must be within 1-500")
+        if not 1 <= self.max_steps <= MAX_STEPS:
+            raise ValueError(f"max_steps must be within 1-{MAX_STEPS}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError("seed must be an integer >= 0")
         if self.obstacles is not None:

@@ -109,6 +109,7 @@ def test_sigkill_mid_trial_leaves_it_interrupted_with_every_step(
     first = serve()
     # a target the obstacle does not reach in a few steps
     body = {
+        "kind": "manipulate",
         "task": "single",
         "method": "baseline",
         "max_steps": 30,

@@ -32,7 +32,13 @@ TERMINAL = ("completed", "aborted", "fault", "estopped", "interrupted")
 # the status poll, the event loop's and the test thread's scheduling on a loaded machine
 MARGIN_S = 0.35
 GANTRY_TRIAL = {"kind": "collect", "method": "vary_both", "max_steps": 40, "seed": 1}
-QUADRUPED_TRIAL = {"task": "quadruped", "method": "baseline", "max_steps": 40, "seed": 1}
+QUADRUPED_TRIAL = {
+    "kind": "manipulate",
+    "task": "quadruped",
+    "method": "baseline",
+    "max_steps": 40,
+    "seed": 1,
+}
 
 
 def _motor_fails(lab: Lab, node: int) -> None:
@@ -277,7 +283,9 @@ def test_corrupt_checkpoint_refuses_the_trial_and_nothing_moves(tmp_path: Path) 
         st = rig.get("/api/status")
         assert st["state"] == "idle", st
         # the baseline needs no model: it still runs
-        ok = rig.start_trial({"task": "single", "method": "baseline", "max_steps": 1})
+        ok = rig.start_trial(
+            {"kind": "manipulate", "task": "single", "method": "baseline", "max_steps": 1}
+        )
         trial, _ = rig.wait(f"/api/trials/{ok}", lambda t: t["status"] in TERMINAL, 30.0)
         assert trial["status"] == "completed", trial
 

@@ -41,7 +41,9 @@ def test_events_stream_state_trial_and_steps(tmp_path: Path) -> None:
         assert response.headers["content-type"].startswith("text/event-stream")
         reader = threading.Thread(target=_events, args=(response, got, done), name="sse-reader")
         reader.start()
-        r = http.post("/api/trials", json={"kind": "collect", "max_steps": 2}, headers=AUTH)
+        r = http.post(
+            "/api/trials", json={"kind": "collect", "method": None, "max_steps": 2}, headers=AUTH
+        )
         assert r.status_code == 201
         trial_id = r.json()["id"]
         assert done.wait(30.0), got

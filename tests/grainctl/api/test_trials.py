@@ -13,6 +13,8 @@ from firmware_protocol import cansimple as cs
 from tests.grainctl.api.support import AUTH, sim_settings, wait_for, wait_trial_end
 
 JSON = {**AUTH, "Content-Type": "application/json"}
+M = {"kind": "manipulate", "task": "single", "method": "baseline"}  # names what it runs
+C = {"kind": "collect", "method": None}  # the plan group drawn
 
 
 # --- bodies ----------------------------------------------------------------------------
@@ -22,30 +24,29 @@ JSON = {**AUTH, "Content-Type": "application/json"}
 BAD_BODIES: list[tuple[Any, str | None]] = [
     ("not json", None),
     ([], None),
-    ({"kind": "collect", "foo": 1}, "foo"),
-    ({"kind": "dig"}, "kind"),
+    ({"kind": "collect", "method": None, "foo": 1}, "foo"),
+    ({"kind": "dig", "method": None}, "kind"),
     ({"kind": "collect", "method": "sideways"}, "method"),
-    ({"kind": "collect", "max_steps": 0}, "max_steps"),
-    ({"kind": "collect", "max_steps": "many"}, "max_steps"),
-    ({"kind": "collect", "seed": -1}, "seed"),
-    ({"kind": "collect", "seed": 2**70}, "seed"),
-    ({"kind": "collect", "obstacles": [{"x_cm": 30.0, "y_cm": 6.0 * i + 10} for i in range(5)]},
-     "obstacles"),
-    ({"kind": "collect", "obstacles": [{"x_cm": 1.0, "y_cm": 1.0}]}, "obstacles"),
-    ({"kind": "collect", "obstacles": [{"x_cm": 30.0}]}, "y_cm"),
-    ({"kind": "collect", "targets": [{"x_cm": 30.0, "y_cm": 30.0}]}, "targets"),
-    ({"kind": "collect", "obstacle": "sphere"}, "obstacle"),
-    ({"method": "telepathy"}, "method"),
-    ({"task": "juggle"}, "task"),
-    ({"method": "baseline", "k": 5}, "k"),
-    ({"method": "baseline", "targets": [{"x_cm": 30.0, "y_cm": 30.0 + i} for i in range(5)]},
-     "targets"),
-    ({"method": "baseline", "targets": [{"x_cm": 5.0, "y_cm": 5.0}]}, "targets"),  # outside
-    ({"method": "baseline", "targets": [{"id": 1, "x_cm": 30.0, "y_cm": 30.0}]}, "targets"),
-    ({"method": "baseline", "max_steps": 501}, "max_steps"),
-    ({"method": "baseline", "obstacles": [{"x_cm": 70.0, "y_cm": 30.0}]}, "obstacles"),
-    ({"method": "baseline", "confirm_reset": True}, "confirm_reset"),
-    ({"method": "baseline", "task": "quadruped"}, "task"),  # this rig has the gantry
+    ({"kind": "collect", "method": None, "max_steps": 0}, "max_steps"),
+    ({"kind": "collect", "method": None, "max_steps": "many"}, "max_steps"),
+    ({"kind": "collect", "method": None, "seed": -1}, "seed"),
+    ({"kind": "collect", "method": None, "seed": 2**70}, "seed"),
+    ({"kind": "collect", "method": None,
+      "obstacles": [{"x_cm": 30.0, "y_cm": 6.0 * i + 10} for i in range(5)]}, "obstacles"),
+    ({"kind": "collect", "method": None, "obstacles": [{"x_cm": 1.0, "y_cm": 1.0}]}, "obstacles"),
+    ({"kind": "collect", "method": None, "obstacles": [{"x_cm": 30.0}]}, "y_cm"),
+    ({"kind": "collect", "method": None, "targets": [{"x_cm": 30.0, "y_cm": 30.0}]}, "targets"),
+    ({"kind": "collect", "method": None, "obstacle": "sphere"}, "obstacle"),
+    ({**M, "method": "telepathy"}, "method"),
+    ({**M, "task": "juggle"}, "task"),
+    ({**M, "k": 5}, "k"),
+    ({**M, "targets": [{"x_cm": 30.0, "y_cm": 30.0 + i} for i in range(5)]}, "targets"),
+    ({**M, "targets": [{"x_cm": 5.0, "y_cm": 5.0}]}, "targets"),  # outside
+    ({**M, "targets": [{"id": 1, "x_cm": 30.0, "y_cm": 30.0}]}, "targets"),
+    ({**M, "max_steps": 501}, "max_steps"),
+    ({**M, "obstacles": [{"x_cm": 70.0, "y_cm": 30.0}]}, "obstacles"),
+    ({**M, "confirm_reset": True}, "confirm_reset"),
+    ({**M, "task": "quadruped"}, "task"),  # this rig has the gantry
 ]
 # fmt: on
 
@@ -62,11 +63,13 @@ def test_bad_bodies_answer_422_naming_the_field(client: TestClient) -> None:
         if field is not None:
             assert field in detail[0]["loc"], (body, detail)
     # non-finite numbers (which Python's JSON reads) are refused too, and reported
-    r = client.post("/api/trials", content='{"kind": "collect", "seed": NaN}', headers=JSON)
+    nan = '{"kind": "collect", "method": null, "seed": NaN}'
+    r = client.post("/api/trials", content=nan, headers=JSON)
     assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "seed"]
     r = client.post(
         "/api/trials",
-        content='{"targets": [{"x_cm": Infinity, "y_cm": 1}]}',
+        content='{"kind": "manipulate", "task": "single", "method": "baseline", '
+        '"targets": [{"x_cm": Infinity, "y_cm": 1}]}',
         headers=JSON,
     )
     assert r.status_code == 422
@@ -89,13 +92,11 @@ def test_unknown_trials_answer_404(client: TestClient) -> None:
 
 
 def test_collect_trial_runs_through_the_api(client: TestClient) -> None:
-    r = client.post(
-        "/api/trials", json={"kind": "collect", "max_steps": 2, "seed": 3}, headers=AUTH
-    )
+    r = client.post("/api/trials", json={**C, "max_steps": 2, "seed": 3}, headers=AUTH)
     assert r.status_code == 201, r.text
     trial_id = r.json()["id"]
     # one trial at a time
-    again = client.post("/api/trials", json={"kind": "collect"}, headers=AUTH)
+    again = client.post("/api/trials", json=C, headers=AUTH)
     assert again.status_code == 409
     st = client.get("/api/status").json()
     assert st["state"] == "running" and st["trial"]["id"] == trial_id
@@ -131,7 +132,7 @@ def _leg_idle(status: dict[str, Any]) -> bool:
 
 def test_collect_trial_waits_for_the_reset_until_continued(client: TestClient) -> None:
     body = {
-        "kind": "collect",
+        **C,
         "max_steps": 1,
         "seed": 4,
         "confirm_reset": True,
@@ -147,7 +148,7 @@ def test_collect_trial_waits_for_the_reset_until_continued(client: TestClient) -
     wait_for(client, "/api/status", _leg_idle)  # nor while a technician resets the tank
     assert emulator.axis(0).state is cs.AxisState.IDLE
     assert client.get(f"/api/trials/{trial_id}").json()["status"] == "awaiting_reset"
-    assert client.post("/api/trials", json={"kind": "collect"}, headers=AUTH).status_code == 409
+    assert client.post("/api/trials", json=C, headers=AUTH).status_code == 409
     assert client.post(f"/api/trials/{trial_id}/continue").status_code == 401
 
     t_continue = time.monotonic()
@@ -170,7 +171,7 @@ def test_collect_trial_waits_for_the_reset_until_continued(client: TestClient) -
 
 
 def test_abort_ends_the_trial_aborted(client: TestClient) -> None:
-    r = client.post("/api/trials", json={"kind": "collect", "max_steps": 50}, headers=AUTH)
+    r = client.post("/api/trials", json={**C, "max_steps": 50}, headers=AUTH)
     trial_id = r.json()["id"]
     wait_for(client, f"/api/trials/{trial_id}", lambda t: t["n_steps"] >= 1)
     r = client.post(f"/api/trials/{trial_id}/abort", headers=AUTH)
@@ -183,7 +184,7 @@ def test_abort_ends_the_trial_aborted(client: TestClient) -> None:
 
 
 def test_estop_during_a_trial_ends_it_estopped(client: TestClient) -> None:
-    r = client.post("/api/trials", json={"kind": "collect", "max_steps": 50}, headers=AUTH)
+    r = client.post("/api/trials", json={**C, "max_steps": 50}, headers=AUTH)
     trial_id = r.json()["id"]
     wait_for(client, f"/api/trials/{trial_id}", lambda t: t["n_steps"] >= 1)
     r = client.post("/api/estop", headers=AUTH)
@@ -191,7 +192,7 @@ def test_estop_during_a_trial_ends_it_estopped(client: TestClient) -> None:
     trial = wait_trial_end(client, trial_id)
     assert trial["status"] == "estopped" and "emergency stop" in trial["reason"]
     # latched: no trial until the reset
-    assert client.post("/api/trials", json={"kind": "collect"}, headers=AUTH).status_code == 409
+    assert client.post("/api/trials", json=C, headers=AUTH).status_code == 409
     wait_for(client, "/api/status", lambda s: s["trial"] is None)
     r = client.post("/api/reset", headers=AUTH)
     assert r.status_code == 200 and r.json()["state"] == "idle"
@@ -201,7 +202,7 @@ def test_estop_during_a_trial_ends_it_estopped(client: TestClient) -> None:
 
 
 def test_manipulation_trial_reports_targets_and_outcome(client: TestClient) -> None:
-    body = {"task": "single", "method": "baseline", "max_steps": 2, "seed": 5}
+    body = {**M, "max_steps": 2, "seed": 5}
     r = client.post("/api/trials", json=body, headers=AUTH)
     assert r.status_code == 201, r.text
     trial_id = r.json()["id"]
@@ -219,7 +220,7 @@ def test_manipulation_trial_reports_targets_and_outcome(client: TestClient) -> N
 
 @pytest.mark.parametrize("method", ["grain", "vector", "grain-plus"])
 def test_learned_methods_run_with_their_shipped_models(client: TestClient, method: str) -> None:
-    body = {"task": "single", "method": method, "max_steps": 1, "seed": 2}
+    body = {**M, "method": method, "max_steps": 1, "seed": 2}
     r = client.post("/api/trials", json=body, headers=AUTH)
     assert r.status_code == 201, r.text
     trial = wait_trial_end(client, r.json()["id"])
