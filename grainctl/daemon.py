@@ -79,8 +79,8 @@ from grainctl.store import (
     TrialStore,
 )
 from grainctl.store.records import jsonable
-from grainctl.trials.runner import TrialError, TrialRunner
-from grainctl.trials.tasks import spec_of
+from grainctl.trials.runner import TrialError, TrialRunner, leg_positions
+from grainctl.trials.tasks import TASKS, gantry_workspace, quadruped_workspace, spec_of
 
 if TYPE_CHECKING:
     from drivers.realsense import DepthFrame
@@ -117,6 +117,9 @@ SWITCH_INTERVAL_S = 0.001  # the interpreter's GIL switch interval while the dae
 _IDLE_OBSERVE_S = 1.0  # at most one idle observation (for the depth view) this often
 _TRIALS_PAGES_KEPT = 8  # trial-history pages (limit, offset) kept encoded
 _WIND_DOWN_S = 10.0  # an abort waits this long for the trial to record its end
+# an e-stop's reply waits at most this long for the trial's end and the devices' reports
+# after the stop (a leg's heartbeat every 0.1 s, the gantry's status at 5 Hz)
+_ESTOP_SETTLE_S = 1.0
 
 
 class RigState(enum.StrEnum):
@@ -248,6 +251,7 @@ class LiveTrial:
     id: int | None = None
     status: str = "pending"
     steps: int = 0  # steps recorded (the final observation of a collection included)
+    excavations: int = 0  # steps with an action: what "steps" means to the operator
     awaiting: bool = False
     # set by an abort or e-stop: the status and reason the trial's end is recorded with
     override: tuple[str, str] | None = None
@@ -265,6 +269,7 @@ class LiveTrial:
             "task": self.task_name,
             "status": self.status,
             "step": self.steps,
+            "excavations": self.excavations,
             "awaiting_reset": self.awaiting,
             "success": self.success,
             "reason": self.reason,
@@ -609,13 +614,40 @@ class Daemon:
         """E-stop every actuator; idempotent, never refused. A trial under way ends
         ``estopped``."""
         live = self.trial
-        if live is not None and live.task is not None and not live.task.done():
+        running = live is not None and live.task is not None and not live.task.done()
+        if running:
+            assert live is not None and live.task is not None
             live.override = ("estopped", "emergency stop requested")
             live.task.cancel()
+        sent = time.monotonic()
         if self.rig is not None:
             await self.rig.emergency_stop()
         if self.state is not RigState.ESTOPPED:
             self._latch(RigState.ESTOPPED, "emergency stop requested")
+        # what the caller reads next (the HTTP reply) is the state after the stop
+        deadline = sent + _ESTOP_SETTLE_S
+        if running:
+            assert live is not None and live.task is not None
+            await asyncio.wait({live.task}, timeout=_ESTOP_SETTLE_S)
+        # the drivers offer no event for "reported": their report times are polled
+        while not self._reported_since(sent) and time.monotonic() < deadline:  # noqa: ASYNC110
+            await asyncio.sleep(0.01)
+
+    def _reported_since(self, t: float) -> bool:
+        """Whether every device that reports (legs' heartbeats, the gantry's status) has
+        reported after ``t`` (``time.monotonic()``); a faulted device is not waited for."""
+        rig = self.rig
+        if rig is None:
+            return True
+        if rig.legs is not None and rig.legs.fault is None:
+            for leg in rig.legs.legs:
+                if leg.last_heartbeat is None or leg.last_heartbeat <= t:
+                    return False
+        if rig.gantry is not None and rig.gantry.fault is None:
+            st = rig.gantry.status()
+            if st is None or st.received_at <= t:
+                return False
+        return True
 
     async def reset(self) -> None:
         """Clear a latched fault or e-stop if nothing is still failing; no motion."""
@@ -779,6 +811,7 @@ class Daemon:
             raise NotFound(f"trial {trial_id} not found") from None
         out = _trial_summary(trial)
         out["config"] = trial.config
+        out["excavations"] = sum(s.action_index is not None for s in steps)
         out["steps"] = [_step_json(s) for s in steps]
         live = self.trial
         out["live"] = live is not None and live.id == trial_id
@@ -830,6 +863,7 @@ class Daemon:
             "obstacles": list(self.obstacles),
             "targets": list(self.targets),
             "predicted": list(self.predictions),
+            "tasks": list(self.tasks()),
             "calibrated": self.calibration is not None,
             "calibration_source": self.calibration_source,
             # the learned models' number format; null until torch is loaded
@@ -901,10 +935,16 @@ class Daemon:
             logger.debug("idle observation failed: %s", err)
             return None
 
+    def tasks(self) -> tuple[str, ...]:
+        """The manipulation tasks this rig runs (the quadruped's on the quadruped only)."""
+        quadruped = self.settings.rig.mode == "quadruped"
+        return tuple(t for t in TASKS if spec_of(t).quadruped == quadruped)
+
     def camera_geometry(self) -> dict[str, Any]:
         """How the depth picture maps to the slope, for a client that places targets by
         clicking on it: 3x3 homographies between pixels and slope cm (on the prepared
-        surface, h = 0), the tank and the action grid."""
+        surface, h = 0), the tank, the action grid and the ``workspace`` where targets
+        may lie (``regions``: ``[u0, v0, u1, v1]`` boxes, slope cm), as trials check it."""
         if self._geometry is not None:
             return self._geometry
         calib = self.calibration
@@ -925,12 +965,21 @@ class Daemon:
         h_px_to_cm, _ = cv2.findHomography(xy, uv)
         grid = calib.grid_slope_cm()
         gx, gy = calib.slope_to_pixel(grid[:, 0], grid[:, 1])
+        tank = calib.config.tank_cm
+        if self.settings.rig.mode == "quadruped":
+            workspace = quadruped_workspace(list(leg_positions(self.settings).values()), tank)
+        else:
+            workspace = gantry_workspace([(float(u), float(v)) for u, v in grid], tank)
         out.update(
             {
                 "width": calib.width,
                 "height": calib.height,
                 "pixel_to_slope": np.asarray(h_px_to_cm).round(9).tolist(),
                 "slope_to_pixel": np.linalg.inv(h_px_to_cm).round(9).tolist(),
+                "workspace": {
+                    "regions": [[round(float(c), 3) for c in box] for box in workspace.regions],
+                    "describe": workspace.describe(),
+                },
                 "grid": [
                     {
                         "index": i,
@@ -1136,7 +1185,10 @@ class Daemon:
         if self.trial is live:
             self.trial = None
         self.last_trial = live.to_json()
+        # the depth view draws the trial under way: the next one's targets are placed
+        # on a clean view (the ended trial's stay in its record)
         self.predictions = []
+        self.targets = []
         self._touch_view()
         self._idle_obs = None
         self._idle_observed_at = -math.inf
@@ -1170,6 +1222,8 @@ class Daemon:
     def _on_step(self, live: LiveTrial, step: StepRecord) -> None:
         """A step of the live trial was recorded (called on the event loop)."""
         live.steps = step.index + 1
+        if step.action_index is not None:
+            live.excavations += 1
         seen = step.obstacles_after if step.action_index is not None else step.obstacles_before
         self.obstacles = [o.to_json() for o in seen]
         event = step_event(step)
@@ -1272,8 +1326,9 @@ def _device_fault(err: BaseException | None) -> DeviceFault | None:
 
 def _trials_page(store: TrialStore, limit: int, offset: int) -> bytes:
     trials = store.list_trials(offset=offset, limit=limit)
+    dug = store.excavations([t.id for t in trials])
     doc = {
-        "trials": [_trial_summary(t) for t in trials],
+        "trials": [{**_trial_summary(t), "excavations": dug.get(t.id, 0)} for t in trials],
         "total": store.count_trials(),
         "limit": limit,
         "offset": offset,

@@ -101,9 +101,12 @@ async def end_trial(store: Any, trial_id: int, status: str, reason: str) -> None
     from grainctl.errors import GrainctlError
 
     try:
-        await durably(store.set_status, trial_id, status, reason=reason)
+        record = await durably(store.set_status, trial_id, status, reason=reason)
     except GrainctlError as err:
         logger.error("trial %d: cannot record %s (%s): %s", trial_id, status, reason, err)
+        return
+    # as recorded: a daemon's store may record another end (an e-stop's, a shutdown's)
+    status, reason = str(getattr(record, "status", status)), getattr(record, "reason", reason)
     logger.warning("trial %d %s: %s", trial_id, status, reason)
 
 

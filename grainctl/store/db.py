@@ -678,6 +678,22 @@ class TrialStore:
             ).fetchall()
         return [_trial_from_row(r) for r in rows]
 
+    def excavations(self, trial_ids: Sequence[int]) -> dict[int, int]:
+        """Steps with an action (excavations; the final observation is none) per trial."""
+        ids = [int(i) for i in trial_ids]
+        if not ids:
+            return {}
+        marks = ",".join("?" * len(ids))
+        with self._snapshot("counting excavations") as c:
+            rows = c.execute(
+                f"SELECT trial_id, COUNT(*) FROM steps WHERE action_index IS NOT NULL "
+                f"AND trial_id IN ({marks}) GROUP BY trial_id",
+                ids,
+            ).fetchall()
+        counts = dict.fromkeys(ids, 0)
+        counts.update({int(t): int(n) for t, n in rows})
+        return counts
+
     def count_trials(self, status: str | None = None) -> int:
         where, args = "", cast(tuple[Any, ...], ())
         if status is not None:
