@@ -3,7 +3,9 @@
 - ``grainctl trial start --kind manipulate --task single --method grain --follow``
   starts a trial and, with ``--follow``, prints a line per step as the steps arrive
   (Server-Sent Events) and the outcome at the end; the exit code is 0 for a trial
-  completed with success, 1 for any other end.
+  completed with success, 1 for any other end. A dropped event stream is resumed with
+  ``Last-Event-ID`` (the daemon replays what was missed); when it cannot be, the
+  command says so and exits 3 (:data:`EXIT_STREAM_LOST`): the trial may still run.
 - ``grainctl trial list``, ``show ID``, ``abort ID``, ``continue ID``.
 
 The daemon is at ``--url`` (default ``$GRAINCTL_URL`` or ``http://127.0.0.1:8000``);
@@ -13,10 +15,12 @@ mutating requests carry ``--token`` (default ``$GRAINCTL_API_TOKEN``).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import os
 import sys
+import time
 from collections.abc import Iterator
 from typing import IO, Any
 
@@ -26,6 +30,8 @@ URL_ENV = "GRAINCTL_URL"
 TOKEN_ENV = "GRAINCTL_API_TOKEN"
 DEFAULT_URL = "http://127.0.0.1:8000"
 TERMINAL = ("completed", "aborted", "fault", "estopped", "interrupted")
+EXIT_STREAM_LOST = 3  # --follow: the event stream was lost, the trial's end not seen
+RECONNECTS = 5  # --follow: tries to resume a dropped event stream, a second apart
 
 
 class ClientError(GrainctlError):
@@ -88,9 +94,10 @@ class ApiClient:
         out: dict[str, Any] = self.request("POST", f"/api/trials/{trial_id}/continue")
         return out
 
-    def events(self) -> EventStream:
-        """The daemon's event stream, open from now on (events after this are kept)."""
-        return EventStream(self)
+    def events(self, last_event_id: int | None = None) -> EventStream:
+        """The daemon's event stream, open from now on (events after this are kept);
+        ``last_event_id`` resumes a dropped one after that event."""
+        return EventStream(self, last_event_id)
 
 
 def _detail(r: Any) -> str:
@@ -112,13 +119,15 @@ def _detail(r: Any) -> str:
 class EventStream:
     """``GET /api/events`` as ``(kind, data)`` pairs; a context manager."""
 
-    def __init__(self, client: ApiClient) -> None:
+    def __init__(self, client: ApiClient, last_event_id: int | None = None) -> None:
         import httpx
 
         self._client = client
+        self.last_id = last_event_id  # of the last event read (None before one with an id)
+        headers = {"Last-Event-ID": str(last_event_id)} if last_event_id is not None else {}
         try:
             self._cm = client._http.stream(
-                "GET", "/api/events", timeout=httpx.Timeout(10.0, read=None)
+                "GET", "/api/events", headers=headers, timeout=httpx.Timeout(10.0, read=None)
             )
             self._response = self._cm.__enter__()
         except httpx.TransportError as err:
@@ -138,22 +147,29 @@ class EventStream:
         self._cm.__exit__(None, None, None)
 
     def __iter__(self) -> Iterator[tuple[str, Any]]:
+        """The events until the stream ends (the daemon stopped, the connection broke:
+        either way a dropped stream, to resume with :attr:`last_id`)."""
         import httpx
 
-        kind, data = "message", list[str]()
+        kind, data, ident = "message", list[str](), None
         try:
             for line in self._lines:
                 if not line:
                     doc = _json("\n".join(data)) if data else None
+                    if ident is not None:
+                        self.last_id = ident
                     if doc is not None:
                         yield kind, doc
-                    kind, data = "message", []
+                    kind, data, ident = "message", [], None
                 elif line.startswith(":"):
                     continue
                 elif line.startswith("event:"):
                     kind = line[6:].strip()
                 elif line.startswith("data:"):
                     data.append(line[5:].lstrip())
+                elif line.startswith("id:"):
+                    with contextlib.suppress(ValueError):
+                        ident = int(line[3:].strip())
         except httpx.TransportError:
             return
 
@@ -204,9 +220,68 @@ def exit_code(trial: dict[str, Any]) -> int:
     return 0 if trial.get("status") == "completed" and trial.get("success") else 1
 
 
-def follow(client: ApiClient, events: EventStream, trial_id: int, out: IO[str]) -> int:
-    """Print the trial's steps and status changes until it ends; its exit code."""
-    last = None
+def follow(
+    client: ApiClient,
+    events: EventStream,
+    trial_id: int,
+    out: IO[str],
+    *,
+    reconnects: int = RECONNECTS,
+    wait_s: float = 1.0,
+    err: IO[str] | None = None,
+) -> int:
+    """Print the trial's steps and status changes until it ends; its exit code. A
+    dropped stream is resumed from its last event (``reconnects`` tries, ``wait_s``
+    apart); when it cannot be, :data:`EXIT_STREAM_LOST`, and no outcome is printed for a
+    trial whose end was not seen."""
+    err = err if err is not None else sys.stderr
+    state: dict[str, Any] = {"last": None}
+    stream: EventStream | None = events
+    tries = 0
+    while True:
+        if stream is not None:
+            ended = _print_events(stream, trial_id, out, state)
+            if stream is not events:
+                stream.close()
+            if ended:
+                break
+            last_id = stream.last_id
+        trial = _show_quietly(client, trial_id)  # it may have ended while unseen
+        if trial is not None and trial.get("status") in TERMINAL:
+            print(outcome_line(trial), file=out, flush=True)
+            return exit_code(trial)
+        if tries >= reconnects:
+            now = trial.get("status") if trial is not None else "unknown"
+            print(
+                f"grainctl: the event stream was lost and could not be resumed; trial "
+                f"{trial_id} has not ended (last seen {now}): see `grainctl trial show "
+                f"{trial_id}`",
+                file=err,
+                flush=True,
+            )
+            return EXIT_STREAM_LOST
+        tries += 1
+        print(f"trial {trial_id}: event stream lost; resuming it", file=err, flush=True)
+        time.sleep(wait_s)
+        try:
+            stream = client.events(last_id)
+        except ClientError:
+            stream = None
+    trial = client.show(trial_id)
+    print(outcome_line(trial), file=out, flush=True)
+    return exit_code(trial)
+
+
+def _show_quietly(client: ApiClient, trial_id: int) -> dict[str, Any] | None:
+    try:
+        return client.show(trial_id)
+    except ClientError:
+        return None
+
+
+def _print_events(events: EventStream, trial_id: int, out: IO[str], state: dict[str, Any]) -> bool:
+    """Print the stream's events of the trial; True once it has ended, False when the
+    stream ended first."""
     for kind, ev in events:
         if not isinstance(ev, dict):
             continue
@@ -215,18 +290,18 @@ def follow(client: ApiClient, events: EventStream, trial_id: int, out: IO[str]) 
         elif kind == "trial" and ev.get("id") == trial_id:
             status = ev.get("status")
             if status in TERMINAL:
-                break
-            if status != last:
-                last = status
+                return True
+            if status != state["last"]:
+                state["last"] = status
                 hint = ""
                 if status == "awaiting_reset":
                     hint = f": reset the tank, then run `grainctl trial continue {trial_id}`"
                 print(f"trial {trial_id}: {status}{hint}", file=out, flush=True)
         elif kind == "fault":
             print(f"fault: {ev.get('device')}: {ev.get('reason')}", file=out, flush=True)
-    trial = client.show(trial_id)
-    print(outcome_line(trial), file=out, flush=True)
-    return exit_code(trial)
+        elif kind == "lost":
+            print(f"trial {trial_id}: some events were missed", file=out, flush=True)
+    return False
 
 
 # --- the commands --------------------------------------------------------------------------
@@ -255,8 +330,10 @@ def _client(args: argparse.Namespace) -> ApiClient:
 
 
 def body_of(args: argparse.Namespace) -> dict[str, Any]:
-    body: dict[str, Any] = {"kind": args.kind}
-    for name in ("method", "task", "max_steps", "seed", "k"):
+    # kind and method always named (a collection's omitted --method draws its group);
+    # a manipulation without --task or --method is refused by the daemon, naming the field
+    body: dict[str, Any] = {"kind": args.kind, "method": args.method}
+    for name in ("task", "max_steps", "seed", "k"):
         value = getattr(args, name)
         if value is not None:
             body[name] = value
@@ -351,11 +428,22 @@ def register(subparsers: Any) -> None:
         q.add_argument("--token", default=None, help=f"API token (default ${TOKEN_ENV})")
         q.add_argument("--json", action="store_true", help="print the API's JSON")
 
-    q = sub.add_parser("start", help="start a trial")
+    q = sub.add_parser(
+        "start",
+        help="start a trial",
+        description="Start a trial. With --follow: exit 0 for a trial completed with "
+        f"success, 1 for any other end, {EXIT_STREAM_LOST} when the event stream was lost "
+        "and could not be resumed (the trial may still run), 2 for a refused request.",
+    )
     common(q)
-    q.add_argument("--kind", choices=("manipulate", "collect"), default="manipulate")
-    q.add_argument("--task", default=None, help="manipulate: single, sequential, multi, ...")
-    q.add_argument("--method", default=None, help="manipulate: the policy (grain, baseline, ...)")
+    q.add_argument("--kind", choices=("manipulate", "collect"), required=True)
+    q.add_argument("--task", default=None, help="manipulate (required): single, sequential, ...")
+    q.add_argument(
+        "--method",
+        default=None,
+        help="manipulate (required): the policy (grain, baseline, ...); collect: the plan "
+        "group (omitted: drawn as the paper's proportions)",
+    )
     q.add_argument("--max-steps", dest="max_steps", type=int, default=None)
     q.add_argument("--seed", type=int, default=None)
     q.add_argument("--k", type=int, default=None, help="manipulate: obstacles (K)")

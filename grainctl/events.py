@@ -3,6 +3,10 @@
 Publishing never blocks the control loop: each subscriber has a bounded queue, and
 a subscriber too slow to keep up loses its oldest events (counted in ``dropped``),
 never the publisher's time.
+
+The bus keeps its last ``keep`` events: a subscriber that names the last event it saw
+(an event stream's ``Last-Event-ID``) gets those after it first; ``lost`` says whether
+some of them are no longer kept (or were published by an earlier process).
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ class Subscription:
         self._queue: collections.deque[Event] = collections.deque(maxlen=maxsize)
         self._ready = asyncio.Event()
         self.dropped = 0
+        self.lost = False  # events after the one asked for were not kept
 
     def _put(self, event: Event) -> None:
         if len(self._queue) == self._queue.maxlen:
@@ -50,10 +55,12 @@ class Subscription:
 
 
 class EventBus:
-    def __init__(self, maxsize: int = 1024) -> None:
+    def __init__(self, maxsize: int = 1024, keep: int = 1024) -> None:
         self._maxsize = maxsize
         self._subscribers: set[Subscription] = set()
         self._ids = itertools.count(1)
+        self._recent: collections.deque[Event] = collections.deque(maxlen=keep)
+        self.last_id = 0
 
     @property
     def subscribers(self) -> int:
@@ -61,13 +68,24 @@ class EventBus:
 
     def publish(self, kind: str, data: dict[str, Any]) -> Event:
         event = Event(next(self._ids), kind, data)
+        self.last_id = event.id
+        self._recent.append(event)
         for sub in self._subscribers:
             sub._put(event)
         return event
 
     @asynccontextmanager
-    async def subscribe(self) -> AsyncIterator[Subscription]:
+    async def subscribe(self, after: int | None = None) -> AsyncIterator[Subscription]:
+        """Events from now on; with ``after`` (the id of the last event seen), first the
+        kept events published after it."""
         sub = Subscription(self._maxsize)
+        if after is not None:
+            oldest = self._recent[0].id if self._recent else self.last_id + 1
+            # ids count from 1 per process: one above ours was published by another
+            sub.lost = after > self.last_id or oldest > after + 1
+            for event in self._recent:
+                if event.id > after:
+                    sub._put(event)
         self._subscribers.add(sub)
         try:
             yield sub

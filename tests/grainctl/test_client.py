@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import socket
+import sys
 import threading
 from collections.abc import Iterator
 from pathlib import Path
@@ -10,7 +11,7 @@ import pytest
 
 from bench.api import ServerThread
 from grainctl.cli import build_parser, main
-from grainctl.client import TOKEN_ENV, step_line
+from grainctl.client import EXIT_STREAM_LOST, TOKEN_ENV, step_line
 from tests.grainctl.api.support import TOKEN, live_server, wait_for
 
 
@@ -91,7 +92,9 @@ def test_errors_name_the_cause(
     assert "HTTP 401" in capsys.readouterr().err
     bad = ["trial", "start", "--url", server.url, "--token", TOKEN, "--kind", "collect"]
     assert main([*bad, "--max-steps", "0"]) == 2
-    assert "HTTP 422: max_steps: max_steps must be within 1-1000" in capsys.readouterr().err
+    assert "HTTP 422: max_steps: Input should be greater than or equal to 1" in (
+        capsys.readouterr().err
+    )
     with socket.socket() as s:  # a port nobody listens on
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -129,3 +132,77 @@ def test_step_line_of_a_manipulation_step() -> None:
         "trial 7 final frame (step 4): obstacles 2 at (30.50, 21.25) cm | why: stop: no "
         "excavation is predicted to bring the obstacles closer"
     )
+
+
+class _Stream:
+    """An event stream that yields its events, then drops (as a broken connection)."""
+
+    def __init__(self, events: list[tuple[int, str, dict[str, object]]], start: int | None):
+        self.events, self.last_id, self.closed = events, start, False
+
+    def __iter__(self) -> Iterator[tuple[str, object]]:
+        for ident, kind, data in self.events:
+            self.last_id = ident
+            yield kind, data
+
+    def close(self) -> None:
+        self.closed = True
+
+
+class _Daemon:
+    """The client's side of a daemon whose streams are scripted."""
+
+    def __init__(self, streams: list[list[tuple[int, str, dict[str, object]]]], status: str):
+        self.streams, self.status, self.resumed_after = streams, status, list[object]()
+
+    def events(self, last_event_id: int | None = None) -> _Stream:
+        from grainctl.client import ClientError
+
+        self.resumed_after.append(last_event_id)
+        if not self.streams:
+            raise ClientError("cannot reach the daemon")
+        return _Stream(self.streams.pop(0), last_event_id)
+
+    def show(self, trial_id: int) -> dict[str, object]:
+        return {"id": trial_id, "status": self.status, "success": True, "reason": None}
+
+
+def _step(trial_id: int, index: int) -> dict[str, object]:
+    return {"trial_id": trial_id, "index": index, "action": 3, "obstacles_before": [],
+            "obstacles_after": [], "predicted": []}  # fmt: skip
+
+
+def test_follow_resumes_a_dropped_stream_after_its_last_event(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from grainctl.client import follow
+
+    first = _Stream([(7, "step", _step(1, 0))], None)
+    daemon = _Daemon([[(8, "step", _step(1, 1))]], "running")
+    rc = follow(daemon, first, 1, sys.stdout, wait_s=0.0, reconnects=3)  # type: ignore[arg-type]
+    # the second stream dropped too, and then no stream could be had: the trial runs on
+    assert rc == EXIT_STREAM_LOST
+    assert daemon.resumed_after == [7, 8, 8]  # 3 tries, each from the last event
+    out, err = capsys.readouterr()
+    assert "trial 1 step 0:" in out and "trial 1 step 1:" in out
+    assert "completed" not in out and "trial 1 running" not in out  # no outcome printed
+    assert "could not be resumed" in err and "trial 1 has not ended" in err
+
+
+def test_follow_prints_the_outcome_once_the_resumed_stream_shows_the_end(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from grainctl.client import follow
+
+    first = _Stream([(7, "step", _step(1, 0))], None)
+    daemon = _Daemon([[(9, "trial", {"id": 1, "status": "completed"})]], "running")
+
+    def shown_after_end(trial_id: int) -> dict[str, object]:
+        # the trial runs until the resumed stream says it ended
+        done = not daemon.streams
+        return {"id": trial_id, "status": "completed" if done else "running", "success": True}
+
+    daemon.show = shown_after_end  # type: ignore[method-assign]
+    rc = follow(daemon, first, 1, sys.stdout, wait_s=0.0)  # type: ignore[arg-type]
+    assert rc == 0 and daemon.resumed_after == [7]
+    assert capsys.readouterr().out.splitlines()[-1] == "trial 1 completed: success"
