@@ -1,4 +1,5 @@
-# Two entry points, each doing all set-up first (see README).
+# Two entry points, each doing all set-up first (see README): `make serve` sets up what
+# the daemon needs, `make test` that and what only the tests need (the browser).
 .PHONY: setup serve test lint
 
 setup:
@@ -13,4 +14,5 @@ lint: setup
 	.venv/bin/mypy
 
 test: lint
+	@scripts/test-setup.sh
 	.venv/bin/python -m pytest -q

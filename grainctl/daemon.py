@@ -1177,6 +1177,7 @@ class Daemon:
                 status = "aborted"
                 reason = f"{type(live.error).__name__}: {live.error}" if live.error else "ended"
             record = await asyncio.to_thread(store.set_status, trial_id, status, reason=reason)
+            logger.warning("trial %d %s: %s", trial_id, record.status, record.reason)
             self._on_record(live, record)
         except GrainctlError as err:
             logger.error("trial %d: cannot record its end: %s", trial_id, err)

@@ -1,18 +1,16 @@
 #!/usr/bin/env bash
-# Idempotent set-up of a fresh machine: Debian packages, then a virtual
-# environment in .venv with the project and its development tools.
+# Idempotent set-up of a fresh machine for running the daemon: the Debian package it
+# needs, then a virtual environment in .venv with the project and its development tools.
+# The tests' own Debian packages (the dashboard test's browser) are scripts/test-setup.sh's.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-# pyrealsense2 loads libusb-1.0 even for its software device; the dashboard's test
-# drives Debian's Chromium (Playwright never downloads a browser of its own here).
-missing=()
-ldconfig -p | grep -q 'libusb-1.0.so.0' || missing+=(libusb-1.0-0)
-[ -x /usr/bin/chromium ] || missing+=(chromium)
-if [ "${#missing[@]}" -gt 0 ]; then
+# pyrealsense2 loads libusb-1.0 even for its software device
+if ! ldconfig -p | grep -q 'libusb-1.0.so.0'; then
     SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
     $SUDO apt-get update -qq
-    $SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${missing[@]}"
+    $SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
+        libusb-1.0-0
 fi
 
 stamp=.venv/.installed

@@ -2,6 +2,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 import math
 from collections.abc import AsyncIterator
 from pathlib import Path
@@ -257,3 +258,22 @@ def test_each_learned_method_takes_its_shipped_model_or_the_one_given(tmp_path: 
     assert shipped["plan"].is_file() and shipped["plan"] != shipped["image"]
     given = Daemon(sim_settings(), data_dir=tmp_path / "b", preload_model=False, checkpoint="m.pt")
     assert given.plan_checkpoint == given.checkpoint == "m.pt"
+
+
+async def test_a_trial_ended_by_the_shutdown_is_logged_as_it_is_recorded(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    d = Daemon(sim_settings(), data_dir=tmp_path, preload_model=False)
+    await d.start()
+    try:
+        trial_id = await d.start_trial(CollectRequest(max_steps=50))
+    finally:
+        with caplog.at_level(logging.WARNING):
+            await d.shutdown()  # what uvicorn runs on SIGINT (Ctrl-C) and SIGTERM
+    with TrialStore(tmp_path, readonly=True) as store:
+        trial = store.get_trial(trial_id)
+    ends = [
+        r.getMessage() for r in caplog.records if r.getMessage().startswith(f"trial {trial_id} ")
+    ]
+    assert ends == [f"trial {trial_id} {trial.status}: {trial.reason}"], ends
+    assert trial.reason == "the daemon shut down"

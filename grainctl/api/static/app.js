@@ -19,6 +19,14 @@ const METHODS = {
   ],
 };
 const MAX_LOG = 300;
+// the Task menu's labels; the menu offers the tasks the rig runs (status.tasks)
+const TASK_LABELS = {
+  single: "single: one obstacle, one target",
+  sequential: "sequential: one obstacle, two targets in turn",
+  multi: "multi: four obstacles",
+  unseen: "unseen: a star-shaped obstacle",
+  quadruped: "quadruped: three obstacles, front legs",
+};
 const SVG_NS = "http://www.w3.org/2000/svg";
 
 const $ = (id) => document.getElementById(id);
@@ -29,6 +37,8 @@ let placed = []; // [{kind: "target" | "obstacle", x_cm, y_cm}]
 let imageBusy = false;
 let imageAgain = false;
 let lastTrialLogged = ""; // the trial's last logged status: each is logged once
+let historyTimer = null; // a history reload due (steps come faster than it is needed)
+let tasksShown = ""; // the tasks the Task menu offers now, joined
 
 // --- the API ----------------------------------------------------------------------
 
@@ -241,8 +251,9 @@ function renderStatus() {
   $("reset").disabled = !(status.state === "fault" || status.state === "estopped");
   $("trial-now").textContent = tr
     ? `Trial ${tr.id ?? "(starting)"}: ${tr.kind} ${tr.method}${tr.task ? " " + tr.task : ""}, ` +
-      `${tr.status}, ${tr.step} steps`
+      `${tr.status}, ${steps(tr.excavations)}`
     : "No trial under way.";
+  fillTasks(status.tasks);
   const tbody = $("devices");
   tbody.replaceChildren();
   for (const [name, d] of Object.entries(status.devices || {})) {
@@ -263,6 +274,35 @@ function renderStatus() {
     ? `Gantry at (${g.map((v) => Number(v).toFixed(1)).join(", ")}) mm. ` +
       `Backend ${status.backend}, mode ${status.mode}.`
     : `Backend ${status.backend}, mode ${status.mode}.`;
+}
+
+// excavations, as the history and the live trial count them (the final look is none)
+function steps(n) {
+  const k = Number(n) || 0;
+  return `${k} ${k === 1 ? "step" : "steps"}`;
+}
+
+function fillTasks(tasks) {
+  if (!Array.isArray(tasks) || tasks.join(",") === tasksShown) return;
+  tasksShown = tasks.join(",");
+  const sel = $("task");
+  const was = sel.value;
+  sel.replaceChildren();
+  for (const t of tasks) {
+    const o = document.createElement("option");
+    o.value = t;
+    o.textContent = TASK_LABELS[t] || t;
+    sel.appendChild(o);
+  }
+  if (tasks.includes(was)) sel.value = was;
+}
+
+function historySoon() {
+  if (historyTimer !== null) return;
+  historyTimer = setTimeout(() => {
+    historyTimer = null;
+    loadHistory();
+  }, 1000);
 }
 
 function row(cells, cls) {
@@ -302,7 +342,7 @@ async function loadHistory() {
     }
     const started = t.started_at ? new Date(t.started_at * 1000).toLocaleString() : "";
     const tr = row(
-      [t.id, t.kind, t.method, t.task, t.status, outcome, t.n_steps, started],
+      [t.id, t.kind, t.method, t.task, t.status, outcome, steps(t.excavations), started],
       "status-" + t.status,
     );
     tr.dataset.trial = String(t.id);
@@ -381,8 +421,22 @@ function connectEvents() {
     loadHistory();
   });
   es.addEventListener("step", (ev) => {
-    log(stepText(JSON.parse(ev.data)), "ev-step");
+    const s = JSON.parse(ev.data);
+    log(stepText(s), "ev-step");
+    if (status && status.trial && status.trial.id === s.trial_id) {
+      status.trial.step = s.index + 1;
+      if (s.action !== null && s.action !== undefined) {
+        status.trial.excavations = (status.trial.excavations || 0) + 1;
+      }
+      renderStatus();
+    }
+    historySoon();
     refreshImage();
+  });
+  // the stream resumed (the browser sends Last-Event-ID) but some events were not kept
+  es.addEventListener("lost", () => {
+    loadStatus();
+    loadHistory();
   });
   es.addEventListener("fault", (ev) => {
     const f = JSON.parse(ev.data);
@@ -413,8 +467,8 @@ function intField(id) {
 
 function trialBody() {
   const kind = $("kind").value;
-  const body = { kind };
-  if ($("method").value) body.method = $("method").value;
+  // kind and method always named (a collection's "" draws its group: null)
+  const body = { kind, method: $("method").value || null };
   const maxSteps = intField("max-steps");
   if (maxSteps !== undefined) body.max_steps = maxSteps;
   const seed = intField("seed");
