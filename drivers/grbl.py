@@ -1268,6 +1268,10 @@ class GrblGantry:
         if alarm.critical:
             self._critical_lock = True
             self._critical_alarm_t = t
+        if self._awaiting_boot:
+            # pushed before this session's reset, which is still to come
+            logger.warning("%s: ALARM:%d at open; resetting", self.device, alarm.code)
+            return
         if self._homing and alarm.code in (8, 9):
             self._latch(
                 GantryHomingFailed(self.device, alarm.code, f"{alarm.message}; {_HOMING_HINT}")

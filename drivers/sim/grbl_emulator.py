@@ -364,7 +364,7 @@ class GrblEmulator:
                 # Power-up output sits in the pty before anyone opens it; pyserial's open
                 # flushes it, as a host opening a running board (DTR low) sees no banner.
                 self._print_welcome(time.monotonic())
-                self._flush_output(time.monotonic())
+                self._flush_output(max([time.monotonic()] + [t for t, _ in self._out]))
             self._thread = threading.Thread(target=self._run, name="sim-grbl", daemon=True)
             self._thread.start()
         logger.info("GRBL emulator on %s (speedup %.3g)", self.path, self.speedup)

@@ -25,13 +25,14 @@ from drivers.faults import (
     GantryAlarm,
     GantryError,
     GantryFault,
+    GantryHomingFailed,
     GantryRejected,
     GantryReset,
     GantrySilent,
     GantryTransportLost,
 )
 from drivers.grbl import GrblConfig, GrblGantry
-from drivers.sim.grbl_emulator import GrblEmulator
+from drivers.sim.grbl_emulator import GrblBuild, GrblEmulator
 from drivers.sim.world import FlatWorld
 
 HW_PORT = os.environ.get("GRAINCTL_HW_SERIAL", "")
@@ -520,3 +521,162 @@ async def test_read_settings(emu_rig: Rig) -> None:
         settings = await g.read_settings()
         assert settings[22] == "1" and settings[20] == "1"
         assert float(settings[110]) == 6000.0
+
+
+# --- emulator only: stock GRBL 1.1h (config.h as shipped) ------------------------------------
+
+# Stock but with the X|Y homing cycle a 2-axis gantry needs: negative machine space.
+STOCK_XY = GrblBuild.stock(homing_cycles=("XY",), reset_on_open=False)
+
+
+async def test_stock_negative_machine_space_is_mapped_onto_the_slope_frame() -> None:
+    # Homed MPos is (-599, -599) ($130=$131=600, pull-off 1, homing toward the minimum);
+    # the target is in the slope frame, the carriage homed at its origin.
+    with emulated(10.0, build=STOCK_XY) as rig:
+        emu = rig.emulator
+        assert emu is not None
+        async with rig.gantry() as g:
+            assert emu.machine_position_mm == pytest.approx((-599.0, -599.0))
+            assert g.position_mm == pytest.approx((0.0, 0.0), abs=0.01)
+            frame = g.frame
+            assert frame is not None and frame.offset == pytest.approx((-599.0, -599.0))
+            await g.move_to(120.0, 80.5)
+            st = await g.wait_idle()
+            assert st.position_mm == pytest.approx((120.0, 80.5), abs=0.01)
+            assert st.machine_mm == pytest.approx((-479.0, -518.5), abs=0.01)
+            assert emu.position_mm == pytest.approx((120.0, 80.5), abs=1e-6)
+            assert g.fault is None
+
+
+async def test_a_target_beyond_the_boards_own_travel_is_refused_before_sending() -> None:
+    # Slope 599.5 is machine +0.5: inside the configured 0..600 but past the board's
+    # -600..0 (the pull-off eats a millimetre at the far end).
+    with emulated(10.0, build=STOCK_XY) as rig:
+        async with rig.gantry() as g:
+            sent, lines = g.counters.lines_sent, rig.lines()
+            with pytest.raises(GantryRejected, match="board's travel"):
+                await g.move_to(599.5, 10.0)
+            assert g.counters.lines_sent == sent and rig.lines() == lines and g.fault is None
+            await g.move_to(599.0, 10.0)
+            assert (await g.wait_idle()).position_mm == pytest.approx((599.0, 10.0), abs=0.01)
+
+
+async def test_work_offsets_on_the_board_do_not_shift_targets() -> None:
+    with emulated(10.0, build=STOCK_XY) as rig:
+        async with rig.gantry() as g:
+            await g.move_to(50.0, 60.0)
+            await g.wait_idle()
+            assert rig.lines()[-1].startswith("G53 G1 ")
+
+
+async def test_z_first_homing_fails_naming_the_firmware_option() -> None:
+    # Stock HOMING_CYCLE_0 is Z; the gantry has no Z switch: ALARM:9 after the search
+    # (1.5 x $132 = 150 mm at $25 = 500 mm/min: 18 s, 0.9 s at 20x).
+    with emulated(20.0, build=GrblBuild.stock(reset_on_open=False)) as rig:
+        with pytest.raises(GantryHomingFailed) as info:
+            await rig.gantry().__aenter__()
+        assert info.value.code == 9
+        assert "HOMING_CYCLE_0" in str(info.value) and "$23" in str(info.value)
+
+
+async def test_a_homing_cycle_that_leaves_an_axis_out_is_named() -> None:
+    build = GrblBuild.stock(homing_cycles=("X",), reset_on_open=False)
+    with (
+        emulated(10.0, build=build) as rig,
+        pytest.raises(GantryHomingFailed, match=r"Y at 0.*HOMING_CYCLE_0/1"),
+    ):
+        await rig.gantry().__aenter__()
+
+
+async def test_homing_timeout_names_the_homing_cycles() -> None:
+    with (
+        emulated(1.0, build=GrblBuild.stock(reset_on_open=False)) as rig,
+        pytest.raises(GantryHomingFailed, match="HOMING_CYCLE_0"),
+    ):
+        await rig.gantry(homing_timeout_s=0.5).__aenter__()
+
+
+@pytest.mark.parametrize("code", [1, 2])
+async def test_reset_at_once_after_alarm_1_or_2_waits_out_the_boards_pause(code: int) -> None:
+    # GRBL drops a 0x18 received in the 500 ms after ALARM:1/2.
+    with emulated(10.0, alarm_pause_s=0.5, build=STOCK_XY) as rig:
+        emu = rig.emulator
+        assert emu is not None
+        async with rig.gantry() as g:
+            emu.raise_alarm(code)
+            await _until(lambda: g.fault is not None, 1.0)
+            await g.reset()
+            assert g.fault is None
+            if not g.homed:
+                await g.home()
+            await g.move_to(30.0, 30.0)
+            assert (await g.wait_idle()).position_mm == pytest.approx((30.0, 30.0), abs=0.01)
+
+
+async def test_estop_as_the_alarm_latches_still_resets_the_board() -> None:
+    with emulated(10.0, alarm_pause_s=0.5, build=STOCK_XY) as rig:
+        emu = rig.emulator
+        assert emu is not None
+        async with rig.gantry() as g:
+            emu.raise_alarm(1)
+            await _until(lambda: g.fault is not None, 1.0)
+            t0 = time.monotonic()
+            await g.emergency_stop()  # in the board's pause: dropped, so sent again
+
+            def banner_after() -> bool:
+                log = emu.wire_log()
+                return any(
+                    e.direction == "tx" and e.data.startswith(b"Grbl") and e.t > t0 for e in log
+                )
+
+            await _until(banner_after, 2.5)
+            assert g.counters.resets_resent >= 1
+
+
+async def test_open_right_after_an_alarm_resends_the_dropped_reset() -> None:
+    # The new driver's first 0x18 may land in the board's pause (its port's flush may
+    # have hidden the ALARM line): it waits for the lock message, or resends.
+    with emulated(10.0, alarm_pause_s=0.5, build=STOCK_XY) as rig:
+        emu = rig.emulator
+        assert emu is not None
+        async with rig.gantry() as g:
+            await g.move_to(20.0, 20.0)
+            await g.wait_idle()
+        emu.raise_alarm(2)
+        async with rig.gantry(boot_timeout_s=0.0) as g:
+            assert g.homed and g.fault is None
+
+
+@pytest.mark.parametrize("keeps_input", [True, False])
+async def test_a_board_that_resets_when_the_port_opens(keeps_input: bool) -> None:
+    # DTR resets the board at open; its banner comes 0.8 s later. A 0x18 sent at open
+    # would be lost, or handled after that banner (a second banner: "board reset").
+    build = GrblBuild(reset_on_open=True, boot_delay_s=0.8, boot_keeps_input=keeps_input)
+    with emulated(10.0, build=build) as rig:
+        emu = rig.emulator
+        assert emu is not None
+        async with rig.gantry() as g:
+            assert g.homed and g.counters.boot_banners == 1
+            await asyncio.sleep(0.5)
+            assert g.fault is None
+            await g.move_to(40.0, 30.0)
+            assert (await g.wait_idle()).position_mm == pytest.approx((40.0, 30.0), abs=0.01)
+            assert g.fault is None
+        assert emu.boots == 1
+        await asyncio.sleep(0.2)  # the emulator samples the port's state every 50 ms
+        async with rig.gantry() as g:  # each open is a reset on such a board
+            assert g.homed and g.fault is None
+        assert emu.boots == 2
+
+
+async def test_status_round_trip_takes_the_serial_byte_time() -> None:
+    # 115200 baud, 8N1: 87 us a byte; a status report of ~60 bytes is >= 5 ms on the wire.
+    build = GrblBuild(baudrate=115200)
+    with emulated(10.0, build=build) as rig:
+        async with rig.gantry() as g:
+            for _ in range(3):
+                t0 = time.monotonic()
+                await g.query_status()
+                rtt = time.monotonic() - t0
+                # '?' out, then '<Idle|MPos:0.000,0.000,0.000|Bf:15,128|FS:0,0>' back
+                assert rtt >= (1 + 47) * 10 / 115200

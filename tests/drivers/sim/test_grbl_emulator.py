@@ -11,7 +11,7 @@ from collections.abc import Callable, Iterator
 
 import pytest
 
-from drivers.sim.grbl_emulator import GrblEmulator
+from drivers.sim.grbl_emulator import GrblBuild, GrblEmulator
 from drivers.sim.world import FlatWorld
 from firmware_protocol import grbl
 from firmware_protocol.grbl import Alarm, Banner, Error, Msg, Ok, Setting, Status
@@ -321,3 +321,90 @@ def test_constructor_validates() -> None:
 def test_gcode_errors(host: Client, line: bytes, code: int) -> None:
     _unlocked(host)
     assert host.ask(line + b"\n") == [Error(code)]
+
+
+# --- stock GRBL 1.1h builds (config.h options) --------------------------------------------
+
+
+@pytest.mark.parametrize(("force_origin", "mpos"), [(False, (-599.0, -599.0)), (True, (0.0, 0.0))])
+def test_homing_sets_machine_space_as_limits_c(
+    force_origin: bool, mpos: tuple[float, float]
+) -> None:
+    build = GrblBuild.stock(
+        homing_force_set_origin=force_origin, homing_cycles=("XY",), reset_on_open=False
+    )
+    with GrblEmulator(speedup=10.0, homing_time_s=0.2, build=build) as emu:
+        host = Client(emu.path)
+        try:
+            host.send(b"\x18")
+            host.pump(0.1)
+            assert Ok() in host.ask(b"$H\n")
+            assert host.status().mpos[:2] == mpos
+            assert emu.position_mm == (0.0, 0.0)  # the physical corner homed to
+            # soft limits are in the machine frame: X+1 past the far end is ALARM:2
+            far = mpos[0] + 600.0 + 1.0
+            host.send(f"G1 X{far:g} F6000\n".encode())
+            assert Alarm(2) in host.until(lambda ms: Alarm(2) in ms)
+        finally:
+            host.close()
+
+
+def test_z_first_homing_without_a_z_switch_is_alarm_9_then_a_reset() -> None:
+    build = GrblBuild.stock(reset_on_open=False)
+    with GrblEmulator(speedup=50.0, alarm_pause_s=0.2, build=build) as emu:
+        host = Client(emu.path)
+        try:
+            host.send(b"\x18")
+            host.pump(0.1)
+            host.send(b"$H\n")
+            got = host.until(lambda ms: any(isinstance(m, Banner) for m in ms), 3.0)
+            kinds = [m for m in got if isinstance(m, Alarm | Ok | Banner)]
+            assert kinds == [Alarm(9), Ok(), Banner("1.1h")]
+            assert not emu.homed and emu.machine_z_mm == pytest.approx(150.0)
+        finally:
+            host.close()
+
+
+def test_a_reset_in_the_pause_after_alarm_2_is_dropped() -> None:
+    with GrblEmulator(speedup=10.0, alarm_pause_s=0.3) as emu:
+        host = Client(emu.path)
+        try:
+            _unlocked(host)
+            emu.raise_alarm(2)
+            host.send(b"\x18")  # inside the pause: dropped
+            got = host.pump(0.6)
+            assert Msg("Reset to continue") in got
+            assert not any(isinstance(m, Banner) for m in got)
+            host.send(b"\x18")
+            got = host.until(lambda ms: any(isinstance(m, Banner) for m in ms))
+        finally:
+            host.close()
+
+
+def test_a_board_that_resets_when_the_port_opens_prints_its_banner_after_boot() -> None:
+    build = GrblBuild(reset_on_open=True, boot_delay_s=0.3)
+    with GrblEmulator(build=build) as emu:
+        t0 = time.monotonic()
+        host = Client(emu.path)
+        try:
+            host.send(b"?")  # kept by the bridge, answered once GRBL runs
+            got = host.until(lambda ms: any(isinstance(m, Status) for m in ms), 2.0)
+            assert time.monotonic() - t0 >= 0.3
+            assert isinstance(got[0], Banner) and emu.boots == 1
+        finally:
+            host.close()
+
+
+def test_byte_time_at_115200_baud() -> None:
+    with GrblEmulator(build=GrblBuild(baudrate=115200)) as emu:
+        host = Client(emu.path)
+        try:
+            host.send(b"\x18")
+            host.pump(0.1)
+            t0 = time.monotonic()
+            host.send(b"$$\n")
+            host.until(lambda ms: Ok() in ms)
+            # about 35 lines of ~10 bytes: >= 300 bytes at 87 us each
+            assert time.monotonic() - t0 >= 300 * 10 / 115200
+        finally:
+            host.close()
