@@ -21,7 +21,7 @@ from types import TracebackType
 from drivers.grbl import GrblConfig
 from drivers.odrive import OdriveConfig
 from drivers.realsense import CameraConfig
-from drivers.sim.grbl_emulator import GrblEmulator
+from drivers.sim.grbl_emulator import GrblBuild, GrblEmulator
 from drivers.sim.odrive_emulator import OdriveEmulator
 from drivers.sim.realsense_twin import RealSenseTwin
 from drivers.sim.world import DepthCameraModel, FlatWorld, LockedWorld, World
@@ -46,6 +46,14 @@ class SimConfig:
     # board's watchdog, the host's heartbeat and encoder timeouts) are multiplied by
     # this; 1 keeps the board's real deadlines (the fault tests use 1).
     deadline_slack: float = 1.0
+    # The emulated GRBL board: stock 1.1h (negative machine space, the 500 ms alarm
+    # pause, 115200 baud, a DTR reset when the port opens and its boot banner) except
+    # for the X|Y homing cycle a 2-axis gantry needs (stock homes Z first: ALARM:9).
+    grbl_force_origin: bool = False  # config.h HOMING_FORCE_SET_ORIGIN
+    grbl_homing_cycles: tuple[str, ...] = ("XY",)  # config.h HOMING_CYCLE_0, _1, ...
+    grbl_reset_on_open: bool = True  # DTR auto-reset (Arduino-type boards)
+    grbl_boot_s: float = 0.5  # bootloader time before the banner (0.5-2 s)
+    grbl_baudrate: int = 115200  # byte time: 10 bits a byte
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.speedup) and 0 < self.speedup <= 1000):
@@ -56,6 +64,20 @@ class SimConfig:
             raise ValueError("homing_time_s must be >= 0")
         if not (math.isfinite(self.deadline_slack) and 1.0 <= self.deadline_slack <= 10.0):
             raise ValueError("deadline_slack must be in [1, 10]")
+        if not (math.isfinite(self.grbl_boot_s) and 0 <= self.grbl_boot_s <= 2.0):
+            raise ValueError("grbl_boot_s must be in [0, 2]")
+        if not 1200 <= self.grbl_baudrate <= 2_000_000:
+            raise ValueError("grbl_baudrate must be in [1200, 2000000]")
+        self.grbl_build()  # validates grbl_homing_cycles
+
+    def grbl_build(self) -> GrblBuild:
+        return GrblBuild(
+            homing_force_set_origin=self.grbl_force_origin,
+            homing_cycles=tuple(self.grbl_homing_cycles),
+            reset_on_open=self.grbl_reset_on_open,
+            boot_delay_s=self.grbl_boot_s,
+            baudrate=self.grbl_baudrate,
+        )
 
 
 class SimRig:
@@ -112,6 +134,9 @@ class SimRig:
                     homing=g.homing,
                     soft_limits=(g.soft_limit_x_mm, g.soft_limit_y_mm),
                     homing_time_s=self.config.homing_time_s,
+                    build=self.config.grbl_build(),
+                    home_mm=g.home_mm,
+                    start_position_mm=g.home_mm,
                 )
                 self._tty = self.grbl.start()
             legs = self._legs_cfg

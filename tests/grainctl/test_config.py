@@ -28,6 +28,12 @@ def test_embedded_default_is_the_simulated_rig() -> None:
         ({"world": {"tilt_deg": 40}}, "tilt_deg must be within 0-35"),
         ({"sim": {"speedup": 0}}, "speedup must be in"),
         ({"legs": {"node_ids": "zero"}}, "legs.node_ids"),
+        ({"gantry": {"home_mm": [0.0, "nan"]}}, "home_mm must be (x, y), finite"),
+        ({"gantry": {"boot_timeout_s": 30}}, "boot_timeout_s must be in [0, 10]"),
+        ({"gantry": {"homing_cycle": "XY"}}, "gantry.homing_cycle: unknown key"),
+        ({"sim": {"grbl_homing_cycles": ["Q"]}}, "homing_cycles must be non-empty strings"),
+        ({"sim": {"grbl_boot_s": 5}}, "grbl_boot_s must be in [0, 2]"),
+        ({"sim": {"grbl_baudrate": 0}}, "grbl_baudrate must be in"),
     ],
 )
 def test_bad_values_name_the_key(data: dict, key: str) -> None:
@@ -62,3 +68,18 @@ def test_data_dir_environment_override(monkeypatch: pytest.MonkeyPatch, tmp_path
     assert s.data_dir(tmp_path) == tmp_path / "trials"
     monkeypatch.setenv("GRAINCTL_DATA_DIR", str(tmp_path / "elsewhere"))
     assert s.data_dir(tmp_path) == tmp_path / "elsewhere"
+
+
+def test_gantry_frame_and_board_keys_round_trip() -> None:
+    s = parse_settings(
+        {
+            "gantry": {"home_mm": [5, 7.5], "boot_timeout_s": 1.5},
+            "sim": {"grbl_force_origin": True, "grbl_homing_cycles": ["Z", "XY"]},
+        }
+    )
+    assert s.gantry.home_mm == (5.0, 7.5) and s.gantry.boot_timeout_s == 1.5
+    build = s.sim.grbl_build()
+    assert build.homing_force_set_origin and build.homing_cycles == ("Z", "XY")
+    default = parse_settings({}).sim.grbl_build()
+    assert not default.homing_force_set_origin and default.reset_on_open
+    assert default.baudrate == 115200
