@@ -153,6 +153,10 @@ def _drive(
     expect(page.locator("#devices tr")).to_have_count(3)  # gantry, leg0, camera
     page.wait_for_function("document.getElementById('depth').naturalWidth === 640")
     page.wait_for_function("document.querySelectorAll('#overlay .grid').length > 0")
+    # where targets may go, as trials check it; only the tasks this (gantry) rig runs
+    expect(page.locator("#overlay polygon.workspace")).to_have_count(1)
+    expect(page.locator("#task option[value=quadruped]")).to_have_count(0)
+    expect(page.locator("#task option[value=single]")).to_have_count(1)
 
     # a wrong token is refused; the right one is kept for the tab
     page.fill("#token", "not-the-token")
