@@ -19,6 +19,10 @@ from grainctl.model.vit import ViTConfig, ViTDynamics
 ModelConfig = ViTConfig | CNNConfig | EnsembleConfig
 # the midpoints of five equally likely bins: as samples, each stands for a fifth
 QUANTILE_LEVELS = (0.1, 0.3, 0.5, 0.7, 0.9)
+# the same with the upper tail resolved: the long run-outs (about 1 dig in 60 carries an
+# obstacle more than 5 cm) that lose a placed obstacle; as samples each level stands for
+# its cell of the probability axis (grainctl.model.common.level_weights)
+TAIL_QUANTILE_LEVELS = (0.1, 0.3, 0.5, 0.7, 0.9, 0.97, 0.995)
 
 PRESETS: dict[str, ModelConfig] = {
     # The paper's model: 7x128x128, absolute next position.
@@ -39,6 +43,7 @@ PRESETS: dict[str, ModelConfig] = {
     # equally likely levels (the planner's samples; 0.1 and 0.9 bound the 80 % interval),
     # trained by the quantile loss.
     "small-quantile": CNNConfig(pool=2, channels=(16, 32, 64), quantiles=QUANTILE_LEVELS),
+    "small-tail": CNNConfig(pool=2, channels=(16, 32, 64), quantiles=TAIL_QUANTILE_LEVELS),
     "small-absolute": CNNConfig(
         pool=2, channels=(16, 32, 64), target="absolute", pos_channel=False, out_scale_cm=40.0
     ),
@@ -84,7 +89,7 @@ TRAIN_DEFAULTS: dict[str, dict[str, Any]] = {
 # of 3 with stronger weight decay (chosen on the release's validation trials).
 TRAIN_OVERRIDES: dict[str, dict[str, Any]] = {
     name: {"weight_decay": 5e-2, "ensemble": 3}
-    for name in ("small", "small-absolute", "small-vector", "small-quantile")
+    for name in ("small", "small-absolute", "small-vector", "small-quantile", "small-tail")
 }
 
 

@@ -14,8 +14,10 @@ Every model maps ``(images, pos_cm, action_xy)`` to the obstacle's next centre i
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Protocol
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -99,6 +101,16 @@ def check_levels(levels: tuple[float, ...]) -> None:
         raise ValueError("quantiles must be increasing levels within (0, 1)")
     if 0.5 not in levels:
         raise ValueError("quantiles must include the median, 0.5")
+
+
+def level_weights(levels: Sequence[float]) -> np.ndarray:
+    """``(L,)`` the share of the probability axis each quantile level stands for: its cell
+    between the midpoints to its neighbours (0 and 1 at the ends). Equally spaced
+    midpoint levels (0.1, 0.3, ..., 0.9) get equal weights; a tail level such as 0.995
+    stands for the last 1.75 %."""
+    t = np.asarray(levels, dtype=np.float64)
+    edges = np.concatenate([[0.0], (t[1:] + t[:-1]) / 2.0, [1.0]])
+    return np.diff(edges)
 
 
 def monotone_levels(raw: torch.Tensor) -> torch.Tensor:

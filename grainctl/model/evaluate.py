@@ -14,6 +14,7 @@ import torch
 from torch import nn
 
 from grainctl.data.samples import DynamicsDataset
+from grainctl.model.common import level_weights
 from grainctl.representations import Preprocessing, action_images
 
 logger = logging.getLogger(__name__)
@@ -56,12 +57,15 @@ def level_metrics(
 ) -> dict[str, float]:
     """Of a quantile model's predictions ``(N, L, 2)`` at ``taus`` against ``truth (N, 2)``:
     ``coverage_80`` (the share of coordinates within the 0.1-0.9 interval, target 0.8)
-    and ``crps_cm`` (per coordinate, twice the mean quantile loss over the levels: for
-    equally spaced levels, the midpoint rule of the CRPS integral; a point prediction's
-    CRPS is its absolute error, ``mae_cm``)."""
+    and ``crps_cm`` (per coordinate, twice the quantile loss summed over the levels, each
+    weighted by its cell of the probability axis (:func:`level_weights`): the midpoint
+    rule of the CRPS integral; a point prediction's CRPS is its absolute error,
+    ``mae_cm``)."""
     t = np.asarray(taus)[None, :, None]
+    w = level_weights(taus)[None, :, None]
     err = truth[:, None, :] - levels_cm  # (N, L, 2)
-    out = {"crps_cm": float(2.0 * np.maximum(t * err, (t - 1.0) * err).mean())}
+    loss = np.maximum(t * err, (t - 1.0) * err)  # (N, L, 2)
+    out = {"crps_cm": float(2.0 * (w * loss).sum(1).mean())}
     if 0.1 in taus and 0.9 in taus:
         lo, hi = levels_cm[:, taus.index(0.1)], levels_cm[:, taus.index(0.9)]
         out["coverage_80"] = float(((truth >= lo) & (truth <= hi)).mean())

@@ -48,6 +48,8 @@ class PlanState:
     handle: Any = field(default=None, compare=False)
     # how far each obstacle moved in each of the last excavations, oldest first (rule ii)
     moves: tuple[dict[int, float], ...] = ()
+    # as an outcome among its candidate's samples: how likely it is (relative)
+    weight: float = 1.0
 
 
 class Outcomes(Protocol):
@@ -61,8 +63,15 @@ class Outcomes(Protocol):
         ...
 
     def sample(self, state: PlanState, candidates: Sequence[Candidate]) -> list[list[PlanState]]:
-        """``[candidate][sample]`` next states (stages as in ``state``)."""
+        """``[candidate][sample]`` next states (stages as in ``state``), each as likely as
+        its ``weight`` says."""
         ...
+
+
+def expect(states: Sequence[PlanState], values: Sequence[float]) -> float:
+    """The expectation of ``values`` over ``states`` by their weights."""
+    w = np.array([s.weight for s in states])
+    return float(np.dot(w, values) / w.sum())
 
 
 @dataclass(frozen=True)
@@ -195,14 +204,17 @@ class PlanPolicy:
         now = self.value(root)
         cands = tuple(inp.candidates)
         first = [[self.child(root, s) for s in row] for row in self.outcomes.sample(root, cands)]
-        q1 = np.array([np.mean([self.value(s) for s in row]) for row in first])  # (A,)
+        q1 = np.array([expect(row, [self.value(s) for s in row]) for row in first])  # (A,)
         q = q1.copy()
         if self.config.depth >= 2:
             for a in np.argsort(-q1, kind="stable")[: self.config.width]:
-                q[a] = np.mean([self._best_after(s, cands) for s in self._branch(first[a])])
+                picks = self._branch(first[a])
+                q[a] = expect(picks, [self._best_after(s, cands) for s in picks])
         best = int(np.argmax(q))
         predictions = {
-            i: np.array([np.mean([s.positions[i] for s in row], axis=0) for row in first])
+            i: np.array(
+                [[expect(row, [s.positions[i][k] for s in row]) for k in (0, 1)] for row in first]
+            )
             for i in ids
         }
         scores = tuple(float(x) for x in q)
@@ -216,8 +228,9 @@ class PlanPolicy:
                 f"stop: no excavation is expected to raise the chance of placing every "
                 f"obstacle ({what}, best at {cand.index}; {self.outcomes.name})",
             )
-        placed = np.mean([sum(self._placed(s)) for s in first[best]])
-        lost = np.mean([self.value(s) <= 0.0 for s in first[best]])
+        row = first[best]
+        placed = expect(row, [sum(self._placed(s)) for s in row])
+        lost = expect(row, [self.value(s) <= 0.0 for s in row])
         reason = (
             f"excavate at {cand.index}: {what} (after it: {placed:.1f} placed, "
             f"{100 * lost:.0f} % lost; depth {self.config.depth}; {self.outcomes.name})"
@@ -239,8 +252,8 @@ class PlanPolicy:
         if v >= 1.0 or v <= 0.0:
             return v
         second = self.outcomes.sample(state, cands)
-        best = max(np.mean([self.value(self.child(state, s)) for s in row]) for row in second)
-        return max(v, float(best))
+        best = max(expect(row, [self.value(self.child(state, s)) for s in row]) for row in second)
+        return max(v, best)
 
     def _history_moves(self, inp: DecisionInput) -> tuple[dict[int, float], ...]:
         """The movements of the trial's last excavations (perceived)."""
@@ -248,9 +261,10 @@ class PlanPolicy:
 
 
 class ModelOutcomes:
-    """Outcomes from a learned model: each ensemble member's prediction is one joint
-    sample. A second dig is predicted from the same observation with the obstacles at
-    their predicted positions (the model's position input; the frame is not re-imagined)."""
+    """Outcomes from a learned model: each ensemble member's quantile levels are its joint
+    samples (``predictor.predict_samples``), weighted by ``predictor.sample_weights``. A
+    second dig is predicted from the same observation with the obstacles at their
+    predicted positions (the model's position input; the frame is not re-imagined)."""
 
     def __init__(self, predictor: Any) -> None:
         self.predictor = predictor
@@ -270,12 +284,16 @@ class ModelOutcomes:
         if missing:
             raise PolicyError(f"the predictor gave no prediction for obstacles {missing}")
         n = min(preds[i].shape[1] for i in ids)
+        weights = getattr(self.predictor, "sample_weights", lambda: np.ones(n))()
+        if len(weights) != n:
+            raise PolicyError(f"the predictor gave {n} samples but {len(weights)} weights")
         return [
             [
                 PlanState(
                     {i: (float(preds[i][a, s, 0]), float(preds[i][a, s, 1])) for i in ids},
                     state.stages,
                     state.handle,
+                    weight=float(weights[s]),
                 )
                 for s in range(n)
             ]

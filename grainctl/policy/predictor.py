@@ -41,6 +41,7 @@ import torch
 
 from grainctl.model import inference
 from grainctl.model.checkpoint import Checkpoint, CheckpointError, load_model
+from grainctl.model.common import level_weights
 from grainctl.model.precision import InferencePath, inference_path
 from grainctl.perception import Calibration, Observation
 from grainctl.policy.base import XY, Candidate
@@ -99,6 +100,7 @@ class ModelPredictor:
         self._model = inference.prepare_for_inference(model, self.inference.dtype)
         # the quantile levels it predicts ((0.5,): the median only)
         self.levels: tuple[float, ...] = inference.levels_of(self._model)
+        self.members = len(getattr(self._model, "members", ())) or 1
         pre = ckpt.preprocessing
         self._size = pre.image_size
         self._side = pre.action_side
@@ -246,19 +248,30 @@ class ModelPredictor:
         self, obs: Observation, positions: dict[int, XY], candidates: tuple[Candidate, ...]
     ) -> dict[int, np.ndarray]:
         """``{id: (A, N, 2) slope cm}``: N joint outcomes of every obstacle per candidate,
-        equally likely. Each ensemble member contributes its quantile levels (the median
-        alone for a point model): sample ``j`` of a member takes level ``j`` downhill for
-        every obstacle (one dig's avalanche carries all of them farther or less far) and
-        level ``(3 j + 1) mod L`` across the slope (sideways drift does not follow it)."""
+        as likely as :meth:`sample_weights` says. Each ensemble member contributes its
+        quantile levels (the median alone for a point model): sample ``j`` of a member
+        takes level ``j`` downhill for every obstacle (one dig's avalanche carries all of
+        them farther or less far) and, across the slope (sideways drift does not follow
+        it), level ``(3 k + 1) mod n`` of the ``n`` levels within 0.1-0.9, or the median
+        for a level beyond them (0.97, 0.995: a long run-out, not a wide one)."""
         out = self._predict(obs, positions, candidates, False)  # {id: (A, S, L, 2)}
-        n_levels = len(self.levels)
-        across = [(3 * j + 1) % n_levels if n_levels > 2 else j for j in range(n_levels)]
+        core = [j for j, t in enumerate(self.levels) if 0.1 <= t <= 0.9]
+        n = len(core)
+        pick = {c: core[(3 * k + 1) % n] if n > 2 else c for k, c in enumerate(core)}
+        median = self.levels.index(0.5)
+        across = [pick.get(j, median) for j in range(len(self.levels))]
         samples = {}
         for i, p in out.items():
             v = p[:, :, :, 1]  # (A, S, L)
             u = p[:, :, across, 0]
             samples[i] = np.stack([u, v], -1).reshape(p.shape[0], -1, 2)  # (A, S * L, 2)
         return samples
+
+    def sample_weights(self) -> np.ndarray:
+        """``(N,)`` the probability of each of :meth:`predict_samples`' outcomes (summing
+        to 1): members alike, each level by its cell of the probability axis."""
+        w = np.tile(level_weights(self.levels), self.members)
+        return w / w.sum()
 
     def _predict(
         self,

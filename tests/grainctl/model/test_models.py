@@ -404,3 +404,28 @@ def test_the_quantile_loss_and_the_scores_of_a_distribution() -> None:
     assert good["crps_cm"] < point
     # a calibrated normal forecast's mean CRPS is 1/sqrt(pi) (a point at 0: E|X| = 0.798)
     assert good["crps_cm"] == pytest.approx(1 / np.sqrt(np.pi), abs=0.05)
+
+
+def test_tail_levels_stand_for_their_cells_of_the_probability_axis() -> None:
+    from statistics import NormalDist
+
+    from grainctl.model import TAIL_QUANTILE_LEVELS
+    from grainctl.model.common import level_weights
+    from grainctl.model.evaluate import level_metrics
+
+    np.testing.assert_allclose(level_weights((0.1, 0.3, 0.5, 0.7, 0.9)), [0.2] * 5)
+    w = level_weights(TAIL_QUANTILE_LEVELS)
+    assert w.sum() == pytest.approx(1.0)
+    np.testing.assert_allclose(w[-3:], [0.135, 0.0475, 0.0175])
+    assert isinstance(preset("small-tail"), CNNConfig)
+    # a calibrated normal forecast at the tail levels: weighted by their cells, its CRPS
+    # is the exact 1/sqrt(pi); averaged as if the levels were equally likely, it is not
+    truth = np.random.default_rng(1).normal(size=(20000, 2))
+    exact = np.array([NormalDist().inv_cdf(t) for t in TAIL_QUANTILE_LEVELS])
+    pred = np.broadcast_to(exact[None, :, None], (len(truth), len(exact), 2))
+    crps = level_metrics(pred, TAIL_QUANTILE_LEVELS, truth)["crps_cm"]
+    t = np.asarray(TAIL_QUANTILE_LEVELS)[None, :, None]
+    err = truth[:, None, :] - pred
+    unweighted = float(2.0 * np.maximum(t * err, (t - 1.0) * err).mean(1).mean())
+    assert crps == pytest.approx(1 / np.sqrt(np.pi), abs=0.03)
+    assert abs(unweighted - 1 / np.sqrt(np.pi)) > 2 * abs(crps - 1 / np.sqrt(np.pi))

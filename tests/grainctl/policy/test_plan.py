@@ -18,8 +18,9 @@ class TableOutcomes:
 
     name = "table"
 
-    def __init__(self, moves: dict[int, Move]) -> None:
+    def __init__(self, moves: dict[int, Move], weights: dict[int, list[float]] | None = None):
         self.moves = moves
+        self.weights = weights or {}
         self.calls = 0
 
     def root(self, inp: DecisionInput, stages: dict[int, int]) -> PlanState:
@@ -27,10 +28,12 @@ class TableOutcomes:
 
     def sample(self, state: PlanState, candidates: Sequence[Candidate]) -> list[list[PlanState]]:
         self.calls += 1
-        return [
-            [PlanState(p, state.stages) for p in self.moves[c.index](dict(state.positions))]
-            for c in candidates
-        ]
+        out = []
+        for c in candidates:
+            ps = self.moves[c.index](dict(state.positions))
+            ws = self.weights.get(c.index, [1.0] * len(ps))
+            out.append([PlanState(p, state.stages, weight=w) for p, w in zip(ps, ws, strict=True)])
+        return out
 
 
 def shift(**by: tuple[float, float]) -> Move:
@@ -128,6 +131,24 @@ def test_samples_weigh_the_risk_of_losing_a_placed_obstacle() -> None:
     assert d.scores[0] == pytest.approx(0.5)
     assert d.action is not None and d.action.index == 0  # 0.5 beats 8 cm of progress
     assert d.predictions is not None and d.predictions[0][0].tolist() == [30.0, 33.0]
+
+
+def test_outcomes_count_as_likely_as_their_weights() -> None:
+    # dig 0 places the obstacle, or (a long run-out) carries it 6 cm past its target;
+    # dig 1 makes sure progress. Equally likely, the run-out makes dig 0 worth 0.5; as
+    # the 0.995 level of a quantile model (its cell: 1.75 %) it is worth 0.9825.
+    def run_out(pos: dict[int, XY]) -> list[dict[int, XY]]:
+        return [{0: (30.0, 30.0)}, {0: (30.0, 36.0)}]
+
+    inp = _inp({0: (30.0, 10.0)}, {0: (30.0, 30.0)}, 2)
+    sure = shift(o0=(0, 16))  # 4 cm short: 0.9 exp(-4/15) = 0.69
+    for weights, want, pick in (([1.0, 1.0], 0.5, 1), ([0.9825, 0.0175], 0.9825, 0)):
+        table = TableOutcomes({0: run_out, 1: sure}, {0: weights})
+        d = PlanPolicy(table, config=PlanConfig(depth=1)).decide(inp)
+        assert d.scores[0] == pytest.approx(want)
+        assert d.action is not None and d.action.index == pick
+        assert d.predictions is not None
+        assert d.predictions[0][0][1] == pytest.approx(30.0 + 6.0 * weights[1] / sum(weights))
 
 
 def test_it_stops_when_no_dig_is_worth_it_and_before_rule_ii_ends_the_trial() -> None:

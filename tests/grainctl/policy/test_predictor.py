@@ -342,3 +342,29 @@ def test_each_ensemble_member_of_a_point_model_gives_one_joint_outcome(
         # the mean is taken in the model's frame, nearly affine to the slope's here
         np.testing.assert_allclose(samples.mean(1), mean[ident], atol=0.02)
         assert samples.std(1).max() > 1e-3  # the members differ
+
+
+def test_a_tail_model_s_samples_carry_their_levels_weights(
+    tmp_path: Path, calib: Calibration, obs2: Observation
+) -> None:
+    from grainctl.model import TAIL_QUANTILE_LEVELS, EnsembleConfig
+
+    torch.manual_seed(0)
+    cfg = EnsembleConfig(member=preset("small-tail"), size=2)
+    model = build_model(cfg)
+    ck = Checkpoint(cfg, model.state_dict(), Preprocessing(), preset="small-tail")
+    pred = ModelPredictor(save_checkpoint(tmp_path / "tail.pt", ck), calib)
+    cands = _grid(calib)
+    samples = pred.predict_samples(obs2, obs2.centres_cm(), cands)
+    w = pred.sample_weights()
+    n = len(TAIL_QUANTILE_LEVELS)
+    assert w.shape == (2 * n,) and w.sum() == pytest.approx(1.0)
+    np.testing.assert_allclose(w[:n], [0.1, 0.1, 0.1, 0.1, 0.0675, 0.02375, 0.00875])
+    for s in samples.values():
+        assert s.shape == (len(cands), 2 * n, 2)
+        for m in range(2):
+            own = s[:, m * n : (m + 1) * n]  # (A, L, 2) one member's samples
+            assert (np.diff(own[:, :, 1], axis=1) >= 0).all()  # downhill: level by level
+            # the tail levels take the median across (sample 2 is the median both ways)
+            np.testing.assert_allclose(own[:, 5:, 0], own[:, 2:3, 0].repeat(2, 1))
+            assert len({round(float(u), 6) for u in own[0, :5, 0]}) > 1  # the core spreads
