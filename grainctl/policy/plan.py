@@ -266,9 +266,13 @@ class ModelOutcomes:
     second dig is predicted from the same observation with the obstacles at their
     predicted positions (the model's position input; the frame is not re-imagined)."""
 
-    def __init__(self, predictor: Any) -> None:
+    def __init__(self, predictor: Any, median: bool = False) -> None:
         self.predictor = predictor
-        self.name = f"model {getattr(predictor, 'name', 'predictor')}"
+        # one outcome a candidate, the model's median (the members' mean): an ablation
+        self.median = median
+        self.name = f"model {getattr(predictor, 'name', 'predictor')}" + (
+            " (median)" if median else ""
+        )
 
     def root(self, inp: DecisionInput, stages: dict[int, int]) -> PlanState:
         if inp.obs is None:
@@ -276,15 +280,19 @@ class ModelOutcomes:
         return PlanState({i: inp.positions[i] for i in stages}, stages, inp.obs)
 
     def sample(self, state: PlanState, candidates: Sequence[Candidate]) -> list[list[PlanState]]:
-        preds = self.predictor.predict_samples(
-            state.handle, dict(state.positions), tuple(candidates)
-        )
+        args = (state.handle, dict(state.positions), tuple(candidates))
+        if self.median:
+            preds = {i: p[:, None] for i, p in self.predictor.predict(*args).items()}
+        else:
+            preds = self.predictor.predict_samples(*args)
         ids = list(state.positions)
         missing = [i for i in ids if i not in preds]
         if missing:
             raise PolicyError(f"the predictor gave no prediction for obstacles {missing}")
         n = min(preds[i].shape[1] for i in ids)
-        weights = getattr(self.predictor, "sample_weights", lambda: np.ones(n))()
+        weights = np.ones(n)
+        if not self.median and hasattr(self.predictor, "sample_weights"):
+            weights = self.predictor.sample_weights()
         if len(weights) != n:
             raise PolicyError(f"the predictor gave {n} samples but {len(weights)} weights")
         return [

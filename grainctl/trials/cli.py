@@ -58,6 +58,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             checkpoint=args.checkpoint or DEFAULT_CHECKPOINT,
             vector_checkpoint=args.vector_checkpoint or DEFAULT_VECTOR_CHECKPOINT,
             plan_checkpoint=args.plan_checkpoint or DEFAULT_PLAN_CHECKPOINT,
+            plan_depth=args.plan_depth,
+            plan_samples=args.plan_samples,
             speedup=EVAL_SIM_SPEEDUP if args.speedup is None else args.speedup,
             plots=not args.no_plots,
             max_faults=args.max_faults,
@@ -124,6 +126,15 @@ def register(subparsers: Any) -> None:
         type=Path,
         default=None,
         help="grain-plan's model (default: models/grain-sim-quantile.pt)",
+    )
+    p.add_argument(
+        "--plan-depth", type=int, default=2, choices=(1, 2), help="grain-plan's lookahead (2)"
+    )
+    p.add_argument(
+        "--plan-samples",
+        default="all",
+        choices=("all", "median"),
+        help="grain-plan's outcomes: all the model's samples, or its median alone (all)",
     )
     p.add_argument("--out", type=Path, default=None, help="folder (default: <data dir>/evaluate)")
     p.add_argument("--speedup", type=float, default=None, help="simulated time speedup (50)")

@@ -90,6 +90,9 @@ class EvaluateError(GrainctlError):
     """The evaluation cannot start or had to stop; the message says why and what next."""
 
 
+PLAN_SAMPLES = ("all", "median")
+
+
 @dataclass(frozen=True)
 class EvaluateConfig:
     tasks: tuple[str, ...] = ("single",)
@@ -100,6 +103,11 @@ class EvaluateConfig:
     checkpoint: Path = DEFAULT_CHECKPOINT
     vector_checkpoint: Path = DEFAULT_VECTOR_CHECKPOINT
     plan_checkpoint: Path = DEFAULT_PLAN_CHECKPOINT  # grain-plan's
+    # grain-plan's ablations: digs looked ahead (1 or 2), and its model's outcomes ("all":
+    # every member's every level, as likely as their cells; "median": one, the members'
+    # mean median, which is the planner's objective with a point model)
+    plan_depth: int = 2
+    plan_samples: str = "all"
     speedup: float = EVAL_SIM_SPEEDUP
     plots: bool = True
     # the world excavated directly (grainctl.rig.DirectRig: no device emulators, nothing in
@@ -141,6 +149,10 @@ class EvaluateConfig:
         for t in self.feasible:
             if t not in TASKS:
                 raise ValueError(f"feasible: {t!r} is not one of {', '.join(TASKS)}")
+        if self.plan_depth not in (1, 2):
+            raise ValueError("plan_depth must be 1 or 2")
+        if self.plan_samples not in PLAN_SAMPLES:
+            raise ValueError(f"plan_samples must be one of {', '.join(PLAN_SAMPLES)}")
 
 
 def schedule(config: EvaluateConfig, task: str) -> list[tuple[str, int]]:
@@ -456,6 +468,7 @@ def build_policies(
     model in ``precision`` (:func:`grainctl.model.precision.inference_path`); the oracle
     digs in copies of ``rig``'s simulated world."""
     from grainctl.policy import make_policy
+    from grainctl.policy.plan import ModelOutcomes, PlanConfig, PlanPolicy
 
     preds: dict[Path, Any] = {}  # by checkpoint
     out: dict[str, Policy] = {}
@@ -473,6 +486,9 @@ def build_policies(
             out[m] = make_policy(m, preds[path])
         except ValueError as err:
             raise EvaluateError(f"{m}: {err}") from None
+        if m == "grain-plan":
+            outcomes = ModelOutcomes(preds[path], median=config.plan_samples == "median")
+            out[m] = PlanPolicy(outcomes, name=m, config=PlanConfig(depth=config.plan_depth))
     return out
 
 

@@ -169,3 +169,43 @@ def test_config_rejects_bad_values() -> None:
     for bad in ({"depth": 3}, {"width": 0}, {"gamma": 1.0}, {"horizon_cm": 0}, {"still_steps": 0}):
         with pytest.raises(ValueError):
             PlanConfig(**bad)  # type: ignore[arg-type]
+
+
+class FakePredictor:
+    """A predictor's interface: a median, and three weighted samples around it."""
+
+    name = "fake"
+
+    def predict(self, obs: object, positions: dict[int, XY], cands: tuple[Candidate, ...]):
+        return {
+            i: np.array([[p[0], p[1] + 1.0 + c.index] for c in cands]) for i, p in positions.items()
+        }
+
+    def predict_samples(self, obs: object, positions: dict[int, XY], cands: tuple[Candidate, ...]):
+        med = self.predict(obs, positions, cands)
+        return {
+            i: m[:, None] + np.array([[0.0, -1.0], [0.0, 0.0], [0.0, 4.0]]) for i, m in med.items()
+        }
+
+    def sample_weights(self) -> np.ndarray:
+        return np.array([0.3, 0.6, 0.1])
+
+
+def test_model_outcomes_give_the_samples_with_their_weights_or_the_median_alone() -> None:
+    from grainctl.policy.plan import ModelOutcomes
+
+    cands = tuple(Candidate(i, (20.0 + 2.5 * i, 30.0)) for i in range(2))
+    state = PlanState({0: (30.0, 10.0)}, {0: 0}, handle="obs")
+    rows = ModelOutcomes(FakePredictor()).sample(state, cands)
+    assert [[s.positions[0][1] for s in row] for row in rows] == [
+        [10.0, 11.0, 15.0],
+        [11.0, 12.0, 16.0],
+    ]
+    assert [s.weight for s in rows[0]] == [0.3, 0.6, 0.1]
+    median = ModelOutcomes(FakePredictor(), median=True)
+    rows = median.sample(state, cands)
+    assert [[(s.positions[0][1], s.weight) for s in row] for row in rows] == [
+        [(11.0, 1.0)],
+        [(12.0, 1.0)],
+    ]
+    assert "median" in median.name

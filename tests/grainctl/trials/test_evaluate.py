@@ -63,6 +63,10 @@ def test_config_rejects_bad_values_by_name() -> None:
         EvaluateConfig(methods=("magic",))
     with pytest.raises(ValueError, match="trials"):
         EvaluateConfig(trials=0)
+    with pytest.raises(ValueError, match="plan_depth"):
+        EvaluateConfig(plan_depth=3)
+    with pytest.raises(ValueError, match="plan_samples"):
+        EvaluateConfig(plan_samples="mean")
 
 
 def test_summary_and_table_follow_the_paper() -> None:
