@@ -128,3 +128,15 @@ class CameraSilent(CameraFault, DeviceSilent):
 
 class CameraBadFrame(CameraFault):
     """A frame arrived but carries no usable depth (all zero, wrong size)."""
+
+
+class CameraStreamMismatch(CameraFault):
+    """At open: the device (or recording) offers no depth stream of the configured size,
+    rate and format; the message names what it offers."""
+
+
+class CameraPlaybackEnded(CameraFault):
+    """A recording played without looping reached its end: no more frames will come.
+
+    An event, not a failure: it does not latch as the camera's ``fault``; every
+    ``next_frame`` after the end raises it at once (never :class:`CameraSilent`)."""

@@ -3,7 +3,9 @@
 Two sources, one code path after the frame queue:
 
 - no ``source``: the real camera via ``rs.pipeline`` (depth z16 at the configured size
-  and rate, selected by serial number), started into an ``rs.frame_queue``;
+  and rate, selected by serial number), started into an ``rs.frame_queue``; or, with
+  ``playback`` set, a recording played by the same pipeline
+  (``rs.config.enable_device_from_file``, in real time, optionally looping);
 - a :class:`DepthSource` (the simulated twin, an ``rs.software_device``): its depth
   sensor is opened and started into an ``rs.frame_queue`` directly, since a software
   device is visible neither to ``rs.context().query_devices()`` nor to ``rs.pipeline``.
@@ -13,7 +15,16 @@ A reader thread ("camera-reader") waits on the queue, copies each frame into a
 hands it to the event loop with ``call_soon_threadsafe``. Liveness is judged on what
 arrives: no frame within ``frame_timeout_s`` is :class:`CameraSilent`; a frame with no
 usable depth is :class:`CameraBadFrame`; a device that disappears is
-:class:`CameraTransportLost`.
+:class:`CameraTransportLost`. A device offering no depth stream of the configured size,
+rate and format is refused at open on both paths (:class:`CameraStreamMismatch`). The
+end of a recording played without looping is :class:`CameraPlaybackEnded`, raised by
+every ``next_frame`` from then on (the file's device stays connected and delivers
+nothing more: without it, that would be a :class:`CameraSilent` every timeout).
+Frame numbers skipped between two frames received (dropped on the device, the cable or
+in the library's queue) are counted in :attr:`RealSenseCamera.stats`.
+
+``record_to`` records what is streamed through librealsense's recorder: the pipeline's
+``rs.config.enable_record_to_file``, or an ``rs.recorder`` wrapping the source's device.
 """
 
 from __future__ import annotations
@@ -25,19 +36,31 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from types import TracebackType
 from typing import Any, Protocol
 
 import numpy as np
 import pyrealsense2 as rs
 
-from drivers.faults import CameraBadFrame, CameraFault, CameraSilent, CameraTransportLost
+from drivers.faults import (
+    CameraBadFrame,
+    CameraFault,
+    CameraPlaybackEnded,
+    CameraSilent,
+    CameraStreamMismatch,
+    CameraTransportLost,
+)
 
 logger = logging.getLogger(__name__)
 
 _POLL_MS = 100  # reader wait per try; also the device-presence probe period while silent
 _CLOSE_JOIN_S = 5.0
 _Z16_MAX = 0xFFFF
+# librealsense 2.59 plays rosbag1 (.bag, written up to 2.55) and rosbag2 (.db3); its
+# recorder writes .db3 only (any other suffix is refused by rs.recorder)
+PLAYBACK_SUFFIXES = (".bag", ".db3")
+RECORD_SUFFIX = ".db3"
 
 
 @dataclass(frozen=True)
@@ -54,6 +77,9 @@ class CameraConfig:
     # D435 depth range: a frame with no pixel inside it carries no usable depth
     min_depth_m: float = 0.1
     max_depth_m: float = 10.0
+    # a recording (.bag or .db3) played instead of the camera; empty: the live camera
+    playback: str = ""
+    playback_loop: bool = False  # start the recording over at its end
 
     def __post_init__(self) -> None:
         if self.width <= 0:
@@ -72,6 +98,12 @@ class CameraConfig:
             raise ValueError("min_depth_m must be > 0")
         if not self.max_depth_m > self.min_depth_m:
             raise ValueError("max_depth_m must be > min_depth_m")
+        if self.playback:
+            path = Path(self.playback).expanduser()
+            if path.suffix.lower() not in PLAYBACK_SUFFIXES:
+                raise ValueError(f"playback must be a .bag or .db3 recording, not {path.name!r}")
+            if not path.is_file():
+                raise ValueError(f"playback: no such recording {str(path)!r}")
 
 
 @dataclass(frozen=True)
@@ -164,6 +196,8 @@ class CameraStats:
     bad_frames: int
     last_frame_monotonic: float | None  # host time.monotonic() of the last frame, s
     max_gap_s: float  # the longest time between two frames since the camera opened, s
+    dropped_frames: int = 0  # frame numbers skipped between frames received
+    frame_gaps: int = 0  # how often the numbers skipped ahead
 
 
 class DepthSource(Protocol):
@@ -184,14 +218,26 @@ class _BadFrame:
 class _Stream:
     """An open depth stream: the queue it fills, the device behind it, how to stop it."""
 
-    def __init__(self, queue: Any, device: Any, stop: Callable[[], None]) -> None:
+    def __init__(
+        self, queue: Any, device: Any, stop: Callable[[], None], *, ends: bool = False
+    ) -> None:
         self.queue = queue
         self.device = device
-        self.depth_sensor = device.first_depth_sensor()
-        self.depth_scale_m = float(self.depth_sensor.as_depth_sensor().get_depth_scale())
+        self.depth_sensor = _depth_sensor(device)
+        self.depth_scale_m = _depth_scale(self.depth_sensor)
         self.serial = _info(device, rs.camera_info.serial_number)
         self.name = _info(device, rs.camera_info.name)
         self._stop = stop
+        self._playback = device.as_playback() if ends else None
+
+    def ended(self) -> bool:
+        """True once a recording played without looping is at its end."""
+        if self._playback is None:
+            return False
+        try:
+            return bool(self._playback.current_status() == rs.playback_status.stopped)
+        except RuntimeError:
+            return False
 
     def present(self) -> bool:
         """False once the device is unplugged or its depth sensor no longer streams."""
@@ -201,7 +247,44 @@ class _Stream:
             return False
 
     def stop(self) -> None:
+        self._playback = None
         self._stop()
+
+
+def _depth_profiles(sensor: Any) -> list[Any]:
+    return [
+        p
+        for p in sensor.get_stream_profiles()
+        if p.stream_type() == rs.stream.depth
+        and p.format() == rs.format.z16
+        and p.is_video_stream_profile()
+    ]
+
+
+def _depth_sensor(device: Any) -> Any:
+    """The sensor streaming z16 depth. An ``rs.recorder`` wrapping a software device
+    hands out plain sensors (``first_depth_sensor`` finds none), so look by stream."""
+    for sensor in device.query_sensors():
+        if sensor.is_depth_sensor() or _depth_profiles(sensor):
+            return sensor
+    raise RuntimeError("the device has no depth sensor")
+
+
+def _depth_scale(sensor: Any) -> float:
+    """Metres per z16 unit; the recorder's plain sensor still has the option."""
+    if sensor.is_depth_sensor():
+        return float(sensor.as_depth_sensor().get_depth_scale())
+    return float(sensor.get_option(rs.option.depth_units))
+
+
+def _describe(profiles: list[Any]) -> str:
+    seen = []
+    for p in profiles:
+        vp = p.as_video_stream_profile()
+        text = f"{vp.width()}x{vp.height()}@{p.fps()}"
+        if text not in seen:
+            seen.append(text)
+    return ", ".join(seen) or "none"
 
 
 def _info(device: Any, key: Any) -> str:
@@ -218,9 +301,16 @@ class RealSenseCamera:
     device found through ``rs.pipeline``.
     """
 
-    def __init__(self, config: CameraConfig | None = None, source: DepthSource | None = None):
+    def __init__(
+        self,
+        config: CameraConfig | None = None,
+        source: DepthSource | None = None,
+        *,
+        record_to: Path | str | None = None,
+    ):
         self.config = config or CameraConfig()
         self._source = source
+        self._record_to = Path(record_to) if record_to is not None else None
         self._name = self.config.device
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
@@ -239,6 +329,10 @@ class RealSenseCamera:
         self._bad_frames = 0
         self._last_rx: float | None = None
         self._max_gap_s = 0.0
+        self._last_number: int | None = None
+        self._dropped_frames = 0
+        self._frame_gaps = 0
+        self._ended = False
         self._opened_at = 0.0
         self._silence_reported = 0.0
         self._in_bad_streak = False
@@ -279,7 +373,7 @@ class RealSenseCamera:
             raise
         self._opened_at = time.monotonic()
         logger.info(
-            "%s: %s serial %s depth %dx%d@%d z16, %.6f m/unit",
+            "%s: %s serial %s depth %dx%d@%d z16, %.6f m/unit%s%s",
             self._name,
             self.product or "RealSense",
             self.serial or "?",
@@ -287,6 +381,8 @@ class RealSenseCamera:
             self.config.height,
             self.config.fps,
             self.depth_scale_m or 0.0,
+            f", playing {self.config.playback}" if self.config.playback else "",
+            f", recording to {self._record_to}" if self._record_to else "",
         )
 
     async def close(self) -> None:
@@ -318,7 +414,8 @@ class RealSenseCamera:
         """The next frame newer than the last one returned (the newest, if several came).
 
         Raises :class:`CameraSilent` when nothing arrived for ``frame_timeout_s``,
-        :class:`CameraBadFrame` when the newest frame carries no usable depth, and
+        :class:`CameraBadFrame` when the newest frame carries no usable depth,
+        :class:`CameraPlaybackEnded` once a recording has ended, and
         :class:`CameraTransportLost` when the device is gone or the camera is closed.
         """
         loop = asyncio.get_running_loop()
@@ -330,6 +427,10 @@ class RealSenseCamera:
                 if isinstance(item, _BadFrame):
                     raise CameraBadFrame(self._name, f"frame {item.frame_number}: {item.reason}")
                 return item
+            if self._ended:
+                raise CameraPlaybackEnded(
+                    self._name, f"the recording ended ({self.config.playback})"
+                )
             # measured from the last frame, or from the last CameraSilent raised
             since = max(self._last_rx or self._opened_at, self._silence_reported)
             remaining = since + self.config.frame_timeout_s - time.monotonic()
@@ -354,7 +455,19 @@ class RealSenseCamera:
 
     @property
     def stats(self) -> CameraStats:
-        return CameraStats(self._frames_received, self._bad_frames, self._last_rx, self._max_gap_s)
+        return CameraStats(
+            self._frames_received,
+            self._bad_frames,
+            self._last_rx,
+            self._max_gap_s,
+            self._dropped_frames,
+            self._frame_gaps,
+        )
+
+    @property
+    def playback_ended(self) -> bool:
+        """Whether the recording played (without looping) has reached its end."""
+        return self._ended
 
     @property
     def fault(self) -> CameraFault | None:
@@ -387,6 +500,13 @@ class RealSenseCamera:
 
     def _on_item(self, item: DepthFrame | _BadFrame) -> None:
         self._frames_received += 1
+        last, self._last_number = self._last_number, item.frame_number
+        # a number at or below the last: a looped recording started over (or the
+        # device's counter restarted), not a gap
+        if last is not None and item.frame_number > last + 1:
+            self._dropped_frames += item.frame_number - last - 1
+            self._frame_gaps += 1
+            logger.debug("%s: frames %d-%d dropped", self._name, last + 1, item.frame_number - 1)
         if self._last_rx is not None:
             self._max_gap_s = max(self._max_gap_s, item.received_monotonic - self._last_rx)
         self._last_rx = item.received_monotonic
@@ -402,6 +522,12 @@ class RealSenseCamera:
             self._latest = item
         self._newest = item
         self._newest_seq += 1
+        self._wake()
+
+    def _on_ended(self, _: None) -> None:
+        if not self._ended:
+            logger.warning("%s: the recording %s ended", self._name, self.config.playback)
+        self._ended = True
         self._wake()
 
     def _on_lost(self, fault: CameraFault) -> None:
@@ -447,6 +573,7 @@ class RealSenseCamera:
             self._post(loop, lambda _: self._reader_done.set(), None)
 
     def _read_loop(self, loop: asyncio.AbstractEventLoop, stream: _Stream) -> None:
+        ended = False
         while not self._stop.is_set():
             ok, frame = stream.queue.try_wait_for_frame(_POLL_MS)
             if not ok:
@@ -455,6 +582,11 @@ class RealSenseCamera:
                         loop, self._on_lost, CameraTransportLost(self._name, "device is gone")
                     )
                     return
+                # a played file at its end stays connected and streaming, and is
+                # "stopped": the queue is empty, so every frame was posted before this
+                if not ended and stream.ended():
+                    ended = True
+                    self._post(loop, self._on_ended, None)
                 continue
             item = self._convert(frame, time.monotonic())
             del frame
@@ -471,29 +603,61 @@ class RealSenseCamera:
         return True
 
     def _open_stream(self) -> _Stream:
+        record = self._record_to
+        if record is not None:
+            if record.suffix != RECORD_SUFFIX:
+                raise CameraFault(
+                    self._name, f"cannot record to {record.name!r}: librealsense records .db3"
+                )
+            if record.exists():
+                raise CameraFault(self._name, f"{record} exists; record to a new file")
+            if not record.parent.is_dir():
+                raise CameraFault(self._name, f"no folder {str(record.parent)!r}")
         if self._source is not None:
-            return self._open_source(self._source.device)
+            device = self._source.device
+            if record is not None:
+                # the recorder is a device wrapping the source's: what streams through
+                # its sensors is written (the file is complete once the sensor stops)
+                device = rs.recorder(str(record), device)
+            return self._open_source(device)
         return self._open_pipeline()
 
     def _open_pipeline(self) -> _Stream:
         cfg = self.config
         ctx = rs.context()
-        # rs.pipeline waits up to 15 s for an absent device; ask the context first
-        serials = [_info(d, rs.camera_info.serial_number) for d in ctx.query_devices()]
-        if not serials:
-            raise CameraTransportLost(self._name, "no RealSense device connected")
-        if cfg.serial and cfg.serial not in serials:
-            raise CameraTransportLost(
-                self._name, f"no RealSense with serial {cfg.serial!r} (found {serials})"
-            )
-        pipe = rs.pipeline(ctx)
         rcfg = rs.config()
-        rcfg.enable_device(cfg.serial or serials[0])
+        if cfg.playback:
+            path = str(Path(cfg.playback).expanduser())
+            if self._record_to is not None:
+                raise CameraFault(self._name, "cannot record while playing a recording")
+            # the file's own device, to name its streams before the pipeline refuses them
+            # (held while its profiles are read: they read 0x0 once it is freed)
+            played = ctx.load_device(path)
+            self._pick_profile(_depth_profiles(_depth_sensor(played)))
+            del played
+            ctx.unload_device(path)
+            rcfg.enable_device_from_file(path, cfg.playback_loop)
+        else:
+            # rs.pipeline waits up to 15 s for an absent device; ask the context first
+            devices = {_info(d, rs.camera_info.serial_number): d for d in ctx.query_devices()}
+            if not devices:
+                raise CameraTransportLost(self._name, "no RealSense device connected")
+            if cfg.serial and cfg.serial not in devices:
+                raise CameraTransportLost(
+                    self._name, f"no RealSense with serial {cfg.serial!r} (found {list(devices)})"
+                )
+            serial = cfg.serial or next(iter(devices))
+            self._pick_profile(_depth_profiles(_depth_sensor(devices[serial])))
+            rcfg.enable_device(serial)
+            if self._record_to is not None:
+                rcfg.enable_record_to_file(str(self._record_to))
         rcfg.enable_stream(rs.stream.depth, cfg.width, cfg.height, rs.format.z16, cfg.fps)
+        pipe = rs.pipeline(ctx)
         queue = rs.frame_queue(cfg.queue_size)
         profile = pipe.start(rcfg, queue)
         try:
-            return _Stream(queue, profile.get_device(), pipe.stop)
+            ends = bool(cfg.playback) and not cfg.playback_loop
+            return _Stream(queue, profile.get_device(), pipe.stop, ends=ends)
         except RuntimeError:
             pipe.stop()
             raise
@@ -503,8 +667,8 @@ class RealSenseCamera:
         serial = _info(device, rs.camera_info.serial_number)
         if cfg.serial and serial != cfg.serial:
             raise CameraTransportLost(self._name, f"no device with serial {cfg.serial!r}")
-        sensor = device.first_depth_sensor()
-        profile = self._pick_profile(sensor.get_stream_profiles())
+        sensor = _depth_sensor(device)
+        profile = self._pick_profile(_depth_profiles(sensor))
         queue = rs.frame_queue(cfg.queue_size)
         sensor.open(profile)
         try:
@@ -521,33 +685,20 @@ class RealSenseCamera:
 
         return _Stream(queue, device, stop)
 
-    def _pick_profile(self, profiles: list[Any]) -> Any:
+    def _pick_profile(self, depth: list[Any]) -> Any:
+        """The z16 depth profile of the configured size and rate, else
+        :class:`CameraStreamMismatch` naming what the device offers."""
         cfg = self.config
-        depth = [
-            p
-            for p in profiles
-            if p.stream_type() == rs.stream.depth
-            and p.format() == rs.format.z16
-            and p.is_video_stream_profile()
-        ]
-        if not depth:
-            raise CameraFault(self._name, "the device offers no z16 depth stream")
         for p in depth:
             vp = p.as_video_stream_profile()
             if (vp.width(), vp.height(), p.fps()) == (cfg.width, cfg.height, cfg.fps):
                 return p
-        vp = depth[0].as_video_stream_profile()
-        logger.warning(
-            "%s: no depth stream %dx%d@%d; opening %dx%d@%d",
+        raise CameraStreamMismatch(
             self._name,
-            cfg.width,
-            cfg.height,
-            cfg.fps,
-            vp.width(),
-            vp.height(),
-            depth[0].fps(),
+            f"no depth stream {cfg.width}x{cfg.height}@{cfg.fps} z16: the "
+            f"{'recording' if cfg.playback else 'device'} offers {_describe(depth)} "
+            "(set camera.width, height and fps to one of these)",
         )
-        return depth[0]
 
     def _convert(self, frame: Any, received: float) -> DepthFrame | _BadFrame:
         """Copy one library frame out; every check after arrival lives here, for both sources."""

@@ -21,6 +21,7 @@ Faults, injectable at run time from any thread:
   i.e. a frame with no valid depth anywhere: all 0xFFFF (65.5 m at 1 mm units), or,
   when the depth unit is too fine for 0xFFFF to exceed 10 m, all 1 count (below the
   minimum range);
+- :meth:`drop_frames`: the next frames are numbered but never sent (lost on the cable);
 - :meth:`unplug`: the depth sensor stops and closes, as when the cable is pulled.
 """
 
@@ -73,6 +74,7 @@ class RealSenseTwin:
         self._unplugged = False
         self._zero = False
         self._invalid = False
+        self._drop = 0
         self._frame_number = 0
         self._t0 = time.monotonic()
         # the library may read a frame's pixels until it releases the frame
@@ -164,6 +166,11 @@ class RealSenseTwin:
         with self._lock:
             self._invalid = on
 
+    def drop_frames(self, n: int) -> None:
+        """The next ``n`` frames are rendered and numbered but not sent."""
+        with self._lock:
+            self._drop += n
+
     def unplug(self) -> None:
         """The depth sensor stops and closes; no more frames until a new twin."""
         with self._lock:
@@ -234,6 +241,9 @@ class RealSenseTwin:
             return
         with self._lock:
             if self._paused or self._unplugged:
+                return
+            if self._drop > 0:
+                self._drop -= 1
                 return
             frame = rs.software_video_frame()
             frame.pixels = depth

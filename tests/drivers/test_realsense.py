@@ -16,13 +16,22 @@ import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pyrealsense2 as rs
 import pytest
 
-from drivers.faults import CameraBadFrame, CameraSilent, CameraTransportLost, DeviceFault
+from drivers.faults import (
+    CameraBadFrame,
+    CameraFault,
+    CameraPlaybackEnded,
+    CameraSilent,
+    CameraStreamMismatch,
+    CameraTransportLost,
+    DeviceFault,
+)
 from drivers.realsense import CameraConfig, DepthFrame, RealSenseCamera
 from drivers.sim.realsense_twin import RealSenseTwin
 from drivers.sim.world import DepthCameraModel, FlatWorld
@@ -348,14 +357,25 @@ async def test_invalid_frames_are_bad(twin: RealSenseTwin) -> None:
         assert cam.stats.bad_frames >= 1
 
 
-async def test_frames_of_another_size_are_bad() -> None:
+async def test_stream_of_another_size_is_refused_at_open() -> None:
+    # the twin streams 320x240, the config asks for 640x480: refused at open, naming both
     small = DepthCameraModel(width=320, height=240, ppx=160.0, ppy=120.0)
     with RealSenseTwin(camera=small) as twin:
-        async with sim_camera(twin) as cam:
-            with pytest.raises(CameraBadFrame, match="320x240"):
-                await cam.next_frame()
-            assert cam.latest() is None
-            assert cam.stats.bad_frames >= 1
+        with pytest.raises(CameraStreamMismatch, match=r"640x480@15.*320x240@15"):
+            async with sim_camera(twin):
+                pass
+        async with sim_camera(twin, width=320, height=240) as cam:
+            f = await cam.next_frame()
+    assert f.depth.shape == (240, 320)
+
+
+async def test_stream_of_another_rate_is_refused_at_open() -> None:
+    with (
+        RealSenseTwin(fps=30) as twin,
+        pytest.raises(CameraStreamMismatch, match=r"640x480@15.*640x480@30"),
+    ):
+        async with sim_camera(twin):
+            pass
 
 
 async def test_unplug_is_transport_lost_and_latched(twin: RealSenseTwin) -> None:
@@ -396,6 +416,120 @@ async def test_twin_closed_under_the_driver_is_transport_lost() -> None:
         twin.close()
 
 
+# --- frame-number gaps -------------------------------------------------------------------
+
+
+async def test_frames_the_camera_dropped_are_counted(twin: RealSenseTwin) -> None:
+    async with sim_camera(twin) as cam:
+        first = await cam.next_frame()
+        twin.drop_frames(3)
+        got = await frames(cam, 6)
+        stats = cam.stats
+    # numbers were skipped: the driver saw the gap, though no frame told it so
+    assert any(b.frame_number - a.frame_number > 3 for a, b in itertools.pairwise([first, *got]))
+    assert stats.dropped_frames >= 3
+    assert stats.frame_gaps >= 1
+    assert stats.frames_received >= 7
+
+
+async def test_no_gap_counted_in_an_unbroken_stream() -> None:
+    cam = RealSenseCamera(CameraConfig())
+    cam._opened_at = time.monotonic()
+    for number in (5, 6, 7, 10, 11, 2, 3):  # 8 and 9 missing; 2 after 11: a loop restarted
+        cam._on_item(_bad(number))
+    assert (cam.stats.dropped_frames, cam.stats.frame_gaps) == (2, 1)
+
+
+def _bad(number: int) -> Any:
+    from drivers.realsense import _BadFrame
+
+    return _BadFrame("test", number, time.monotonic())
+
+
+# --- recordings: rs.recorder on the twin, played back through rs.pipeline ------------------
+
+
+def record_twin(path: Path, seconds: float, world: FlatWorld | None = None) -> int:
+    """``seconds`` of the twin recorded by the driver; returns the frames it received."""
+
+    async def run() -> int:
+        with RealSenseTwin(world) as twin:
+            async with RealSenseCamera(CameraConfig(), source=twin, record_to=path) as cam:
+                deadline = time.monotonic() + seconds
+                while time.monotonic() < deadline:
+                    await cam.next_frame()
+                return cam.stats.frames_received
+
+    return asyncio.run(run())
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("rec") / "flat.db3"
+    assert record_twin(path, 1.5, FlatWorld(distance_mm=600.0)) >= 10
+    return path
+
+
+def playback(path: Path, **overrides: Any) -> RealSenseCamera:
+    cfg = replace(CameraConfig(playback=str(path), frame_timeout_s=2.0), **overrides)
+    return RealSenseCamera(cfg)
+
+
+async def test_recording_of_the_twin_plays_back_its_frames(recording: Path) -> None:
+    world = FlatWorld(distance_mm=600.0)
+    async with playback(recording) as cam:
+        got = await frames(cam, 5)
+    assert cam.serial == "SIM-D435"
+    assert cam.depth_scale_m == pytest.approx(0.001)
+    for f in got:
+        assert np.array_equal(f.depth, world.render_depth())
+        assert (f.intrinsics.fx, f.intrinsics.ppx) == (world.camera.fx, world.camera.ppx)
+    assert all(b.frame_number > a.frame_number for a, b in itertools.pairwise(got))
+
+
+async def test_end_of_a_recording_is_reported_once_not_as_silence(recording: Path) -> None:
+    async with playback(recording) as cam:
+        n = 0
+        with pytest.raises(CameraPlaybackEnded, match="recording ended"):
+            while True:
+                await cam.next_frame()
+                n += 1
+        assert n >= 5
+        assert cam.playback_ended
+        assert cam.fault is None  # an event, not a latched fault
+        # after the end: the same event at once, not a CameraSilent every timeout
+        t0 = time.monotonic()
+        for _ in range(3):
+            with pytest.raises(CameraPlaybackEnded):
+                await cam.next_frame()
+        assert time.monotonic() - t0 < cam.config.frame_timeout_s
+
+
+async def test_looped_recording_goes_on_past_its_end(recording: Path) -> None:
+    async with playback(recording, playback_loop=True) as cam:
+        got = await frames(cam, 40)  # 15 fps: 1.5 s recorded, 2.7 s played
+        stats = cam.stats
+    numbers = [f.frame_number for f in got]
+    assert any(b < a for a, b in itertools.pairwise(numbers)), numbers  # it started over
+    assert not cam.playback_ended
+    assert stats.dropped_frames < 10  # the restart is no gap
+
+
+async def test_recording_of_another_size_is_refused_at_open(recording: Path) -> None:
+    # the pipeline path: the same error as the source path's
+    with pytest.raises(CameraStreamMismatch, match=r"320x240@15.*640x480@15"):
+        async with playback(recording, width=320, height=240):
+            pass
+
+
+async def test_recording_must_be_db3(twin: RealSenseTwin, tmp_path: Path) -> None:
+    # librealsense 2.59's recorder writes rosbag2 (.db3) only
+    with pytest.raises(CameraFault, match=r"\.db3"):
+        async with RealSenseCamera(source=twin, record_to=tmp_path / "x.bag"):
+            pass
+    assert not (tmp_path / "x.bag").exists()
+
+
 # --- config -----------------------------------------------------------------------------
 
 
@@ -410,6 +544,8 @@ async def test_twin_closed_under_the_driver_is_transport_lost() -> None:
         ("queue_size", 0),
         ("min_depth_m", 0.0),
         ("max_depth_m", 0.05),
+        ("playback", "/no/such/recording.db3"),
+        ("playback", __file__),
     ],
 )
 def test_config_rejects_out_of_range(field: str, value: object) -> None:
@@ -421,3 +557,12 @@ def test_config_defaults_match_the_d435_stream() -> None:
     cfg = CameraConfig()
     assert (cfg.width, cfg.height, cfg.fps, cfg.frame_timeout_s) == (640, 480, 15, 2.0)
     assert cfg.serial == "" and cfg.device == "camera"
+
+
+def test_config_playback_names_an_existing_recording(tmp_path: Path) -> None:
+    for suffix in (".bag", ".db3"):
+        path = tmp_path / f"rec{suffix}"
+        path.write_bytes(b"")
+        assert CameraConfig(playback=str(path), playback_loop=True).playback == str(path)
+    with pytest.raises(ValueError, match=r"playback.*\.bag or \.db3"):
+        CameraConfig(playback=str(tmp_path / "rec.mp4"))
