@@ -83,3 +83,20 @@ def test_gantry_frame_and_board_keys_round_trip() -> None:
     default = parse_settings({}).sim.grbl_build()
     assert not default.homing_force_set_origin and default.reset_on_open
     assert default.baudrate == 115200
+
+
+def test_camera_playback_is_an_existing_recording(tmp_path: Path) -> None:
+    rec = tmp_path / "slope.db3"
+    rec.write_bytes(b"")
+    s = parse_settings({"camera": {"playback": str(rec), "playback_loop": True}})
+    assert (s.camera.playback, s.camera.playback_loop) == (str(rec), True)
+    assert load_settings().camera.playback == ""  # the live camera by default
+    for camera, says in [
+        ({"playback": str(tmp_path / "absent.db3")}, "camera: playback: no such recording"),
+        ({"playback": str(tmp_path / "slope.mp4")}, "camera: playback must be a .bag or .db3 recording"),
+        ({"playback": str(rec), "playback_looop": True}, "camera.playback_looop: unknown key"),
+        ({"playback": str(rec), "playback_loop": "often"}, "camera.playback_loop"),
+    ]:
+        with pytest.raises(ConfigError) as err:
+            parse_settings({"camera": camera}, "rig.toml")
+        assert says in str(err.value)
