@@ -111,6 +111,11 @@ class LegRejected(LegFault, CommandRejected):
     """A leg command was refused before sending."""
 
 
+class LegMisconfigured(LegFault):
+    """The board is not set up as the driver needs (firmware version, watchdog, ramp);
+    the message names the board setting and how to set it (docs/HARDWARE.md)."""
+
+
 # --- camera (RealSense) -----------------------------------------------------------
 
 

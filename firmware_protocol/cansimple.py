@@ -11,7 +11,8 @@ Firmware 0.6 keeps the identifier scheme and the motion commands (0x07, 0x09,
 0x0B-0x0F, 0x11-0x14, 0x17, 0x1A, 0x1B) but reassigns 0x00, 0x03-0x06, 0x15,
 0x19, 0x1C and 0x1D, drops 0x0A and 0x10, adds 0x1F, gives Reboot and
 Clear_Errors a payload byte and changes heartbeat bytes 5-7; :class:`CmdId` and
-the message classes say where. This module speaks 0.5.6 only.
+the message classes say where. This module speaks 0.5.6 only, but for the one
+frame that tells a 0.6 board apart (:func:`version_request`, :func:`decode_version`).
 
 :func:`encode` turns a message into a :class:`CanFrame`, :func:`decode` turns a
 frame back into ``(node_id, message)``; :func:`request` builds the RTR frame
@@ -903,6 +904,97 @@ REQUESTABLE: frozenset[CmdId] = frozenset(
 )
 
 
+# --- telling 0.6 from 0.5.6 -----------------------------------------------------------
+# 0.6 answers an RTR on command 0x00 with Get_Version; 0.5.6 reserves 0x00 (CANopen NMT)
+# and ignores it (the frame still feeds the node's watchdog). These stay outside the
+# 0.5.6 tables above: nothing else of 0.6 is spoken here.
+
+GET_VERSION_06 = 0x00
+
+
+class OdriveError06(IntFlag):
+    """``ODriveError`` of firmware 0.6 (its heartbeat's error word), the bits that
+    collide with 0.5.6's :class:`AxisError` or that an operator will see first."""
+
+    NONE = 0
+    INITIALIZING = 0x1
+    SYSTEM_LEVEL = 0x2
+    TIMING_ERROR = 0x4
+    MISSING_ESTIMATE = 0x8
+    BAD_CONFIG = 0x10
+    DRV_FAULT = 0x20
+    MISSING_INPUT = 0x40
+    DC_BUS_OVER_VOLTAGE = 0x100
+    DC_BUS_UNDER_VOLTAGE = 0x200
+    DC_BUS_OVER_CURRENT = 0x400
+    DC_BUS_OVER_REGEN_CURRENT = 0x800  # 0.5.6: WATCHDOG_TIMER_EXPIRED
+    CURRENT_LIMIT_VIOLATION = 0x1000
+    MOTOR_OVER_TEMP = 0x2000
+    INVERTER_OVER_TEMP = 0x4000  # 0.5.6: ESTOP_REQUESTED
+    VELOCITY_LIMIT_VIOLATION = 0x8000
+    POSITION_LIMIT_VIOLATION = 0x10000
+    WATCHDOG_TIMER_EXPIRED = 0x1000000
+    ESTOP_REQUESTED = 0x2000000
+    SPINOUT_DETECTED = 0x4000000
+    BRAKE_RESISTOR_DISARMED = 0x8000000
+    THERMISTOR_DISCONNECTED = 0x10000000
+    CALIBRATION_ERROR = 0x40000000
+
+
+@dataclass(frozen=True)
+class Version06:
+    """0.6's Get_Version reply (8 bytes, one u8 each)."""
+
+    protocol_version: int
+    hw_major: int
+    hw_minor: int
+    hw_variant: int
+    fw_major: int
+    fw_minor: int
+    fw_revision: int
+    fw_unreleased: int
+
+    LENGTH: ClassVar[int] = 8
+
+    @property
+    def firmware(self) -> str:
+        dev = "-dev" if self.fw_unreleased else ""
+        return f"{self.fw_major}.{self.fw_minor}.{self.fw_revision}{dev}"
+
+    @property
+    def hardware(self) -> str:
+        return f"{self.hw_major}.{self.hw_minor}-{self.hw_variant}"
+
+    def pack(self) -> bytes:
+        return bytes(
+            (
+                self.protocol_version,
+                self.hw_major,
+                self.hw_minor,
+                self.hw_variant,
+                self.fw_major,
+                self.fw_minor,
+                self.fw_revision,
+                self.fw_unreleased,
+            )
+        )
+
+
+def version_request(node_id: int) -> CanFrame:
+    """The RTR frame on command 0x00 that a 0.6 board answers with :class:`Version06`."""
+    return CanFrame(arbitration_id(node_id, GET_VERSION_06), b"", is_remote=True)
+
+
+def decode_version(frame: CanFrame) -> Version06 | None:
+    """The 0.6 Get_Version reply ``frame`` carries, or None when it is not one (an RTR,
+    another command, another length)."""
+    if not isinstance(frame, CanFrame) or frame.is_remote or frame.cmd_id != GET_VERSION_06:
+        return None
+    if len(frame.data) != Version06.LENGTH:
+        return None
+    return Version06(*frame.data)
+
+
 @dataclass(frozen=True)
 class Decoded:
     node_id: int
@@ -960,6 +1052,7 @@ def decode(frame: CanFrame) -> Decoded:
 __all__ = [
     "CMD_ID_BITS",
     "ENCODER_CPR",
+    "GET_VERSION_06",
     "MAX_NODE_ID",
     "MESSAGE_TYPES",
     "NODE_ID_BITS",
@@ -990,6 +1083,7 @@ __all__ = [
     "InputMode",
     "Message",
     "MotorError",
+    "OdriveError06",
     "Reboot",
     "Request",
     "SensorlessError",
@@ -1007,9 +1101,12 @@ __all__ = [
     "SetTrajVelLimit",
     "SetVelGains",
     "StartAnticogging",
+    "Version06",
     "arbitration_id",
     "decode",
+    "decode_version",
     "encode",
     "request",
     "split_id",
+    "version_request",
 ]

@@ -495,3 +495,21 @@ def test_enums_match_dbc_value_tables(dbc: Any, signal: str, enum: Any) -> None:
     assert {int(v): str(n) for v, n in choices.items()} == {
         int(m): m.name for m in enum.__members__.values()
     }
+
+
+def test_the_0_6_version_probe_and_its_reply() -> None:
+    probe = cs.version_request(3)
+    assert probe.arbitration_id == (3 << 5) | 0x00
+    assert probe.is_remote and probe.dlc == 8
+    reply = cs.CanFrame((3 << 5) | 0x00, bytes([2, 3, 6, 56, 0, 6, 8, 0]))
+    version = cs.decode_version(reply)
+    assert version is not None
+    assert version.firmware == "0.6.8"
+    assert version.hardware == "3.6-56"
+    assert version.pack() == reply.data
+    assert cs.decode_version(probe) is None  # the request itself
+    assert cs.decode_version(cs.CanFrame((3 << 5) | 0x00, b"\x01")) is None
+    assert cs.decode_version(cs.encode(3, cs.Estop())) is None
+    # the bits 0.6 reuses: 0x800 is a bus fault there, not the watchdog
+    assert cs.OdriveError06(0x800).name == "DC_BUS_OVER_REGEN_CURRENT"
+    assert cs.OdriveError06.ESTOP_REQUESTED == 0x2000000
