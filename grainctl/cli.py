@@ -15,7 +15,13 @@ from grainctl.errors import GrainctlError
 BENCHES = ("devices", "sim", "perception", "model", "api", "trial", "heldout", "soak")
 # Modules that add their own subcommands with ``register(subparsers)``; each imports
 # its heavy dependencies (torch, the rig) only inside its handlers.
-PLUGINS = ("grainctl.model.cli", "grainctl.collect", "grainctl.client", "grainctl.trials.cli")
+PLUGINS = (
+    "grainctl.model.cli",
+    "grainctl.collect",
+    "grainctl.client",
+    "grainctl.trials.cli",
+    "grainctl.record",
+)
 
 
 def _add_config(p: argparse.ArgumentParser) -> None:
