@@ -52,7 +52,7 @@ import numpy as np
 
 # Everything a request or a trial may need is imported here, at start: an import on the
 # event loop (compiling a module, say) could hold it past the legs' watchdog.
-from drivers.faults import DeviceFault
+from drivers.faults import CameraPlaybackEnded, DeviceFault
 from drivers.sim.obstacles import KINDS, shape_of
 from grainctl.collect import (
     CollectError,
@@ -845,9 +845,15 @@ class Daemon:
                     }
             if rig.camera is not None:
                 cam = rig.camera
+                stats = cam.stats
+                ended = getattr(cam, "playback_ended", False)
                 devices[rig.settings.camera.device] = {
-                    "state": "fault" if cam.fault else "streaming",
-                    "frames": cam.stats.frames_received,
+                    "state": "fault" if cam.fault else ("ended" if ended else "streaming"),
+                    "frames": stats.frames_received,
+                    # frame numbers skipped between frames received, and how often
+                    "dropped_frames": stats.dropped_frames,
+                    "frame_gaps": stats.frame_gaps,
+                    "playback": rig.settings.camera.playback or None,
                     "fault": str(cam.fault) if cam.fault else None,
                 }
         return {
@@ -1133,6 +1139,10 @@ class Daemon:
             fault = _device_fault(err)
             if isinstance(err, _TrialFault):
                 self._latch_trial_fault(live, str(err))
+            elif isinstance(fault, CameraPlaybackEnded):  # an event: nothing latches
+                logger.warning("trial %s: %s", live.id, fault)
+                if self.rig is not None:
+                    await self.rig.stop()
             elif fault is not None:
                 self._latch_fault(fault)
                 if self.rig is not None:
@@ -1169,6 +1179,8 @@ class Daemon:
                 return
             if live.override is not None:
                 status, reason = live.override
+            elif isinstance(_device_fault(live.error), CameraPlaybackEnded):
+                status, reason = "aborted", f"{type(live.error).__name__}: {live.error}"
             elif live.error is not None and (
                 _device_fault(live.error) is not None or isinstance(live.error, StoreError)
             ):

@@ -2,7 +2,9 @@
 stopped together, and closed by one shutdown path.
 
 On the simulated backend the :class:`drivers.sim.rig.SimRig` is started first and the
-same drivers are pointed at its emulators.
+same drivers are pointed at its emulators. With ``camera.playback`` the camera plays a
+recording instead: the scene is the recorded one, so the rig is seen as a real one
+(``sim`` is None; the gantry's and legs' emulators still run, in ``emulators``).
 """
 
 from __future__ import annotations
@@ -71,6 +73,7 @@ class Rig:
         self._world = world
         self._on_fault = on_fault
         self.sim: SimRig | None = None
+        self.emulators: SimRig | None = None  # the simulated rig's devices, even in playback
         self.gantry: GrblGantry | None = None
         self.legs: OdriveBus | None = None
         self.camera: RealSenseCamera | None = None
@@ -109,13 +112,15 @@ class Rig:
         try:
             if s.rig.backend == "sim":
                 world = self._world if self._world is not None else build_world(s, streamed=True)
-                self.sim = SimRig(
+                self.emulators = SimRig(
                     s.sim, gantry=gantry_cfg, legs=legs_cfg, camera=s.camera, world=world
                 )
-                await asyncio.to_thread(self.sim.start)
-                gantry_cfg = self.sim.gantry_config
-                legs_cfg = self.sim.legs_config
-                source = self.sim.camera_source
+                await asyncio.to_thread(self.emulators.start)
+                gantry_cfg = self.emulators.gantry_config
+                legs_cfg = self.emulators.legs_config
+                if not s.camera.playback:
+                    self.sim = self.emulators
+                    source = self.emulators.camera_source
             self.camera = RealSenseCamera(s.camera, source=source)
             await self.camera.open()
             self.legs = OdriveBus(legs_cfg, on_fault=self._on_fault)
@@ -177,9 +182,10 @@ class Rig:
                         await device.close()
                     except Exception:
                         logger.exception("closing %s failed", type(device).__name__)
-            if self.sim is not None:
+            sim = self.emulators if self.emulators is not None else self.sim
+            if sim is not None:
                 with contextlib.suppress(Exception):
-                    await asyncio.to_thread(self.sim.close)
+                    await asyncio.to_thread(sim.close)
 
 
 # On a direct rig the waits of trials and collection (settling, pacing), in the rig's

@@ -28,8 +28,9 @@
    pursues ``q`` from then on. The last frame is recorded as a step without action and
    the trial completes, ``success`` when every obstacle ends within ``success_cm`` of its
    last target (having reached the earlier ones). A device fault e-stops everything
-   and ends the trial ``fault`` (the outcome says so; nothing is raised); a
-   cancellation stops the rig, ends it ``aborted`` and propagates.
+   and ends the trial ``fault`` (the outcome says so; nothing is raised); the end of a
+   recording played (``camera.playback``) stops the rig and ends it ``aborted`` with
+   that reason; a cancellation stops the rig, ends it ``aborted`` and propagates.
 
 Positions are perceived ones throughout (as on hardware); the simulator's truth is
 recorded beside them. ``mae_pred_cm`` compares the prediction for the chosen action
@@ -53,7 +54,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from drivers.faults import DeviceFault
+from drivers.faults import CameraPlaybackEnded, DeviceFault
 from grainctl.errors import GrainctlError
 from grainctl.policy.base import (
     Candidate,
@@ -486,6 +487,12 @@ class TrialRunner:
                 reason=run.stop,
             )
             return self._outcome(run, str(TrialStatus.COMPLETED), success, run.stop)
+        except CameraPlaybackEnded as err:
+            # the recording played is over: no fault, the rig just stops
+            await self.rig.stop()
+            reason = f"{type(err).__name__}: {err}"
+            await self._end(trial.id, TrialStatus.ABORTED, reason)
+            return self._outcome(run, str(TrialStatus.ABORTED), None, reason)
         except DeviceFault as err:
             await self.rig.emergency_stop()
             fault = self.faults.cause(err)
