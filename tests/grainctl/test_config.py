@@ -93,7 +93,7 @@ def test_camera_playback_is_an_existing_recording(tmp_path: Path) -> None:
     assert load_settings().camera.playback == ""  # the live camera by default
     for camera, says in [
         ({"playback": str(tmp_path / "absent.db3")}, "camera: playback: no such recording"),
-        ({"playback": str(tmp_path / "slope.mp4")}, "camera: playback must be a .bag or .db3 recording"),
+        ({"playback": str(tmp_path / "slope.mp4")}, "camera: playback must be a .bag or .db3"),
         ({"playback": str(rec), "playback_looop": True}, "camera.playback_looop: unknown key"),
         ({"playback": str(rec), "playback_loop": "often"}, "camera.playback_loop"),
     ]:
