@@ -273,7 +273,10 @@ def test_corrupt_checkpoint_refuses_the_trial_and_nothing_moves(tmp_path: Path) 
         rig.daemon.checkpoint = bad
         lines = len(rig.grbl.received_lines())
         at = rig.grbl.position_mm
-        r = rig.post("/api/trials", {"kind": "manipulate", "task": "single", "method": "grain", "max_steps": 2})
+        r = rig.post(
+            "/api/trials",
+            {"kind": "manipulate", "task": "single", "method": "grain", "max_steps": 2},
+        )
         assert r.status_code in (409, 422), (r.status_code, r.text)
         assert "checkpoint" in r.json()["detail"] and str(bad) in r.json()["detail"]
         motion = ("G0", "G1", "$H", "$J")
