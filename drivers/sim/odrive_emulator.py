@@ -13,9 +13,24 @@ pauses the boards rather than jumping them ahead: see ``_max_step_s``):
   limited by ``vel_limit`` (integrated exactly, so any speed-up is stable); as in
   0.5.x, switching into position control copies the position into ``input_pos``;
 - torque and voltage control leave the leg still (it is buried in grain);
-- the watchdog (wall clock): any frame to the node feeds it; outside IDLE an
-  expiry sets ``WATCHDOG_TIMER_EXPIRED`` and drops to IDLE;
-- any axis error disarms (IDLE); CLOSED_LOOP is refused while an error is set.
+- the watchdog (wall clock): any frame to the node feeds it; an expiry sets
+  ``WATCHDOG_TIMER_EXPIRED``, outside IDLE it also drops to IDLE (a trip), and in IDLE
+  too unless ``watchdog_in_idle`` is off (0.5.6 checks it in every state: an idle
+  board shows 0x800 a timeout after the host's last frame);
+- any axis error disarms (IDLE); CLOSED_LOOP is refused while an error is set;
+- ``boards`` groups nodes that are the two axes of one board: Clear_Errors to either
+  clears both (0.5.6's ``clear_errors`` is the board's), but feeds only the node it
+  was sent to, so an expired sibling shows 0x800 again at once;
+- the encoder estimates (broadcast and RTR) read 0.0 until the axis's first closed loop
+  after power-up, then where the leg really stands (``power_up_pos_rev`` at power-up);
+- CLOSED_LOOP requested again while in closed loop re-arms: the setpoints are seeded
+  again (velocity ramp from 0, ``input_pos`` at the estimate), counted in ``rearms``;
+- ``firmware="0.6"`` answers an RTR on 0x00 (Get_Version) and reports 0.6's error bits
+  for an e-stop and a watchdog expiry (0x2000000, 0x1000000); 0.5.6 ignores 0x00.
+
+The defaults are a board set up by ``deploy/odrive_setup.py`` (watchdog 0.2 s,
+``vel_ramp_rate`` 10 rev/s^2); :meth:`OdriveEmulator.factory` is one as shipped
+(watchdog off, ramp 1.0 rev/s^2).
 
 Rotation is reported to ``world.turn_leg(node_id, delta_rev)``. Every received
 frame is logged with its ``time.monotonic()`` arrival time. Fault injection:
@@ -78,13 +93,15 @@ class AxisSnapshot:
     input_pos_rev: float
     input_vel_rev_s: float
     pos_gain: float
-    watchdog_trips: int
+    watchdog_trips: int  # expiries out of a state other than IDLE
+    rearms: int  # CLOSED_LOOP requests received while in closed loop
+    estimates_valid: bool  # False until the first closed loop after power-up
     heartbeats_on: bool
     estimates_on: bool
 
 
 class _Axis:
-    def __init__(self, node_id: int, now: float) -> None:
+    def __init__(self, node_id: int, now: float, pos_rev: float = 0.0) -> None:
         self.node_id = node_id
         self.state = cs.AxisState.IDLE
         self.axis_error = cs.AxisError.NONE
@@ -95,7 +112,8 @@ class _Axis:
         # Factory defaults of 0.5.6.
         self.control_mode = cs.ControlMode.POSITION_CONTROL
         self.input_mode = cs.InputMode.PASSTHROUGH
-        self.pos = 0.0  # rev
+        self.pos = pos_rev  # rev, where the leg really stands
+        self.estimates_valid = False  # 0.0 is reported until the first closed loop
         self.vel = 0.0  # rev/s
         self.vel_setpoint = 0.0  # rev/s
         self.input_pos = 0.0  # rev
@@ -112,11 +130,16 @@ class _Axis:
         self.traj_inertia = 0.0
         self.last_feed = now
         self.watchdog_trips = 0
+        self.rearms = 0
         self.heartbeats_on = True
         self.estimates_on = True
         # injected causes: raised again by every Clear_Errors / by a closed-loop request
         self.error_after_clear = cs.AxisError.NONE
         self.error_on_closed_loop = cs.AxisError.NONE
+
+    def estimates(self) -> tuple[float, float]:
+        """(pos rev, vel rev/s) as the board reports them."""
+        return (self.pos, self.vel) if self.estimates_valid else (0.0, 0.0)
 
     def disarm(self) -> None:
         self.state = cs.AxisState.IDLE
@@ -136,6 +159,8 @@ class _Axis:
             input_vel_rev_s=self.input_vel,
             pos_gain=self.pos_gain,
             watchdog_trips=self.watchdog_trips,
+            rearms=self.rearms,
+            estimates_valid=self.estimates_valid,
             heartbeats_on=self.heartbeats_on,
             estimates_on=self.estimates_on,
         )
@@ -156,6 +181,10 @@ class OdriveEmulator:
         heartbeat_period_s: float = 0.1,
         encoder_period_s: float = 0.01,
         bus_voltage_v: float = 24.0,
+        boards: tuple[tuple[int, ...], ...] = (),
+        watchdog_in_idle: bool = True,
+        power_up_pos_rev: float = 0.0,
+        firmware: str = "0.5.6",
     ) -> None:
         if not node_ids or len(set(node_ids)) != len(node_ids):
             raise ValueError("node_ids must be distinct and non-empty")
@@ -170,6 +199,21 @@ class OdriveEmulator:
             raise ValueError("vel_ramp_rev_s2 must be > 0")
         if heartbeat_period_s <= 0 or encoder_period_s <= 0:
             raise ValueError("heartbeat_period_s and encoder_period_s must be > 0")
+        if firmware not in ("0.5.6", "0.6"):
+            raise ValueError("firmware must be '0.5.6' or '0.6'")
+        if not math.isfinite(power_up_pos_rev):
+            raise ValueError("power_up_pos_rev must be finite")
+        self._board_of: dict[int, tuple[int, ...]] = {n: (n,) for n in node_ids}
+        for board in boards:
+            if not (1 <= len(board) <= 2) or len(set(board)) != len(board):
+                raise ValueError(f"boards: {board!r} is not one or two distinct nodes")
+            for n in board:
+                if n not in node_ids or self._board_of[n] != (n,):
+                    raise ValueError(f"boards: node {n} is not an emulated node or twice")
+            for n in board:
+                self._board_of[n] = tuple(board)
+        self.watchdog_in_idle = watchdog_in_idle
+        self.firmware = firmware
         self.channel = channel
         self.interface = interface
         self.world: World = world if world is not None else FlatWorld()
@@ -188,7 +232,7 @@ class OdriveEmulator:
         self._max_step_s = max(1.5, 2.0 * encoder_period_s * self.speedup)
         self.bus_voltage_v = bus_voltage_v
         now = time.monotonic()
-        self._axes = {n: _Axis(n, now) for n in node_ids}
+        self._axes = {n: _Axis(n, now, power_up_pos_rev) for n in node_ids}
         self._lock = threading.Lock()
         self._log: collections.deque[ReceivedFrame] = collections.deque(maxlen=_LOG_LENGTH)
         self._stop = threading.Event()
@@ -196,6 +240,15 @@ class OdriveEmulator:
         self._bus: can.BusABC | None = None
         self._last_t = now
         self.bad_frames = 0
+
+    @classmethod
+    def factory(cls, **kwargs: object) -> OdriveEmulator:
+        """Boards as shipped: ``enable_watchdog`` off (``watchdog_timeout`` 0) and
+        ``controller.config.vel_ramp_rate`` 1.0 rev/s^2; other arguments as the
+        constructor's."""
+        kwargs.setdefault("watchdog_timeout_s", 0.0)
+        kwargs.setdefault("vel_ramp_rev_s2", 1.0)
+        return cls(**kwargs)  # type: ignore[arg-type]
 
     # --- lifecycle ----------------------------------------------------------------------
 
@@ -311,7 +364,7 @@ class OdriveEmulator:
                 continue
             now = time.monotonic()
             wall_minus_mono = time.time() - now
-            out: list[tuple[int, cs.Message]] = []
+            out: list[tuple[int, cs.Message | cs.Version06]] = []
             with self._lock:
                 # Each frame takes effect when it reached the bus, as on the board (its CAN
                 # interrupt), even if this thread got to it late: a watchdog feed that
@@ -323,7 +376,7 @@ class OdriveEmulator:
                 self._advance(now)
                 if now >= next_enc:
                     out.extend(
-                        (a.node_id, cs.GetEncoderEstimates(a.pos, a.vel))
+                        (a.node_id, cs.GetEncoderEstimates(*a.estimates()))
                         for a in self._axes.values()
                         if a.estimates_on
                     )
@@ -337,7 +390,12 @@ class OdriveEmulator:
                     next_hb = _next_tick(next_hb, self.heartbeat_period_s, now)
             for node_id, message in out:
                 try:
-                    frame = cs.encode(node_id, message)
+                    if isinstance(message, cs.Version06):
+                        frame = cs.CanFrame(
+                            cs.arbitration_id(node_id, cs.GET_VERSION_06), message.pack()
+                        )
+                    else:
+                        frame = cs.encode(node_id, message)
                     bus.send(
                         can.Message(
                             arbitration_id=frame.arbitration_id,
@@ -349,6 +407,12 @@ class OdriveEmulator:
                     if self._stop.is_set():
                         break
                     log.warning("odrive emulator: send failed: %s", exc)
+
+    @property
+    def _watchdog_bit(self) -> cs.AxisError:
+        if self.firmware == "0.6":
+            return cs.AxisError(cs.OdriveError06.WATCHDOG_TIMER_EXPIRED)
+        return cs.AxisError.WATCHDOG_TIMER_EXPIRED
 
     def _heartbeat(self, a: _Axis) -> cs.Heartbeat:
         return cs.Heartbeat(
@@ -367,17 +431,22 @@ class OdriveEmulator:
         self._last_t = now
         dt = min(dt_wall * self.speedup, self._max_step_s)
         for a in self._axes.values():
+            idle = a.state is cs.AxisState.IDLE
             if (
                 self.watchdog_timeout_s > 0
-                and a.state is not cs.AxisState.IDLE
+                and (not idle or self.watchdog_in_idle)
                 and now - a.last_feed > self.watchdog_timeout_s
+                and not a.axis_error & self._watchdog_bit
             ):
-                a.axis_error |= cs.AxisError.WATCHDOG_TIMER_EXPIRED
-                a.watchdog_trips += 1
-                a.disarm()
-                log.info(
-                    "odrive emulator: node %d watchdog expired (no frame for %.0f ms)",
+                a.axis_error |= self._watchdog_bit
+                if not idle:
+                    a.watchdog_trips += 1
+                    a.disarm()
+                log.log(
+                    logging.DEBUG if idle else logging.INFO,
+                    "odrive emulator: node %d watchdog expired%s (no frame for %.0f ms)",
                     a.node_id,
+                    " in IDLE" if idle else "",
                     (now - a.last_feed) * 1000.0,
                 )
             if a.state is not cs.AxisState.CLOSED_LOOP_CONTROL:
@@ -432,7 +501,9 @@ class OdriveEmulator:
         else:
             a.vel = 0.0
 
-    def _receive(self, msg: can.Message, now: float, out: list[tuple[int, cs.Message]]) -> None:
+    def _receive(
+        self, msg: can.Message, now: float, out: list[tuple[int, cs.Message | cs.Version06]]
+    ) -> None:
         self._log.append(
             ReceivedFrame(now, msg.arbitration_id, bytes(msg.data), bool(msg.is_remote_frame))
         )
@@ -442,6 +513,13 @@ class OdriveEmulator:
         if a is None:
             return
         a.last_feed = now  # 0.5.6 feeds the watchdog on every frame to the node
+        if (
+            msg.is_remote_frame
+            and msg.arbitration_id & 0x1F == cs.GET_VERSION_06
+            and self.firmware == "0.6"
+        ):
+            out.append((a.node_id, cs.Version06(2, 3, 6, 56, 0, 6, 8, 0)))
+            return
         try:
             m = cs.decode(
                 cs.CanFrame(msg.arbitration_id, bytes(msg.data), bool(msg.is_remote_frame))
@@ -465,7 +543,11 @@ class OdriveEmulator:
             case cs.GetAdcVoltageRequest():
                 return cs.GetAdcVoltage(1.65)
             case cs.Estop():
-                a.axis_error |= cs.AxisError.ESTOP_REQUESTED
+                a.axis_error |= (
+                    cs.AxisError(cs.OdriveError06.ESTOP_REQUESTED)
+                    if self.firmware == "0.6"
+                    else cs.AxisError.ESTOP_REQUESTED
+                )
                 a.disarm()
             case cs.SetAxisState(requested_state=state):
                 self._request_state(a, state)
@@ -502,19 +584,30 @@ class OdriveEmulator:
                 a.pos = count / cs.ENCODER_CPR
                 a.input_pos = a.pos
             case cs.ClearErrors():
-                a.axis_error = a.error_after_clear
-                a.motor_error = cs.MotorError.NONE
-                a.encoder_error = cs.EncoderError.NONE
-                a.sensorless_error = cs.SensorlessError.NONE
-                a.controller_error = cs.ControllerError.NONE
+                # 0.5.6: odrv.clear_errors(), every axis of the board
+                for n in self._board_of.get(a.node_id, (a.node_id,)):
+                    b = self._axes.get(n)
+                    if b is None:
+                        continue
+                    b.axis_error = b.error_after_clear
+                    b.motor_error = cs.MotorError.NONE
+                    b.encoder_error = cs.EncoderError.NONE
+                    b.sensorless_error = cs.SensorlessError.NONE
+                    b.controller_error = cs.ControllerError.NONE
             case cs.Reboot():
-                fresh = _Axis(a.node_id, time.monotonic())
+                fresh = _Axis(a.node_id, time.monotonic(), a.pos)  # the shaft stays put
                 fresh.error_after_clear = a.error_after_clear  # a reboot mends no hardware
                 fresh.error_on_closed_loop = a.error_on_closed_loop
                 a.__dict__.update(fresh.__dict__)
             case cs.SetAxisNodeId(node_id=new_id):
                 if new_id != a.node_id and new_id not in self._axes:
                     del self._axes[a.node_id]
+                    board = tuple(
+                        new_id if n == a.node_id else n for n in self._board_of[a.node_id]
+                    )
+                    del self._board_of[a.node_id]
+                    for n in board:
+                        self._board_of[n] = board
                     a.node_id = new_id
                     self._axes[new_id] = a
             case _:
@@ -525,12 +618,20 @@ class OdriveEmulator:
         if state is cs.AxisState.IDLE:
             a.disarm()
         elif state is cs.AxisState.CLOSED_LOOP_CONTROL:
-            if a.axis_error or a.state is cs.AxisState.CLOSED_LOOP_CONTROL:
+            if a.axis_error:
                 return
             if a.error_on_closed_loop:
                 a.axis_error = a.error_on_closed_loop
+                a.disarm()
                 return
+            if a.state is cs.AxisState.CLOSED_LOOP_CONTROL:
+                # 0.5.6 leaves closed loop and enters it again: setpoints seeded anew
+                a.rearms += 1
+                log.info(
+                    "odrive emulator: node %d re-armed (closed loop requested again)", a.node_id
+                )
             a.state = cs.AxisState.CLOSED_LOOP_CONTROL
+            a.estimates_valid = True
             a.vel = 0.0
             a.vel_setpoint = 0.0
             if a.control_mode >= cs.ControlMode.POSITION_CONTROL:
@@ -548,9 +649,10 @@ class OdriveEmulator:
             case cs.CmdId.GET_SENSORLESS_ERROR:
                 return cs.GetSensorlessError(a.sensorless_error)
             case cs.CmdId.GET_ENCODER_ESTIMATES:
-                return cs.GetEncoderEstimates(a.pos, a.vel)
+                return cs.GetEncoderEstimates(*a.estimates())
             case cs.CmdId.GET_ENCODER_COUNT:
-                shadow = max(-_INT32_MAX - 1, min(_INT32_MAX, round(a.pos * cs.ENCODER_CPR)))
+                pos = a.estimates()[0]
+                shadow = max(-_INT32_MAX - 1, min(_INT32_MAX, round(pos * cs.ENCODER_CPR)))
                 return cs.GetEncoderCount(shadow, shadow % cs.ENCODER_CPR)
             case cs.CmdId.GET_IQ:
                 return cs.GetIq(iq, iq)

@@ -328,3 +328,136 @@ def test_faulty_bus_fails_sends_like_a_dead_interface(channel: str) -> None:
         bus.send(can.Message(arbitration_id=0x001, data=b"", is_extended_id=False))
     finally:
         bus.shutdown()
+
+
+# --- what real 0.5.6 boards do (issue 21: A2-A7) ------------------------------------------
+
+WATCHDOG = cs.AxisError.WATCHDOG_TIMER_EXPIRED
+
+
+def test_the_watchdog_also_expires_in_idle(channel: str, host: can.BusABC) -> None:
+    # A2: an idle axis shows 0x800 about a watchdog timeout after the host's last frame,
+    # and stays IDLE (nothing to disarm; not counted as a trip out of closed loop)
+    with OdriveEmulator(channel=channel, watchdog_timeout_s=0.2) as emu:
+        t_fed = time.monotonic()
+        send(host, 0, cs.ClearErrors())  # feeds it, and clears an expiry from before
+        t_last = time.monotonic()
+        t_seen, _, hb = recv_until(host, heartbeat_of(0, lambda hb: bool(hb.axis_error & WATCHDOG)))
+        assert isinstance(hb, cs.Heartbeat)
+        assert hb.axis_state is cs.AxisState.IDLE
+        assert t_seen - t_fed >= 0.2
+        assert t_seen - t_last <= 0.2 + 0.1 + 0.15  # next heartbeat; two threads, 2 cores
+        assert emu.axis(0).watchdog_trips == 0
+
+
+def test_a_factory_board_has_no_watchdog_and_a_slow_ramp(channel: str, host: can.BusABC) -> None:
+    # A1/A5: enable_watchdog off, watchdog_timeout 0, vel_ramp_rate 1.0 rev/s^2
+    emu = OdriveEmulator.factory(channel=channel, speedup=1.0)
+    assert emu.watchdog_timeout_s == 0.0
+    assert emu.vel_ramp_rev_s2 == pytest.approx(1.0)
+    with emu:
+        send(host, 0, cs.ClearErrors())
+        time.sleep(0.35)
+        _, _, hb = recv_until(host, heartbeat_of(0))
+        assert isinstance(hb, cs.Heartbeat)
+        assert hb.axis_error == cs.AxisError.NONE  # silence, and no expiry
+
+
+def test_clear_errors_clears_every_axis_of_the_board(channel: str, host: can.BusABC) -> None:
+    # A3: nodes 0 and 1 are the two axes of one board, node 2 has a board of its own
+    motor_failed = cs.AxisError.MOTOR_FAILED
+    with OdriveEmulator(
+        channel=channel, node_ids=(0, 1, 2), boards=((0, 1),), watchdog_timeout_s=0.0
+    ) as emu:
+        emu.set_axis_error(1, motor_failed)
+        emu.set_axis_error(2, motor_failed)
+        send(host, 0, cs.ClearErrors())
+        recv_until(host, heartbeat_of(1, lambda hb: hb.axis_error == cs.AxisError.NONE))
+        assert emu.axis(2).axis_error == motor_failed  # another board
+    with pytest.raises(ValueError, match="boards"):
+        OdriveEmulator(channel=channel, node_ids=(0, 1), boards=((0, 3),))
+
+
+def test_a_sibling_watchdog_that_expired_is_set_again_at_once(
+    channel: str, host: can.BusABC
+) -> None:
+    # the clear sent to node 0 feeds node 0 only: node 1's expired watchdog sets 0x800 again
+    with OdriveEmulator(channel=channel, node_ids=(0, 1), boards=((0, 1),)) as emu:
+        recv_until(host, heartbeat_of(1, lambda hb: bool(hb.axis_error & WATCHDOG)))
+        send(host, 0, cs.ClearErrors())
+        time.sleep(0.05)
+        assert emu.axis(1).axis_error & WATCHDOG
+        assert not emu.axis(0).axis_error & WATCHDOG
+
+
+def test_estimates_read_zero_until_the_first_closed_loop(channel: str, host: can.BusABC) -> None:
+    # A4: the leg stands at 0.3 rev at power-up; the estimates say 0.0 until closed loop
+    with OdriveEmulator(channel=channel, power_up_pos_rev=0.3, watchdog_timeout_s=0.0) as emu:
+        _, _, est = recv_until(host, lambda n, m: isinstance(m, cs.GetEncoderEstimates))
+        assert isinstance(est, cs.GetEncoderEstimates)
+        assert est.pos_rev == 0.0
+        assert emu.axis(0).pos_rev == pytest.approx(0.3)
+        arm(host)
+        _, _, est = recv_until(
+            host, lambda n, m: isinstance(m, cs.GetEncoderEstimates) and m.pos_rev != 0.0
+        )
+        assert isinstance(est, cs.GetEncoderEstimates)
+        assert est.pos_rev == pytest.approx(0.3, abs=1e-6)
+        send(host, 0, cs.SetAxisState(cs.AxisState.IDLE))
+        time.sleep(0.05)
+        _, _, est = recv_until(host, lambda n, m: isinstance(m, cs.GetEncoderEstimates))
+        assert isinstance(est, cs.GetEncoderEstimates)
+        assert est.pos_rev == pytest.approx(0.3, abs=1e-6)  # valid from then on
+
+
+def test_closed_loop_requested_again_re_arms(channel: str, host: can.BusABC) -> None:
+    # A6: the setpoints are seeded again (the ramp starts from 0 again), counted
+    with OdriveEmulator(channel=channel, speedup=1.0, watchdog_timeout_s=0.0) as emu:
+        arm(host)
+        send(host, 0, cs.SetInputVel(1.0))
+        recv_until(host, lambda n, m: isinstance(m, cs.GetEncoderEstimates) and m.vel_rev_s >= 1.0)
+        assert emu.axis(0).rearms == 0
+        send(host, 0, cs.SetAxisState(cs.AxisState.CLOSED_LOOP_CONTROL))
+        _, _, est = recv_until(host, lambda n, m: isinstance(m, cs.GetEncoderEstimates))
+        deadline = time.monotonic() + 1.0
+        while emu.axis(0).rearms == 0 and time.monotonic() < deadline:
+            time.sleep(0.005)
+        assert emu.axis(0).rearms == 1
+        _, _, est = recv_until(host, lambda n, m: isinstance(m, cs.GetEncoderEstimates))
+        assert isinstance(est, cs.GetEncoderEstimates)
+        assert est.vel_rev_s < 1.0  # ramping up again
+
+
+def test_firmware_0_6_answers_get_version_and_0_5_6_does_not(
+    channel: str, host: can.BusABC
+) -> None:
+    def probe() -> cs.Version06 | None:
+        frame = cs.version_request(0)
+        host.send(
+            can.Message(
+                arbitration_id=frame.arbitration_id,
+                is_extended_id=False,
+                is_remote_frame=True,
+                dlc=frame.dlc,
+            )
+        )
+        deadline = time.monotonic() + 0.3
+        while (left := deadline - time.monotonic()) > 0:
+            msg = host.recv(left)
+            if msg is None:
+                break
+            v = cs.decode_version(cs.CanFrame(msg.arbitration_id, bytes(msg.data), False))
+            if v is not None:
+                return v
+        return None
+
+    with OdriveEmulator(channel=channel):
+        assert probe() is None
+    with OdriveEmulator(channel=channel, firmware="0.6") as emu:
+        version = probe()
+        assert version is not None and version.fw_minor == 6
+        send(host, 0, cs.Estop())
+        _, _, hb = recv_until(host, heartbeat_of(0, lambda hb: bool(hb.axis_error)))
+        assert isinstance(hb, cs.Heartbeat)
+        assert int(hb.axis_error) == cs.OdriveError06.ESTOP_REQUESTED
+        assert emu.axis(0).state is cs.AxisState.IDLE
