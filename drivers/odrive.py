@@ -1,11 +1,33 @@
 """ODrive legs over CANSimple (firmware 0.5.6) on any python-can interface.
 
 :class:`OdriveBus` owns one ``can.Bus`` and one ``can.Notifier`` (frames go to the
-asyncio loop) for every leg on that bus, e.g. a quadruped's two front legs. It
-arms each leg on open (clear errors, heartbeats seen, velocity control with the
-velocity ramp, closed loop) and hands out :class:`OdriveLeg` handles. While a leg
-arms, an error is judged by the first heartbeat that must show it (one sent a heartbeat
-period after Clear_Errors, by the frame's bus time stamp), not by the arm timeout.
+asyncio loop) for every leg on that bus, e.g. a quadruped's two front legs. On open
+it checks every board once, then arms each leg, and hands out :class:`OdriveLeg`
+handles:
+
+1. heartbeats and encoder estimates seen; a leg found outside IDLE is idled;
+2. firmware: an RTR on 0x00 (Get_Version) is answered by 0.6 and ignored by 0.5.6;
+   0.6 is refused (:class:`LegMisconfigured`): it reads the heartbeat's error word
+   differently (0x800 is DC_BUS_OVER_REGEN_CURRENT there, its e-stop is 0x2000000);
+3. watchdog: 0.5.6 can neither set nor read it over CAN, and a factory board has it
+   off. The host falls silent toward every node for longer than the configured
+   timeout; the next idle heartbeat must show WATCHDOG_TIMER_EXPIRED (0.5.6 checks it
+   in IDLE too), else the leg is refused naming the settings (``deploy/odrive_setup.py``
+   sets them). This is the only silence, once per open: never on the control path;
+4. arm (clear errors, velocity control with the velocity ramp, closed loop). While a
+   leg arms, an error is judged by the first heartbeat that must show it (one sent a
+   heartbeat period after Clear_Errors, by the frame's bus time stamp), not by the arm
+   timeout.
+
+Quirks of the firmware the driver keeps to: Clear_Errors clears every axis of a board,
+so before arming a leg whose board's other axis (``OdriveConfig.boards``) is idle or
+released, a fresh heartbeat of that axis is read and an error on it stops the arming
+instead of being erased. The estimates read 0.0 until the first closed loop after
+power-up: a position is known only from an estimate after a heartbeat in closed loop.
+Requesting closed loop while in it re-arms the axis (setpoints seeded again): it is
+requested only from another state. ``controller.config.vel_ramp_rate`` (1.0 rev/s^2
+on a factory board) is measured at each excavation's start and a ramp slower than
+``vel_ramp_rev_s2`` is logged with the setting to change.
 
 The legs form one error group: the first fault on any node (stale heartbeat, an
 axis error, a drop out of closed loop, a failed send) is latched on the bus,
@@ -37,6 +59,7 @@ import can
 from drivers.faults import (
     LegAxisError,
     LegFault,
+    LegMisconfigured,
     LegRejected,
     LegSilent,
     LegStateLost,
@@ -72,6 +95,13 @@ class OdriveConfig:
     request_timeout_s: float = 0.1
     send_timeout_s: float = 0.01
     device_prefix: str = "leg"
+    # Legs that are the two axes of one board (0.5.6's Clear_Errors clears both), one
+    # tuple of node ids per board; a node not listed has a board of its own.
+    boards: tuple[tuple[int, ...], ...] = ()
+    # Host silence toward each node at open before its idle heartbeat must show the
+    # watchdog's 0x800, s; 0: watchdog_timeout_s + 20 ms (the bus and the board's clock).
+    # Longer only where the board's timeout is (the simulated rig stretches it).
+    watchdog_check_s: float = 0.0
 
     def __post_init__(self) -> None:
         if not self.interface:
@@ -118,6 +148,21 @@ class OdriveConfig:
             raise ValueError("settle_tolerance_deg must be <= end_tolerance_deg")
         if not self.device_prefix:
             raise ValueError("device_prefix must not be empty")
+        seen: set[int] = set()
+        for board in self.boards:
+            if not (1 <= len(board) <= 2):
+                raise ValueError(f"boards: {list(board)} is not one or two nodes (a board)")
+            for n in board:
+                if n not in self.node_ids:
+                    raise ValueError(f"boards: node {n!r} is not in node_ids")
+                if n in seen:
+                    raise ValueError(f"boards: node {n} is on two boards")
+                seen.add(n)
+        if self.watchdog_check_s and not (
+            math.isfinite(self.watchdog_check_s)
+            and self.watchdog_timeout_s <= self.watchdog_check_s <= 2.0
+        ):
+            raise ValueError("watchdog_check_s must be 0 or in [watchdog_timeout_s, 2]")
 
     @property
     def stale_after_s(self) -> float:
@@ -128,6 +173,18 @@ class OdriveConfig:
     def feed_period_s(self) -> float:
         """An armed leg gets a frame at least this often (4 per watchdog timeout)."""
         return self.watchdog_timeout_s / 4.0
+
+    @property
+    def check_silence_s(self) -> float:
+        """The host's silence toward a node in the watchdog check at open."""
+        return self.watchdog_check_s or self.watchdog_timeout_s + 0.02
+
+    def board_of(self, node_id: int) -> tuple[int, ...]:
+        """The nodes on ``node_id``'s board, itself included."""
+        for board in self.boards:
+            if node_id in board:
+                return tuple(board)
+        return (node_id,)
 
     @property
     def excavation_timeout_s(self) -> float:
@@ -174,6 +231,7 @@ class _Motion:
         self.phase = _Phase.RUN
         self.prev_pos = start
         self.t_reached: float | None = None
+        self.ramp_measured = False
 
 
 def _describe(error: cs.AxisError) -> str:
@@ -187,6 +245,7 @@ def _describe(error: cs.AxisError) -> str:
 # While disarmed these are expected: the watchdog may expire in IDLE, and an e-stop
 # leaves ESTOP_REQUESTED until errors are cleared.
 _TOLERATED_DISARMED = cs.AxisError.WATCHDOG_TIMER_EXPIRED | cs.AxisError.ESTOP_REQUESTED
+_WATCHDOG = cs.AxisError.WATCHDOG_TIMER_EXPIRED
 
 _HeartbeatWatcher = tuple[
     Callable[[cs.Heartbeat], bool], Callable[[cs.Heartbeat], bool] | None, asyncio.Future[bool]
@@ -213,9 +272,15 @@ class OdriveLeg:
         self._heartbeat: cs.Heartbeat | None = None
         self._last_heartbeat: float | None = None
         self._heartbeat_sent = 0.0  # when the last heartbeat was on the wire (monotonic)
-        self._pos: float | None = None
+        self._pos: float | None = None  # None until an estimate after closed loop (A4)
+        self._pos_valid = False  # a heartbeat in closed loop was seen
         self._vel = 0.0
         self._last_estimate: float | None = None
+        self._version: cs.Version06 | None = None  # a 0.6 board answered Get_Version
+        self._state_cmd: cs.AxisState | None = None  # the last state requested ...
+        self._state_cmd_sent = 0.0  # ... and when (monotonic); an e-stop counts as IDLE
+        self._vel_ramp: float | None = None  # measured at an excavation's start, rev/s^2
+        self._ramp_warned = False
         # host stall time (s) since the last heartbeat / estimate: see OdriveBus._tick_loop
         self._hb_stall_s = 0.0
         self._est_stall_s = 0.0
@@ -248,8 +313,15 @@ class OdriveLeg:
 
     @property
     def position_rev(self) -> float | None:
-        """The last encoder position estimate (rev)."""
+        """The last encoder position estimate (rev); None until the leg has been in closed
+        loop (before the first closed loop after power-up the board reports 0.0)."""
         return self._pos
+
+    @property
+    def vel_ramp_rev_s2(self) -> float | None:
+        """The velocity ramp the last excavation started with, rev/s^2 of wall time
+        (None before one); compare with ``OdriveConfig.vel_ramp_rev_s2``."""
+        return self._vel_ramp
 
     @property
     def velocity_rev_s(self) -> float:
@@ -340,7 +412,7 @@ class OdriveLeg:
 
     # --- private hooks ----------------------------------------------------------------
 
-    async def _open(self) -> None:
+    async def _wait_alive(self) -> None:
         cfg = self._cfg
         first_wait = cfg.stale_after_s + cfg.heartbeat_period_s
         if self._last_heartbeat is None:
@@ -349,7 +421,7 @@ class OdriveLeg:
                 first_wait,
                 lambda: LegSilent(self.name, f"no heartbeat within {first_wait:.2f} s"),
             )
-        if self._pos is None:
+        if self._last_estimate is None:
             fut = asyncio.get_running_loop().create_future()
             self._est_watchers.append(fut)
             try:
@@ -362,14 +434,85 @@ class OdriveLeg:
             finally:
                 with contextlib.suppress(ValueError):
                     self._est_watchers.remove(fut)
-        await self._arm()
+
+    async def _verify(self) -> None:
+        """Once at open, every leg at once: the firmware is 0.5.6 and the watchdog is armed
+        (see the module's docstring). Nothing is sent to the node during the silence."""
+        cfg = self._cfg
+        node = self.node_id
+        hb = self._heartbeat
+        assert hb is not None
+        if hb.axis_state is not cs.AxisState.IDLE:
+            log.warning("%s found in %s at open: idled", self.name, hb.axis_state.name)
+            self._owner._send(self, cs.encode(node, cs.SetAxisState(cs.AxisState.IDLE)))
+        if hb.axis_error:
+            # left from before this session (the board's other axis is opened alongside)
+            log.info("%s: %s at open, cleared", self.name, _describe(hb.axis_error))
+            self._owner._send(self, cs.encode(node, cs.ClearErrors()))
+        # the watchdog's timeout runs from this, the last frame to the node until it arms
+        self._owner._send(self, cs.version_request(node))
+        silence = cfg.check_silence_s
+        quiet_from = self._last_sent
+        await self._wait_heartbeat(
+            lambda hb: self._heartbeat_sent >= quiet_from + silence,
+            silence + cfg.stale_after_s,
+            lambda: LegSilent(self.name, "no heartbeat during the watchdog check at open"),
+        )
+        fault: LegFault | None = None
+        if self._version is not None:
+            v = self._version
+            fault = LegMisconfigured(
+                self.name,
+                f"firmware {v.firmware} (hardware {v.hardware}) answered Get_Version: this "
+                "driver speaks CANSimple 0.5.6 only, and 0.6 reads the heartbeat's error "
+                "word differently (0x800 is DC_BUS_OVER_REGEN_CURRENT there, not the "
+                "watchdog; its e-stop is 0x2000000). Flash 0.5.6 (docs/HARDWARE.md)",
+            )
+        elif not self.axis_error & _WATCHDOG:
+            fault = LegMisconfigured(
+                self.name,
+                f"watchdog not armed: the idle heartbeat {silence * 1000:.0f} ms after the "
+                "host's last frame shows no WATCHDOG_TIMER_EXPIRED (0x800). Set "
+                f"axis.config.enable_watchdog = True and axis.config.watchdog_timeout = "
+                f"{cfg.watchdog_timeout_s:g} (s, legs.watchdog_timeout_s), then "
+                "save_configuration(): deploy/odrive_setup.py does it (docs/HARDWARE.md)",
+            )
+        if fault is not None:
+            self._owner._latch(fault)
+            raise fault
+        log.info("%s: 0.5.6, watchdog armed (expired within %.0f ms)", self.name, silence * 1e3)
+
+    def _in_closed_loop(self) -> bool:
+        """The board is in closed loop because the driver asked, with nothing asked since."""
+        hb = self._heartbeat
+        return (
+            hb is not None
+            and hb.axis_state is cs.AxisState.CLOSED_LOOP_CONTROL
+            and not hb.axis_error
+            and self._state_cmd is cs.AxisState.CLOSED_LOOP_CONTROL
+            and self._heartbeat_sent > self._state_cmd_sent
+        )
+
+    async def _fresh_heartbeat(self) -> None:
+        """Wait for a heartbeat put on the bus after now."""
+        after = time.monotonic()
+        within = self._cfg.stale_after_s + self._cfg.heartbeat_period_s
+        await self._wait_heartbeat(
+            lambda hb: self._heartbeat_sent >= after,
+            within,
+            lambda: LegSilent(self.name, f"no heartbeat within {within:.2f} s"),
+        )
 
     async def _arm(self) -> None:
         cfg = self._cfg
         node = self.node_id
+        await self._owner._read_siblings(self, ())  # before the clear that erases theirs
         self._mode = _Mode.ARMING
-        self._setpoint = None
         self._hold_target = None
+        zero = cs.encode(node, cs.SetInputVel(0.0, 0.0))
+        # Fed from the clear on: 0.5.6's watchdog expires in IDLE too, and an expiry
+        # between the clear and the closed-loop request would refuse the request.
+        self._setpoint = zero
         self._owner._send(self, cs.encode(node, cs.ClearErrors()))
         await self._wait_cleared(cfg.arm_timeout_s)
         self._owner._send(self, cs.encode(node, cs.SetPosGain(cfg.pos_gain)))
@@ -379,10 +522,14 @@ class OdriveLeg:
                 node, cs.SetControllerMode(cs.ControlMode.VELOCITY_CONTROL, cs.InputMode.VEL_RAMP)
             ),
         )
-        zero = cs.encode(node, cs.SetInputVel(0.0, 0.0))
         self._owner._send(self, zero)
-        self._setpoint = zero
-        self._owner._send(self, cs.encode(node, cs.SetAxisState(cs.AxisState.CLOSED_LOOP_CONTROL)))
+        if self._in_closed_loop():
+            # requested again it would re-arm: the setpoints would be seeded anew
+            log.debug("%s already in closed loop", self.name)
+        else:
+            self._owner._send(
+                self, cs.encode(node, cs.SetAxisState(cs.AxisState.CLOSED_LOOP_CONTROL))
+            )
 
         def refused() -> LegFault:
             if self.axis_error:
@@ -404,16 +551,32 @@ class OdriveLeg:
             # after a heartbeat without errors, any error is a new one
             refused_by=lambda hb: bool(hb.axis_error),
         )
+        if self._pos is None:  # the first estimate after closed loop is the first position
+            fut = asyncio.get_running_loop().create_future()
+            self._est_watchers.append(fut)
+            try:
+                async with asyncio.timeout(cfg.arm_timeout_s):
+                    await fut
+            except TimeoutError:
+                fault = LegSilent(self.name, "no encoder estimate after entering closed loop")
+                self._owner._latch(fault)
+                raise fault from None
+            finally:
+                with contextlib.suppress(ValueError):
+                    self._est_watchers.remove(fut)
         self._mode = _Mode.ARMED
-        log.info("%s armed at %.4f rev", self.name, self._pos or 0.0)
+        log.info("%s armed at %.4f rev", self.name, self._pos)
 
-    async def _wait_cleared(self, within_s: float) -> None:
-        """Wait for a heartbeat without errors after Clear_Errors was just sent."""
+    async def _wait_cleared(
+        self, within_s: float, tolerated: cs.AxisError = cs.AxisError.NONE
+    ) -> None:
+        """Wait for a heartbeat without errors (but ``tolerated``) after Clear_Errors was
+        just sent."""
         # A heartbeat put on the wire before the board read the clear may still show the
         # old error; one sent a heartbeat period after it shows an error that did not clear.
         cleared_by = time.monotonic() + self._cfg.heartbeat_period_s
         await self._wait_heartbeat(
-            lambda hb: hb.axis_error == cs.AxisError.NONE,
+            lambda hb: not hb.axis_error & ~tolerated,
             within_s,
             lambda: LegAxisError(
                 self.name, int(self.axis_error), f"{_describe(self.axis_error)} did not clear"
@@ -533,7 +696,30 @@ class OdriveLeg:
         self._owner._send(self, hold)
         self._setpoint = hold
 
-    def _step_motion(self, now: float) -> None:
+    def _measure_ramp(self, m: _Motion, sent: float) -> None:
+        """From the first estimate at half the cruise speed (``sent``: its bus time)."""
+        cfg = self._cfg
+        if m.ramp_measured or self._vel * m.direction < 0.5 * cfg.rev_per_s:
+            return
+        m.ramp_measured = True
+        half = 0.5 * cfg.rev_per_s
+        # less one estimate period: the estimate may come that much after the speed did
+        took = sent - m.t0
+        self._vel_ramp = half / max(took - cfg.encoder_period_s, cfg.encoder_period_s)
+        expected = half / cfg.vel_ramp_rev_s2
+        if took > expected + 2.0 * cfg.encoder_period_s + 0.05 and not self._ramp_warned:
+            self._ramp_warned = True
+            log.warning(
+                "%s: half the excavation speed after %.0f ms (about %.2g rev/s^2): the "
+                "board's axis.controller.config.vel_ramp_rate is not legs.vel_ramp_rev_s2 "
+                "= %g (a factory board has 1.0); set it with deploy/odrive_setup.py",
+                self.name,
+                took * 1000.0,
+                self._vel_ramp,
+                cfg.vel_ramp_rev_s2,
+            )
+
+    def _step_motion(self, now: float, sent: float) -> None:
         m = self._motion
         if m is None or m.done.done() or self._pos is None:
             return
@@ -541,6 +727,7 @@ class OdriveLeg:
         pos = self._pos
         err = pos - m.target
         if m.phase is _Phase.RUN:
+            self._measure_ramp(m, sent)
             remaining = -err * m.direction
             step = abs(pos - m.prev_pos)
             # Hand over where the position loop asks for about the cruise speed,
@@ -575,14 +762,15 @@ class OdriveLeg:
             self._on_heartbeat(message, now, sent)
             return
         if isinstance(message, cs.GetEncoderEstimates):
-            self._pos = message.pos_rev
-            self._vel = message.vel_rev_s
             self._last_estimate = now
             self._est_stall_s = 0.0
+            if self._pos_valid:  # 0.0 until the first closed loop after power-up
+                self._pos = message.pos_rev
+                self._vel = message.vel_rev_s
             for watcher in self._est_watchers:
                 if not watcher.done():
                     watcher.set_result(None)
-            self._step_motion(now)
+            self._step_motion(now, sent)
         if isinstance(message, cs.Request):
             return
         cmd = type(message).CMD
@@ -591,6 +779,8 @@ class OdriveLeg:
                 fut.set_result(message)
 
     def _on_heartbeat(self, hb: cs.Heartbeat, now: float, sent: float) -> None:
+        if hb.axis_state is cs.AxisState.CLOSED_LOOP_CONTROL:
+            self._pos_valid = True  # estimates after this heartbeat were sent in closed loop
         self._heartbeat = hb
         self._last_heartbeat = now
         self._heartbeat_sent = sent
@@ -761,12 +951,14 @@ class OdriveBus:
         self._notifier = can.Notifier(self._bus, [_Receiver(self)], timeout=0.02, loop=loop)
         self._tick_task = loop.create_task(self._tick_loop(), name=f"{self.device}-tick")
         try:
-            results = await asyncio.gather(
-                *(leg._open() for leg in self._legs.values()), return_exceptions=True
-            )
-            for r in results:
-                if isinstance(r, BaseException):
-                    raise self._fault or r
+            legs = tuple(self._legs.values())
+            for phase in (OdriveLeg._wait_alive, OdriveLeg._verify, OdriveLeg._arm):
+                results = await asyncio.gather(
+                    *(phase(leg) for leg in legs), return_exceptions=True
+                )
+                for r in results:
+                    if isinstance(r, BaseException):
+                        raise self._fault or r
         except BaseException:
             await self.close()
             raise
@@ -842,18 +1034,58 @@ class OdriveBus:
         """
         if not self._is_open:
             raise LegRejected(self.device, "the bus is not open")
+        clearing = tuple(n for n, leg in self._legs.items() if leg._mode is not _Mode.CLOSED)
+        for n in clearing:
+            await self._read_siblings(self._legs[n], clearing)
         self._fault = None
         self._estopped = False
+        for leg in self._legs.values():
+            if leg._mode in (_Mode.ARMED, _Mode.ARMING):
+                # legs stay IDLE: an armed one is idled, not left unfed in closed loop (and
+                # asked for closed loop again by the next arm: a re-arm)
+                leg._abort(LegFault(leg.name, "reset"), mode=_Mode.DISARMED)
+                self._send(leg, cs.encode(leg.node_id, cs.SetAxisState(cs.AxisState.IDLE)))
         for leg in self._legs.values():
             if leg._mode is not _Mode.CLOSED:
                 leg._mode = _Mode.ARMING  # errors are judged by the waits below
                 self._send(leg, cs.encode(leg.node_id, cs.ClearErrors()))
         for leg in self._legs.values():
             if leg._mode is not _Mode.CLOSED:
-                await leg._wait_cleared(self.config.stale_after_s + self.config.heartbeat_period_s)
+                # an idle leg's watchdog expires again a timeout after the clear (A2)
+                await leg._wait_cleared(
+                    self.config.stale_after_s + self.config.heartbeat_period_s, _WATCHDOG
+                )
                 leg._mode = _Mode.DISARMED
 
     # --- private hooks ----------------------------------------------------------------
+
+    async def _read_siblings(self, leg: OdriveLeg, clearing: tuple[int, ...]) -> None:
+        """Before Clear_Errors to ``leg``: it clears every axis of the board. Each other
+        axis of the board that is idle or released and not in ``clearing`` must show, in
+        a heartbeat sent from now on, no error but the idle watchdog's (which returns at
+        once: that axis is not fed). Raises the fault the heartbeat latched (an idle leg
+        is supervised) or :class:`LegRejected` (a released one); nothing is sent."""
+        siblings = [
+            self._legs[n]
+            for n in self.config.board_of(leg.node_id)
+            if n != leg.node_id
+            and n not in clearing
+            and self._legs[n]._mode in (_Mode.DISARMED, _Mode.CLOSED)
+        ]
+        if not siblings:
+            return
+        await asyncio.gather(*(s._fresh_heartbeat() for s in siblings))
+        if self._fault is not None:  # an idle sibling's error latched on that heartbeat
+            raise self._fault
+        for s in siblings:
+            kept = cs.AxisError(s.axis_error & ~_WATCHDOG)
+            if kept:
+                raise LegRejected(
+                    leg.name,
+                    f"{s.name} on the same board shows {_describe(kept)}: Clear_Errors "
+                    f"clears every axis of a board, so {leg.name} is not armed; "
+                    "reset() clears it on purpose",
+                )
 
     def _check_motion_allowed(self, leg: OdriveLeg) -> None:
         if not self._is_open or leg._mode is _Mode.CLOSED:
@@ -882,6 +1114,11 @@ class OdriveBus:
                 self._latch(fault)
             raise fault from exc
         leg._last_sent = time.monotonic()
+        cmd = frame.cmd_id
+        if cmd == cs.CmdId.SET_AXIS_STATE or cmd == cs.CmdId.ESTOP:
+            requested = int.from_bytes(frame.data[:4], "little") if frame.data else 1
+            leg._state_cmd = cs.AxisState(requested) if cmd == cs.CmdId.SET_AXIS_STATE else None
+            leg._state_cmd_sent = leg._last_sent
 
     def _send_quietly(self, leg: OdriveLeg, frame: cs.CanFrame) -> None:
         try:
@@ -913,12 +1150,15 @@ class OdriveBus:
         if msg.is_error_frame or msg.is_extended_id:
             return
         leg = self._legs.get(msg.arbitration_id >> cs.CMD_ID_BITS)
-        if leg is None or leg._mode is _Mode.CLOSED:
-            return
+        if leg is None:
+            return  # a released leg's heartbeats are still read: see _read_siblings
         try:
-            decoded = cs.decode(
-                cs.CanFrame(msg.arbitration_id, bytes(msg.data), bool(msg.is_remote_frame))
-            )
+            frame = cs.CanFrame(msg.arbitration_id, bytes(msg.data), bool(msg.is_remote_frame))
+            version = cs.decode_version(frame)
+            if version is not None:  # 0.6 answering the probe at open
+                leg._version = version
+                return
+            decoded = cs.decode(frame)
         except cs.CanSimpleError as exc:
             self.bad_frames += 1
             log.warning("%s: dropped malformed frame 0x%03X: %s", leg.name, msg.arbitration_id, exc)

@@ -26,6 +26,7 @@ from drivers.faults import (
     DeviceFault,
     LegAxisError,
     LegFault,
+    LegMisconfigured,
     LegRejected,
     LegSilent,
     LegStateLost,
@@ -58,8 +59,17 @@ class Rig:
 def make_rig(request: pytest.FixtureRequest) -> Iterator[Callable[..., Rig]]:
     emulators: list[OdriveEmulator] = []
 
-    def make(node_ids: tuple[int, ...] = (0,), speedup: float = 10.0, **cfg: Any) -> Rig:
+    def make(
+        node_ids: tuple[int, ...] = (0,),
+        speedup: float = 10.0,
+        emulator_kw: dict[str, Any] | None = None,
+        **cfg: Any,
+    ) -> Rig:
+        """``emulator_kw`` sets up the emulated boards (a test that needs it skips on
+        hardware); ``cfg`` is the driver's config (``boards`` goes to both)."""
         if request.param == "hw":
+            if emulator_kw is not None:
+                pytest.skip("needs the emulator's board setup")
             if ":" not in HW_CAN:
                 pytest.skip("set GRAINCTL_HW_CAN=interface:channel")
             interface, channel = HW_CAN.split(":", 1)
@@ -67,7 +77,11 @@ def make_rig(request: pytest.FixtureRequest) -> Iterator[Callable[..., Rig]]:
             return Rig(config, None, None)
         channel = f"odrive-test-{uuid.uuid4().hex[:8]}"
         world = FlatWorld()
-        emulator = OdriveEmulator(channel=channel, node_ids=node_ids, world=world, speedup=speedup)
+        kw = dict(emulator_kw or {})
+        kw.setdefault("boards", cfg.get("boards", ()))
+        emulator = OdriveEmulator(
+            channel=channel, node_ids=node_ids, world=world, speedup=speedup, **kw
+        )
         emulators.append(emulator.start())
         return Rig(OdriveConfig(channel=channel, node_ids=node_ids, **cfg), emulator, world)
 
@@ -140,6 +154,10 @@ def freeze_event_loop(seconds: float) -> None:
         ({"heartbeat_period_s": -1.0}, "heartbeat_period_s"),
         ({"end_tolerance_deg": 0.5, "settle_tolerance_deg": 1.0}, "settle_tolerance_deg"),
         ({"bitrate": 0}, "bitrate"),
+        ({"node_ids": (0, 1), "boards": ((0, 2),)}, "boards"),
+        ({"node_ids": (0, 1, 2), "boards": ((0, 1), (1, 2))}, "boards"),
+        ({"node_ids": (0, 1, 2), "boards": ((0, 1, 2),)}, "boards"),
+        ({"watchdog_check_s": 0.1}, "watchdog_check_s"),
     ],
 )
 def test_config_rejects_bad_values_naming_the_field(kwargs: dict[str, Any], field: str) -> None:
@@ -573,3 +591,208 @@ async def test_close_twice_idles_the_legs(make_rig: Callable[..., Rig]) -> None:
     if rig.emulator is not None:
         await until(lambda: rig.emu.axis(1).state is IDLE, 0.2, "leg1 idle")
         assert rig.emu.axis(1).watchdog_trips == 0  # idled on purpose, not by the watchdog
+
+
+# --- boards as they really are (issue 21: A1-A7) ------------------------------------------
+
+WATCHDOG = cs.AxisError.WATCHDOG_TIMER_EXPIRED
+
+
+def closed_loop_requests(emu: OdriveEmulator, node: int, since: float) -> int:
+    return sum(
+        1
+        for f in emu.received(since=since)
+        if f.node_id == node
+        and f.cmd_id == cs.CmdId.SET_AXIS_STATE
+        and f.data[:4] == int(CLOSED).to_bytes(4, "little")
+    )
+
+
+@pytest.mark.parametrize(
+    "board",
+    [
+        pytest.param({"watchdog_timeout_s": 0.0}, id="factory: enable_watchdog off"),
+        pytest.param({"watchdog_timeout_s": 1.0}, id="watchdog_timeout 1 s"),
+    ],
+)
+async def test_open_refuses_a_leg_whose_watchdog_is_not_armed(
+    make_rig: Callable[..., Rig], board: dict[str, Any]
+) -> None:
+    # A1: a frozen host would leave the leg turning. The open falls silent toward the
+    # node for longer than the configured timeout and wants 0x800 in the idle heartbeat.
+    rig = make_rig(node_ids=(0, 1), emulator_kw=board)
+    t0 = time.monotonic()
+    with pytest.raises(LegMisconfigured) as info:
+        async with OdriveBus(rig.config):
+            pass
+    message = str(info.value)
+    assert info.value.device == "leg0" or info.value.device == "leg1"
+    for setting in ("axis.config.enable_watchdog", "axis.config.watchdog_timeout", "0.2"):
+        assert setting in message
+    assert "odrive_setup.py" in message
+    for node in (0, 1):
+        assert closed_loop_requests(rig.emu, node, t0) == 0  # nothing was armed
+        assert rig.emu.axis(node).state is IDLE
+
+
+async def test_the_watchdog_is_verified_once_at_open_by_a_silence(
+    make_rig: Callable[..., Rig],
+) -> None:
+    rig = make_rig()
+    t0 = time.monotonic()
+    async with OdriveBus(rig.config) as bus:
+        leg = bus.leg(0)
+        times = [f.t for f in rig.emu.received(since=t0) if f.node_id == 0]
+        gaps = [b - a for a, b in itertools.pairwise(times)]
+        assert max(gaps) > rig.config.watchdog_timeout_s  # the host fell silent toward it
+        assert leg.armed
+        # re-arming later needs no silence: the check is not repeated
+        await leg.stop()
+        t1 = time.monotonic()
+        await leg.excavate()
+        times = [f.t for f in rig.emu.received(since=t1) if f.node_id == 0]
+        gaps = [b - a for a, b in itertools.pairwise(times)]
+        assert max(gaps) < rig.config.watchdog_timeout_s
+        assert rig.emu.axis(0).watchdog_trips == 0
+
+
+async def test_open_refuses_firmware_0_6(make_rig: Callable[..., Rig]) -> None:
+    # A7: 0.6 answers Get_Version (0x00); its 0x800 is DC_BUS_OVER_REGEN_CURRENT and its
+    # e-stop 0x2000000, so 0.5.6's reading of the heartbeat would be wrong
+    rig = make_rig(emulator_kw={"firmware": "0.6"})
+    t0 = time.monotonic()
+    with pytest.raises(LegMisconfigured, match=r"0\.6\.8.*0\.5\.6") as info:
+        async with OdriveBus(rig.config):
+            pass
+    assert "DC_BUS_OVER_REGEN_CURRENT" in str(info.value)
+    assert closed_loop_requests(rig.emu, 0, t0) == 0
+
+
+async def test_two_legs_on_one_board_open_and_excavate(make_rig: Callable[..., Rig]) -> None:
+    rig = make_rig(node_ids=(0, 1), boards=((0, 1),))
+    async with OdriveBus(rig.config) as bus:
+        results = await asyncio.gather(bus.leg(0).excavate(), bus.leg(1).excavate())
+        assert all(abs(r.end_error_deg) <= rig.config.end_tolerance_deg for r in results)
+        if rig.emulator is not None:
+            assert rig.emulator.axis(0).watchdog_trips == rig.emulator.axis(1).watchdog_trips == 0
+
+
+async def test_arming_a_leg_does_not_erase_the_error_of_the_other_axis_of_its_board(
+    make_rig: Callable[..., Rig],
+) -> None:
+    # A3: Clear_Errors clears both axes of the board. A sibling's error that no heartbeat
+    # has shown yet is read before the clear, and stops the arming.
+    rig = make_rig(node_ids=(0, 1), boards=((0, 1),), emulator_kw={})
+    async with OdriveBus(rig.config) as bus:
+        await bus.stop()
+        await asyncio.sleep(0.05)
+        rig.emu.set_axis_error(1, cs.AxisError.ENCODER_FAILED)
+        t0 = time.monotonic()
+        with pytest.raises(LegFault) as info:
+            await bus.leg(0).excavate()
+        assert info.value.device == "leg1"
+        assert "ENCODER_FAILED" in str(info.value)
+        assert rig.emu.axis(1).axis_error & cs.AxisError.ENCODER_FAILED  # still there
+        assert closed_loop_requests(rig.emu, 0, t0) == 0
+
+
+async def test_a_released_sibling_with_an_error_is_not_cleared_by_arming(
+    make_rig: Callable[..., Rig],
+) -> None:
+    rig = make_rig(node_ids=(0, 1), boards=((0, 1),), emulator_kw={})
+    async with OdriveBus(rig.config) as bus:
+        await bus.leg(1).close()  # released: no longer supervised, still on the board
+        await bus.leg(0).stop()
+        rig.emu.set_axis_error(1, cs.AxisError.MOTOR_FAILED)
+        with pytest.raises(LegRejected, match=r"leg1.*MOTOR_FAILED.*Clear_Errors"):
+            await bus.leg(0).excavate()
+        assert rig.emu.axis(1).axis_error & cs.AxisError.MOTOR_FAILED
+        assert bus.fault is None  # refused before anything was sent; leg0 is fine
+        rig.emu.restore()
+
+
+def test_a_position_is_known_only_after_the_first_closed_loop() -> None:
+    # A4: estimates read 0.0 until the first closed loop after power-up
+    leg = OdriveBus(OdriveConfig()).leg(0)
+    now = time.monotonic()
+    leg._on_message(cs.GetEncoderEstimates(0.0, 0.0), now, now)
+    assert leg.position_rev is None
+    idle = cs.Heartbeat(cs.AxisError.NONE, IDLE, False, False, False, True)
+    leg._on_message(idle, now, now)
+    leg._on_message(cs.GetEncoderEstimates(0.0, 0.0), now, now)
+    assert leg.position_rev is None
+    closed = cs.Heartbeat(cs.AxisError.NONE, CLOSED, False, False, False, True)
+    leg._on_message(closed, now, now)
+    assert leg.position_rev is None  # an estimate sent before the heartbeat may be stale
+    leg._on_message(cs.GetEncoderEstimates(0.4, 0.0), now, now)
+    assert leg.position_rev == pytest.approx(0.4)
+
+
+async def test_the_first_excavation_starts_where_the_leg_stands(
+    make_rig: Callable[..., Rig],
+) -> None:
+    rig = make_rig(emulator_kw={"power_up_pos_rev": 0.4})
+    async with OdriveBus(rig.config) as bus:
+        leg = bus.leg(0)
+        assert leg.position_rev == pytest.approx(0.4, abs=1e-3)
+        result = await leg.excavate()
+        assert result.start_rev == pytest.approx(0.4, abs=1e-3)
+        assert rig.world is not None
+        assert rig.world.leg_rev[0] == pytest.approx(1.0, abs=rig.config.end_tolerance_deg / 360)
+
+
+async def test_a_slower_velocity_ramp_than_configured_is_detected(
+    make_rig: Callable[..., Rig], caplog: pytest.LogCaptureFixture
+) -> None:
+    # A5: factory vel_ramp_rate is 1.0 rev/s^2, the config says 10
+    rig = make_rig(speedup=1.0, emulator_kw={"vel_ramp_rev_s2": 1.0})
+    async with OdriveBus(rig.config) as bus:
+        leg = bus.leg(0)
+        assert leg.vel_ramp_rev_s2 is None
+        task = asyncio.create_task(leg.excavate())
+        await until(lambda: leg.vel_ramp_rev_s2 is not None, 1.5, "the ramp measured")
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        assert leg.vel_ramp_rev_s2 is not None
+        assert 0.5 < leg.vel_ramp_rev_s2 < 1.5
+        warned = [r.getMessage() for r in caplog.records if "vel_ramp_rate" in r.getMessage()]
+        assert warned and "legs.vel_ramp_rev_s2" in warned[0]
+
+
+async def test_reset_of_an_armed_bus_does_not_request_closed_loop_again(
+    make_rig: Callable[..., Rig],
+) -> None:
+    # A6: closed loop requested while in closed loop re-arms (setpoints seeded anew)
+    rig = make_rig(emulator_kw={})
+    async with OdriveBus(rig.config) as bus:
+        leg = bus.leg(0)
+        await bus.reset()
+        assert not leg.armed  # a reset never starts motion ...
+        await leg.excavate()  # ... and the next excavation arms from IDLE
+        assert rig.emu.axis(0).rearms == 0
+        assert rig.emu.axis(0).watchdog_trips == 0
+
+
+async def test_a_leg_found_in_closed_loop_at_open_is_idled_not_re_armed(
+    make_rig: Callable[..., Rig],
+) -> None:
+    rig = make_rig(emulator_kw={})
+    raw = can.Bus(interface="virtual", channel=rig.config.channel)
+    try:
+        for message in (
+            cs.SetControllerMode(cs.ControlMode.VELOCITY_CONTROL, cs.InputMode.VEL_RAMP),
+            cs.SetAxisState(CLOSED),  # another host left it armed
+        ):
+            frame = cs.encode(0, message)
+            raw.send(
+                can.Message(
+                    arbitration_id=frame.arbitration_id, data=frame.data, is_extended_id=False
+                )
+            )
+        await until(lambda: rig.emu.axis(0).state is CLOSED, 0.5, "armed by the other host")
+    finally:
+        raw.shutdown()
+    async with OdriveBus(rig.config) as bus:
+        assert bus.leg(0).armed
+        assert rig.emu.axis(0).rearms == 0
