@@ -160,9 +160,9 @@ class OdriveConfig:
                 seen.add(n)
         if self.watchdog_check_s and not (
             math.isfinite(self.watchdog_check_s)
-            and self.watchdog_timeout_s <= self.watchdog_check_s <= 2.0
+            and self.watchdog_timeout_s <= self.watchdog_check_s <= 3.0
         ):
-            raise ValueError("watchdog_check_s must be 0 or in [watchdog_timeout_s, 2]")
+            raise ValueError("watchdog_check_s must be 0 or in [watchdog_timeout_s, 3]")
 
     @property
     def stale_after_s(self) -> float:

@@ -54,6 +54,10 @@ class SimConfig:
     grbl_reset_on_open: bool = True  # DTR auto-reset (Arduino-type boards)
     grbl_boot_s: float = 0.5  # bootloader time before the banner (0.5-2 s)
     grbl_baudrate: int = 115200  # byte time: 10 bits a byte
+    # The emulated ODrive boards: 0.5.6 set up by deploy/odrive_setup.py (watchdog, ramp
+    # and heartbeat as [legs] says, the boards of [legs] boards). Where each leg stands at
+    # power-up, rev: the estimates read 0.0 until the first closed loop, then this.
+    odrive_power_up_pos_rev: float = 0.25
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.speedup) and 0 < self.speedup <= 1000):
@@ -68,6 +72,10 @@ class SimConfig:
             raise ValueError("grbl_boot_s must be in [0, 2]")
         if not 1200 <= self.grbl_baudrate <= 2_000_000:
             raise ValueError("grbl_baudrate must be in [1200, 2000000]")
+        if not (
+            math.isfinite(self.odrive_power_up_pos_rev) and abs(self.odrive_power_up_pos_rev) <= 1e6
+        ):
+            raise ValueError("odrive_power_up_pos_rev must be finite")
         self.grbl_build()  # validates grbl_homing_cycles
 
     def grbl_build(self) -> GrblBuild:
@@ -149,6 +157,8 @@ class SimRig:
                 vel_ramp_rev_s2=legs.vel_ramp_rev_s2,
                 heartbeat_period_s=legs.heartbeat_period_s,
                 encoder_period_s=legs.encoder_period_s,
+                boards=legs.boards,
+                power_up_pos_rev=self.config.odrive_power_up_pos_rev,
             ).start()
             self.camera = RealSenseTwin(self.world, camera=self.world.camera)
             self.camera.start()
@@ -194,6 +204,8 @@ class SimRig:
             channel=self._channel,
             heartbeat_timeout_s=legs.heartbeat_timeout_s * slack,
             encoder_timeout_s=legs.encoder_timeout_s * slack,
+            # the emulated board's watchdog is stretched by the slack: so is the check's silence
+            watchdog_check_s=max(legs.check_silence_s, legs.watchdog_timeout_s * slack + 0.02),
         )
 
     @property
