@@ -13,6 +13,7 @@ import os
 import tomllib
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal, TypeAlias, TypeVar
+from urllib.parse import urlsplit
 
 import pydantic
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -81,10 +82,61 @@ class ApiSettings(BaseModel):
     cors_origins: tuple[str, ...] = ()  # CORS is off unless origins are listed
 
 
+NOTIFY_SECRET_ENV = "GRAINCTL_NOTIFY_SECRET"
+# what a webhook may be sent for: a trial's end as ``trial.<its status>``, a latched fault,
+# a latched e-stop (README "Notifications")
+NOTIFY_EVENTS = (
+    "trial.completed",
+    "trial.aborted",
+    "trial.fault",
+    "trial.estopped",
+    "trial.interrupted",
+    "fault",
+    "estop",
+)
+
+
+class NotifySettings(BaseModel):
+    """Webhooks: each event is POSTed as signed JSON to every URL (off while none)."""
+
+    model_config = _STRICT
+    urls: tuple[str, ...] = ()
+    # the HMAC-SHA256 key of the signature; $GRAINCTL_NOTIFY_SECRET overrides it, so the
+    # secret can stay out of a config file that is shared or checked in
+    secret: str = ""
+    events: tuple[str, ...] = ()  # empty: all of NOTIFY_EVENTS
+    timeout_s: float = Field(default=5.0, gt=0, le=60)
+    tries: int = Field(default=3, ge=1, le=10)
+    backoff_s: float = Field(default=1.0, ge=0, le=60)  # doubled after each failed try
+    queue_size: int = Field(default=100, ge=1, le=10000)  # per URL; more are dropped
+    shutdown_grace_s: float = Field(default=2.0, ge=0, le=30)
+
+    @pydantic.field_validator("urls")
+    @classmethod
+    def _http_urls(cls, urls: tuple[str, ...]) -> tuple[str, ...]:
+        for url in urls:
+            parts = urlsplit(url)
+            if parts.scheme not in ("http", "https") or not parts.hostname:
+                raise ValueError(f"{url!r} is not an http:// or https:// URL with a host")
+        return urls
+
+    @pydantic.field_validator("events")
+    @classmethod
+    def _known_events(cls, events: tuple[str, ...]) -> tuple[str, ...]:
+        unknown = [e for e in events if e not in NOTIFY_EVENTS]
+        if unknown:
+            raise ValueError(f"unknown events {unknown}; known: {', '.join(NOTIFY_EVENTS)}")
+        return events
+
+    def resolved_secret(self) -> str:
+        return os.environ.get(NOTIFY_SECRET_ENV) or self.secret
+
+
 class Settings(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
     rig: RigSettings = RigSettings()
     api: ApiSettings = ApiSettings()
+    notify: NotifySettings = NotifySettings()
     gantry: _Gantry = _Gantry()
     legs: _Legs = _Legs()
     camera: _Camera = _Camera()
