@@ -21,6 +21,7 @@ PLUGINS = (
     "grainctl.client",
     "grainctl.trials.cli",
     "grainctl.record",
+    "grainctl.tokens",
 )
 
 

@@ -22,6 +22,7 @@ from grainctl.api.auth import ApiToken, resolve_token
 from grainctl.api.limits import BodyLimit
 from grainctl.config import DEFAULT_CONFIG, Settings
 from grainctl.daemon import Conflict, Daemon, NotFound, Unavailable
+from grainctl.tokens import TOKENS_FILE, TokenSet
 
 logger = logging.getLogger(__name__)
 
@@ -64,9 +65,11 @@ def create_app(
 ) -> FastAPI:
     """Build the API around a new :class:`Daemon`; devices open in the lifespan.
     ``data_dir`` overrides the settings' data directory (the store, the calibration and
-    the generated API token); ``token`` is the API token (default: see
+    the generated API token, the named tokens); ``token`` is the API token (default: see
     :func:`resolve_token`); ``preload_model`` see :class:`Daemon`."""
     folder = Path(data_dir) if data_dir is not None else settings.data_dir(DEFAULT_CONFIG.parent)
+    # first: a bad token file stops the start (TokenFileError) before anything is written
+    named_tokens = TokenSet(folder / TOKENS_FILE)
     resolved = ApiToken(token, "given") if token else resolve_token(settings.api.token, folder)
     api_token = resolved.token
 
@@ -89,6 +92,7 @@ def create_app(
     )
     app.state.api_token = api_token
     app.state.token_path = resolved.path
+    app.state.named_tokens = named_tokens
     # bodies over MAX_BODY_BYTES are refused (413) before any handler runs
     app.add_middleware(BodyLimit, max_bytes=MAX_BODY_BYTES)
     if settings.api.cors_origins:

@@ -1,6 +1,11 @@
 """Bearer-token authentication of mutating endpoints (constant-time comparison), with
 failed checks rate-limited per client address.
 
+A mutating endpoint takes the bootstrap token (the environment's, the config's or the
+``api_token`` file's) or a named ``operator`` token (:mod:`grainctl.tokens`); a named
+``viewer`` token is refused with 403 naming the role needed, a revoked or unknown one
+with 401. Reads need no token.
+
 The limiter refuses (429) the wrong tokens of an address that failed too often; the
 right token is always accepted, so that a stale dashboard tab or a tunnel sharing the
 loopback address can never keep the operator from an e-stop, a reset or an abort.
@@ -23,6 +28,8 @@ from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+
+from grainctl.tokens import TokenSet
 
 logger = logging.getLogger(__name__)
 
@@ -164,18 +171,29 @@ def limiter_of(request: Request) -> FailedAuthLimiter:
     return limiter
 
 
-async def require_token(
+async def require_operator(
     request: Request,
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
 ) -> None:
+    """The bootstrap token or a named operator token; ``request.state.token_name`` is
+    the named token's name (None for the bootstrap one)."""
     expected: str = request.app.state.api_token
     given = credentials.credentials if credentials is not None else ""
-    if (
-        credentials is not None
-        and credentials.scheme.lower() == "bearer"
-        and hmac.compare_digest(given.encode(), expected.encode())
-    ):
-        return  # never rate-limited (see the module's doc)
+    request.state.token_name = None
+    if credentials is not None and credentials.scheme.lower() == "bearer":
+        if hmac.compare_digest(given.encode(), expected.encode()):
+            return  # a right token is never rate-limited (see the module's doc)
+        named_tokens: TokenSet | None = getattr(request.app.state, "named_tokens", None)
+        named = named_tokens.match(given) if named_tokens is not None and given else None
+        if named is not None:
+            request.state.token_name = named.name
+            if named.role == "operator":
+                return
+            raise HTTPException(
+                status_code=status.HTTP_403_FORBIDDEN,
+                detail=f"token {named.name!r} has the role {named.role!r}; this action "
+                "needs the role 'operator'",
+            )
     limiter = limiter_of(request)
     address = request.client.host if request.client is not None else ""
     wait_s = limiter.retry_after(address)
@@ -195,4 +213,4 @@ async def require_token(
     )
 
 
-Authorized = Annotated[None, Depends(require_token)]
+Authorized = Annotated[None, Depends(require_operator)]
