@@ -65,6 +65,7 @@ from grainctl.collect_plan import GROUPS, PAPER_GROUP_TRIALS, PlanConfig, build_
 from grainctl.config import DEFAULT_CONFIG, Settings
 from grainctl.errors import GrainctlError
 from grainctl.events import EventBus
+from grainctl.notify import Notifier
 from grainctl.perception import Calibration, Observation, PerceptionError, calibrate, observe
 from grainctl.perception.config import PerceptionConfig
 from grainctl.policy import METHOD_MODEL, make_policy
@@ -524,6 +525,8 @@ class Daemon:
         self.calibration: Calibration | None = None
         self.calibration_source = "none"  # "file", "computed" or "none"
         self.events = EventBus()
+        # webhooks ([notify]); a URL without a secret stops start-up here (ConfigError)
+        self.notifier = Notifier(settings.notify)
         self.trial: LiveTrial | None = None
         self.last_trial: dict[str, Any] | None = None
         # what the depth view shows (slope cm)
@@ -558,6 +561,8 @@ class Daemon:
         """Open the store and the rig, load or compute the calibration. A device that
         fails to open leaves the daemon up, in ``fault``; a store that cannot be opened
         (another process holds it, say) stops start-up."""
+        # first, so that a device fault at open is sent too
+        await self.notifier.start(self.events)
         self.store = await asyncio.to_thread(TrialStore, self.data_dir)
         if self.preload_model:
             self.inference = await asyncio.to_thread(_preload_model, self.settings.rig.model_dtype)
@@ -571,6 +576,10 @@ class Daemon:
             logger.warning(
                 "trials %s were left unfinished: now interrupted", list(self.store.recovered)
             )
+            if self.notifier.enabled:
+                for trial_id in self.store.recovered:
+                    record = await asyncio.to_thread(self.store.get_trial, trial_id)
+                    self.notifier.send("trial.interrupted", {"trial": _trial_summary(record)})
         self.rig = Rig(self.settings, on_fault=self._on_device_fault)
         try:
             await self.rig.open()
@@ -769,6 +778,7 @@ class Daemon:
         await asyncio.gather(*(f for _, f in self._trials_pages.values()), return_exceptions=True)
         if self.rig is not None:
             await self.rig.close()
+        await self.notifier.close()
         if self.store is not None:
             await asyncio.to_thread(self.store.close)
         if self._switch_interval is not None:
