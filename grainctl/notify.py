@@ -51,6 +51,16 @@ def verify(secret: str, body: bytes, signature: str) -> bool:
     return hmac.compare_digest(sign(secret, body), signature)
 
 
+def require_secret(settings: NotifySettings) -> str:
+    """The signing secret; :class:`ConfigError` when URLs are set without one."""
+    secret = settings.resolved_secret()
+    if settings.urls and not secret:
+        raise ConfigError(
+            f"notify.urls are set but no secret: set notify.secret or ${NOTIFY_SECRET_ENV}"
+        )
+    return secret
+
+
 class Notifier:
     """Sends the bus's trial ends, faults and e-stops to ``settings.urls``."""
 
@@ -58,11 +68,7 @@ class Notifier:
         self, settings: NotifySettings, *, transport: httpx.AsyncBaseTransport | None = None
     ) -> None:
         self.settings = settings
-        self.secret = settings.resolved_secret()
-        if settings.urls and not self.secret:
-            raise ConfigError(
-                f"notify.urls are set but no secret: set notify.secret or ${NOTIFY_SECRET_ENV}"
-            )
+        self.secret = require_secret(settings)
         self.events = frozenset(settings.events or NOTIFY_EVENTS)
         self._transport = transport
         self._client: httpx.AsyncClient | None = None

@@ -10,6 +10,7 @@ from uvicorn.protocols.http.httptools_impl import STATUS_LINE, HttpToolsProtocol
 
 from grainctl.api import create_app
 from grainctl.config import DEFAULT_CONFIG, Settings
+from grainctl.notify import require_secret
 
 # A request's line and headers, bytes: h11's default bound (httptools has none)
 MAX_HEAD_BYTES = 16 * 1024
@@ -95,6 +96,8 @@ def serve(
 ) -> int:
     # a relative data_dir is relative to the config file's folder
     base = (config_path or DEFAULT_CONFIG).resolve().parent
+    # here, not in the lifespan: a missing webhook secret stops start-up with one line
+    require_secret(settings.notify)
     app = create_app(settings, data_dir=settings.data_dir(base))
     server = uvicorn.Server(
         server_config(

@@ -20,6 +20,7 @@ from grainctl.daemon import Daemon, RigState
 from grainctl.errors import ConfigError
 from grainctl.events import EventBus
 from grainctl.notify import Notifier, sign, verify
+from grainctl.store import TrialStatus, TrialStore
 from grainctl.trials.runner import TrialRequest
 from tests.grainctl.api.support import sim_settings
 
@@ -335,3 +336,28 @@ async def test_the_daemon_sends_a_device_fault(tmp_path: Path) -> None:
     doc = verified(got)
     assert "MOTOR_FAILED" in doc["data"]["reason"]
     assert "MOTOR_FAILED" in doc["data"]["devices"]["leg0"]
+
+
+def test_serve_refuses_urls_without_a_secret_before_starting(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from grainctl.serve import serve
+
+    monkeypatch.delenv("GRAINCTL_NOTIFY_SECRET", raising=False)
+    with pytest.raises(ConfigError, match="no secret"):
+        serve(sim_settings(notify={"urls": [refused_url()]}))
+
+
+async def test_trials_left_unfinished_are_sent_interrupted_at_start(tmp_path: Path) -> None:
+    with TrialStore(tmp_path) as store:  # a trial a dead process left running
+        left = store.create_trial("collect", "same_location", status=TrialStatus.RUNNING)
+    async with Receiver() as rx:
+        notify = {"urls": [rx.url], "secret": SECRET}
+        d = Daemon(sim_settings(notify=notify), data_dir=tmp_path, preload_model=False)
+        await d.start()
+        try:
+            (got,) = await rx.wait(1, "trial.interrupted")
+        finally:
+            await d.shutdown()
+    trial = verified(got)["data"]["trial"]
+    assert trial["id"] == left.id and trial["status"] == "interrupted"
