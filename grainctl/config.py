@@ -116,6 +116,10 @@ class NotifySettings(BaseModel):
     def _http_urls(cls, urls: tuple[str, ...]) -> tuple[str, ...]:
         for url in urls:
             parts = urlsplit(url)
+            try:
+                parts.port  # noqa: B018 (its parsing is the check)
+            except ValueError:
+                raise ValueError(f"{url!r}: the port is not a number within 0-65535") from None
             if parts.scheme not in ("http", "https") or not parts.hostname:
                 raise ValueError(f"{url!r} is not an http:// or https:// URL with a host")
         return urls

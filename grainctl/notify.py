@@ -115,7 +115,10 @@ class Notifier:
         while True:
             event = await sub.get()
             if event is not None:
-                self._on_event(event.kind, event.data)
+                try:
+                    self._on_event(event.kind, event.data)
+                except Exception:
+                    logger.exception("notification of a %s event failed", event.kind)
 
     def _on_event(self, kind: str, data: dict[str, Any]) -> None:
         if kind == "trial":
@@ -160,6 +163,9 @@ class Notifier:
             event, body = await queue.get()
             try:
                 await self._deliver(url, event, body)
+            except Exception:
+                # one bad delivery must not end this URL's sender
+                logger.exception("notification %s to %s failed", event, url)
             finally:
                 self._pending -= 1
                 queue.task_done()

@@ -166,6 +166,7 @@ def test_signature_is_hmac_sha256_of_the_exact_body() -> None:
         ({"urls": ["ftp://127.0.0.1/x"]}, "notify.urls"),
         ({"urls": ["127.0.0.1:8080/hook"]}, "notify.urls"),
         ({"urls": ["http:///hook"]}, "notify.urls"),
+        ({"urls": ["http://127.0.0.1:99999/hook"]}, "notify.urls: .*port"),
         ({"events": ["trial.done"]}, "notify.events"),
         ({"tries": 0}, "notify.tries"),
         ({"hooks": []}, "notify.hooks: unknown key"),
