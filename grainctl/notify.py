@@ -38,6 +38,7 @@ logger = logging.getLogger(__name__)
 SIGNATURE_HEADER = "X-Grainctl-Signature"
 # answers worth another try: the receiver is overloaded or restarting, not refusing
 _RETRY_STATUS = frozenset({408, 425, 429}) | frozenset(range(500, 600))
+_TRIAL_ENDS = frozenset(e.removeprefix("trial.") for e in NOTIFY_EVENTS if "." in e)
 _SEEN_TRIALS = 64  # trials whose end was sent (a trial's end may be published twice)
 
 
@@ -64,13 +65,10 @@ def require_secret(settings: NotifySettings) -> str:
 class Notifier:
     """Sends the bus's trial ends, faults and e-stops to ``settings.urls``."""
 
-    def __init__(
-        self, settings: NotifySettings, *, transport: httpx.AsyncBaseTransport | None = None
-    ) -> None:
+    def __init__(self, settings: NotifySettings) -> None:
         self.settings = settings
         self.secret = require_secret(settings)
         self.events = frozenset(settings.events or NOTIFY_EVENTS)
-        self._transport = transport
         self._client: httpx.AsyncClient | None = None
         self._queues: dict[str, asyncio.Queue[tuple[str, bytes]]] = {}
         self._tasks: list[asyncio.Task[None]] = []
@@ -98,7 +96,6 @@ class Notifier:
             follow_redirects=False,
             # the URLs are the config's: no proxy or .netrc from the environment
             trust_env=False,
-            transport=self._transport,
             headers={"User-Agent": f"grainctl/{__version__}"},
         )
         sub = self._sub = await self._exit.enter_async_context(bus.subscribe())
@@ -107,7 +104,9 @@ class Notifier:
             self._queues[url] = queue
             self._tasks.append(asyncio.create_task(self._sender(url, queue), name="notify"))
         self._listener = asyncio.create_task(self._listen(sub), name="notify-listen")
-        logger.info("notifications to %d URL(s): %s", len(self._queues), ", ".join(self.events))
+        logger.info(
+            "notifications to %d URL(s): %s", len(self._queues), ", ".join(sorted(self.events))
+        )
 
     # --- from the bus to the queues ---------------------------------------------------
 
@@ -124,8 +123,11 @@ class Notifier:
         if kind == "trial":
             trial_id = data.get("id")
             status = data.get("status")
-            terminal = status in {e.removeprefix("trial.") for e in NOTIFY_EVENTS if "." in e}
-            if terminal and isinstance(trial_id, int) and trial_id not in self._sent_trials:
+            if (
+                status in _TRIAL_ENDS
+                and isinstance(trial_id, int)
+                and trial_id not in self._sent_trials
+            ):
                 self._sent_trials.append(trial_id)
                 self.send(f"trial.{status}", {"trial": data})
         elif kind == "fault":
