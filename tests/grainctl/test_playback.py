@@ -4,20 +4,15 @@ own rules; the end of a recording ends a trial ``aborted``, not in a fault."""
 
 from __future__ import annotations
 
-import os
-import signal
-import socket
 import subprocess
 import sys
-import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
 
-import httpx
 import pytest
 
-ROOT = Path(__file__).resolve().parents[2]
+from tests.grainctl.served import ROOT, Served
+
 TOKEN = "playback-test-token"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 SIM = "[sim]\nspeedup = 20.0\ndeadline_slack = 3.0\n[gantry]\nfeed_mm_min = 6000.0\n"
@@ -40,50 +35,6 @@ def config(tmp: Path, name: str, camera: str = "") -> Path:
     path = tmp / name
     path.write_text(SIM + (f"[camera]\n{camera}" if camera else ""))
     return path
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-class Served:
-    def __init__(self, cfg: Path, data_dir: Path, log: Path) -> None:
-        self.port = _free_port()
-        env = dict(os.environ, GRAINCTL_DATA_DIR=str(data_dir), GRAINCTL_API_TOKEN=TOKEN)
-        self._log = log.open("ab")
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "grainctl.cli", "serve", "--config", str(cfg),
-             "--host", "127.0.0.1", "--port", str(self.port)],
-            cwd=ROOT, env=env, stdout=self._log, stderr=subprocess.STDOUT,
-        )  # fmt: skip
-        self.http = httpx.Client(base_url=f"http://127.0.0.1:{self.port}", timeout=10.0)
-
-    def wait(self, path: str, pred: Callable[[Any], bool], timeout: float = 90.0) -> Any:
-        deadline = time.monotonic() + timeout
-        doc: Any = None
-        while time.monotonic() < deadline:
-            assert self.proc.poll() is None, "grainctl serve exited"
-            try:
-                doc = self.http.get(path).json()
-                if pred(doc):
-                    return doc
-            except (httpx.HTTPError, ValueError, KeyError):
-                pass
-            time.sleep(0.05)
-        raise AssertionError(f"{path}: not met; last {doc}")
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-        try:
-            self.proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait(timeout=10)
-        self.http.close()
-        self._log.close()
 
 
 @pytest.fixture(scope="module")
@@ -116,13 +67,13 @@ def serve(recordings: dict[str, Path]) -> Iterator[Callable[[str], Served]]:
 
     def start(camera: str) -> Served:
         cfg = config(tmp, f"serve{len(started)}.toml", camera)
-        s = Served(cfg, tmp / "data", tmp / "serve.log")
+        s = Served(cfg, tmp / "data", tmp / "serve.log", TOKEN)
         started.append(s)
         return s
 
     yield start
     for s in started:
-        s.close()
+        s.stop()
 
 
 def _trial(served: Served) -> int:
