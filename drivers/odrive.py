@@ -1165,6 +1165,11 @@ class OdriveBus:
             return
         leg._on_message(decoded.message, now, wire_time(msg, now, time.time() - now))
 
+    def _any_moving(self) -> bool:
+        return any(
+            leg._motion is not None or leg._mode is _Mode.ARMING for leg in self._legs.values()
+        )
+
     def _on_receive_error(self, exc: Exception) -> None:
         self._latch(LegTransportLost(self.device, f"receive failed: {exc}"))
 
@@ -1174,10 +1179,14 @@ class OdriveBus:
         # be waiting unread. That stall is the host's silence, not a leg's, and is left
         # out of the heartbeat and encoder ages (so a deadline is one of the host's
         # running time); each is counted, and logged.
-        period = min(0.01, self.config.feed_period_s / 4.0)
+        # A leg in motion is supervised every 10 ms; otherwise a tick every half feed
+        # period is enough (an armed leg then gets a frame every 1-1.5 feed periods).
+        busy_period = min(0.01, self.config.feed_period_s / 4.0)
+        quiet_period = self.config.feed_period_s / 2.0
         watchdog = self.config.watchdog_timeout_s
         last = time.monotonic()
         while True:
+            period = busy_period if self._any_moving() else quiet_period
             await asyncio.sleep(period)
             now = time.monotonic()
             late = now - last - period
