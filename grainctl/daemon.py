@@ -67,6 +67,7 @@ from grainctl.errors import GrainctlError
 from grainctl.events import EventBus
 from grainctl.notify import Notifier
 from grainctl.perception import Calibration, Observation, PerceptionError, calibrate, observe
+from grainctl.perception import slope_view
 from grainctl.perception.config import PerceptionConfig
 from grainctl.policy import METHOD_MODEL, make_policy
 from grainctl.representations import depth_to_jet
@@ -81,6 +82,7 @@ from grainctl.store import (
 )
 from grainctl.store.records import jsonable
 from grainctl.trials.runner import TrialError, TrialRunner, leg_positions
+from grainctl.trial_media import Media, MediaError, build_media, plot_png
 from grainctl.trials.tasks import TASKS, gantry_workspace, quadruped_workspace, spec_of
 
 if TYPE_CHECKING:
@@ -90,6 +92,7 @@ if TYPE_CHECKING:
 logger = logging.getLogger(__name__)
 
 CALIBRATION_FILE = "calibration.json"
+MEDIA_DIR = "media"  # per-trial videos, beside the store (a disposable cache)
 # the dynamics models of the learned policies (grainctl.policy.METHOD_MODEL): ``grain``
 # and ``grain-plus`` the image-action model (trained on the simulated rig's data for the
 # simulated rig, fine-tuned on the release for hardware), ``vector`` the vector-action
@@ -547,6 +550,8 @@ class Daemon:
         self.inference: dict[str, Any] | None = None
         self.preload_model = preload_model
         self._png: tuple[tuple[int, int], asyncio.Future[bytes]] | None = None
+        self._slope_png: tuple[tuple[int, int], asyncio.Future[bytes]] | None = None
+        self._media: dict[int, asyncio.Future[Media]] = {}  # videos being built, by trial
         # (limit, offset) -> (store version, the page's JSON)
         self._trials_pages: dict[tuple[int, int], tuple[int, asyncio.Future[bytes]]] = {}
         self._idle_obs: Observation | None = None
@@ -775,6 +780,9 @@ class Daemon:
         await asyncio.gather(*self._background, return_exceptions=True)
         if self._png is not None:
             await asyncio.gather(self._png[1], return_exceptions=True)
+        if self._slope_png is not None:
+            await asyncio.gather(self._slope_png[1], return_exceptions=True)
+        await asyncio.gather(*self._media.values(), return_exceptions=True)
         await asyncio.gather(*(f for _, f in self._trials_pages.values()), return_exceptions=True)
         if self.rig is not None:
             await self.rig.close()
@@ -951,6 +959,123 @@ class Daemon:
             logger.debug("idle observation failed: %s", err)
             return None
 
+    # --- the slope view and per-trial media ------------------------------------------
+
+    def slope_layout(self) -> slope_view.SlopeLayout:
+        """The tank, the workspace and the dig locations, as :meth:`camera_geometry` has
+        them (the tank alone before a calibration)."""
+        calib = self.calibration
+        cfg = calib.config if calib is not None else self.settings.perception
+        geo = self.camera_geometry()
+        regions = (geo.get("workspace") or {}).get("regions") or ()
+        return slope_view.SlopeLayout(
+            tank_cm=(float(cfg.tank_cm[0]), float(cfg.tank_cm[1])),
+            roi_cm=tuple(float(c) for c in cfg.roi_cm),  # type: ignore[arg-type]
+            regions=tuple(tuple(float(c) for c in box) for box in regions),  # type: ignore[misc]
+            grid=tuple((int(g["index"]), g["x_cm"], g["y_cm"]) for g in geo.get("grid", ())),
+        )
+
+    async def slope_png(self) -> bytes:
+        """The slope view of the latest frame as a PNG, with the trial under way's
+        obstacles, targets, predictions and trajectories (:class:`Unavailable` before the
+        first frame). Rendered off the event loop, once per frame and view; concurrent
+        requests share one rendering."""
+        rig = self.rig
+        frame = rig.camera.latest() if rig is not None and rig.camera is not None else None
+        if frame is None:
+            raise Unavailable("no camera frame yet")
+        key = (int(frame.frame_number), self._view_version)
+        if self._slope_png is not None and self._slope_png[0] == key:
+            return await asyncio.shield(self._slope_png[1])
+        fut = asyncio.ensure_future(self._render_slope(frame))
+        self._slope_png = (key, fut)
+        return await asyncio.shield(fut)
+
+    async def _render_slope(self, frame: DepthFrame) -> bytes:
+        calib = self.calibration
+        rig = self.rig
+        if (
+            self.trial is None
+            and calib is not None
+            and self.state is RigState.IDLE
+            and time.monotonic() - self._idle_observed_at >= _IDLE_OBSERVE_S
+        ):  # the obstacles seen while idle, as the depth view has them
+            self._idle_observed_at = time.monotonic()
+            gantry_mm = (
+                tuple(rig.gantry.position_mm) if rig is not None and rig.gantry is not None else None
+            )
+            obs = await asyncio.to_thread(
+                self._observe_idle, frame, calib, self._idle_obs, gantry_mm
+            )
+            if obs is not None and self.trial is None:
+                self._idle_obs = obs
+                self.obstacles = [
+                    {"id": o.id, "x_cm": round(o.u_cm, 2), "y_cm": round(o.v_cm, 2)}
+                    for o in obs.obstacles
+                    if o.missed == 0
+                ]
+        live = self.trial
+        live_id = live.id if live is not None else None
+        layout = self.slope_layout()
+        overlays = {
+            "obstacles": slope_view.points(self.obstacles),
+            "targets": slope_view.points(self.targets),
+            "predictions": slope_view.points(self.predictions),
+        }
+        store = self.store
+
+        def render() -> bytes:
+            heights = None
+            if calib is not None:
+                try:
+                    heights = slope_view.height_map(calib.check_frame(frame), calib)
+                except PerceptionError as err:
+                    logger.debug("slope view without heights: %s", err)
+            paths: dict[int, list[tuple[float, float]]] = {}
+            if live_id is not None and store is not None:
+                with contextlib.suppress(StoreError):
+                    paths = slope_view.trajectories(store.steps(live_id))
+            return slope_view.render_png(layout.scene(heights=heights, paths=paths, **overlays))
+
+        return await asyncio.to_thread(render)
+
+    async def trial_media(self, trial_id: int) -> tuple[Media, bytes]:
+        """The trial's slope-view video (MP4, or GIF without a codec), built off the event
+        loop from its stored frames and cached in ``<data dir>/media``; :class:`NotFound`
+        for no such trial or one without steps."""
+        store = self._store()
+        fut = self._media.get(trial_id)
+        if fut is None:
+            calib, layout = self.calibration, self.slope_layout()
+            cache = self.data_dir / MEDIA_DIR
+            fut = asyncio.ensure_future(
+                asyncio.to_thread(build_media, store, trial_id, calib, layout, cache)
+            )
+            self._media[trial_id] = fut
+            fut.add_done_callback(lambda _: self._media.pop(trial_id, None))
+        try:
+            media = await asyncio.shield(fut)
+            # read here: a later build (more steps) replaces the file
+            return media, await asyncio.to_thread(media.path.read_bytes)
+        except TrialNotFound:
+            raise NotFound(f"trial {trial_id} not found") from None
+        except MediaError as err:
+            raise NotFound(str(err)) from None
+        except FileNotFoundError:
+            raise Conflict(f"trial {trial_id}'s video was being rebuilt; try again") from None
+
+    async def trial_plot(self, trial_id: int) -> bytes:
+        """The trial's trajectory plot (PNG): its last step's slope view with every
+        obstacle's path; :class:`NotFound` for no such trial or one without steps."""
+        store = self._store()
+        calib, layout = self.calibration, self.slope_layout()
+        try:
+            return await asyncio.to_thread(plot_png, store, trial_id, calib, layout)
+        except TrialNotFound:
+            raise NotFound(f"trial {trial_id} not found") from None
+        except MediaError as err:
+            raise NotFound(str(err)) from None
+
     def tasks(self) -> tuple[str, ...]:
         """The manipulation tasks this rig runs (the quadruped's on the quadruped only)."""
         quadruped = self.settings.rig.mode == "quadruped"
@@ -970,6 +1095,10 @@ class Daemon:
             "height": cam.height,
             "calibrated": calib is not None,
             "tank_cm": list(self.settings.perception.tank_cm),
+            # the slope view (/api/camera/slope.png): pixels <-> slope cm, affine
+            "slope_view": slope_view.view_geometry(
+                (calib.config if calib is not None else self.settings.perception).tank_cm
+            ),
         }
         if calib is None:
             return out

@@ -27,6 +27,22 @@ async def depth_png(daemon: DaemonDep) -> Response:
     return Response(png, media_type="image/png", headers={"Cache-Control": "no-store"})
 
 
+@router.get(
+    "/slope.png",
+    response_class=Response,
+    responses={
+        200: {"content": {"image/png": {}}, "description": "the slope view"},
+        503: {"description": "no camera frame yet"},
+    },
+)
+async def slope_png(daemon: DaemonDep) -> Response:
+    """The rectified top-down slope view of the latest frame (the height map, in slope
+    cm at a fixed scale: ``slope_view`` in the geometry) with the workspace, the dig
+    locations, obstacles, targets, predicted outcomes and the trial's trajectories."""
+    png = await daemon.slope_png()
+    return Response(png, media_type="image/png", headers={"Cache-Control": "no-store"})
+
+
 @router.get("/geometry")
 async def geometry(daemon: DaemonDep) -> dict[str, Any]:
     """How pixels of the depth view map to slope cm (3x3 homographies on the prepared

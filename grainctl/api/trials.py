@@ -189,6 +189,35 @@ async def get_trial(trial_id: TrialId, daemon: DaemonDep) -> Response:
     return await json_response(await daemon.get_trial(trial_id))
 
 
+@router.get(
+    "/trials/{trial_id}/media",
+    response_class=Response,
+    responses={
+        200: {"content": {"video/mp4": {}, "image/gif": {}}, "description": "the video"},
+        404: {"description": "no such trial, or no steps recorded"},
+    },
+)
+async def trial_media(trial_id: TrialId, daemon: DaemonDep) -> Response:
+    """The slope view over the trial, one frame a step, made from the stored frames: an
+    MP4, or an animated GIF where no video codec is present."""
+    media, data = await daemon.trial_media(trial_id)
+    disposition = f'attachment; filename="{media.filename}"'
+    return Response(data, media_type=media.media_type, headers={"Content-Disposition": disposition})
+
+
+@router.get(
+    "/trials/{trial_id}/plot.png",
+    response_class=Response,
+    responses={
+        200: {"content": {"image/png": {}}, "description": "the trajectory plot"},
+        404: {"description": "no such trial, or no steps recorded"},
+    },
+)
+async def trial_plot(trial_id: TrialId, daemon: DaemonDep) -> Response:
+    """The trajectory plot: the last step's slope view with every obstacle's path."""
+    return Response(await daemon.trial_plot(trial_id), media_type="image/png")
+
+
 @router.post("/trials/{trial_id}/abort")
 async def abort_trial(trial_id: TrialId, daemon: DaemonDep, _: Authorized) -> dict[str, Any]:
     """Abort the trial under way; it is recorded ``aborted``. Answers the trial."""
