@@ -31,7 +31,7 @@ PX_PER_CM = 10.0  # a 60 cm tank is 600 px; a 2.5 cm obstacle's circle is 50 px 
 OBSTACLE_RADIUS_CM = 2.5  # the hemisphere's radius
 TARGET_HALF_CM = 2.5  # half the target square's side: the paper's success distance
 # heights shown (cm above the prepared surface): dug pits to obstacles' tops
-HEIGHT_RANGE_CM = (-4.0, 6.0)
+HEIGHT_RANGE_CM = (-3.0, 4.0)
 CAPTION_PX = 26  # the strip under a captioned picture (video frames, the plot)
 # per obstacle id (BGR)
 COLOURS = ((40, 90, 235), (235, 150, 30), (60, 200, 60), (220, 60, 200), (30, 200, 230))
@@ -123,11 +123,22 @@ def height_map_from_mm(depth_mm: np.ndarray, calib: Calibration) -> np.ndarray:
     return height_map(depth, calib)
 
 
+def _fill_holes(hm: np.ndarray) -> np.ndarray:
+    """Cells no depth pixel fell in, between seen ones (the forward mapping leaves some
+    at 0.25 cm cells), get the mean of their seen 3x3 neighbours."""
+    seen = np.isfinite(hm)
+    num = cv2.blur(np.where(seen, hm, 0.0).astype(np.float32), (3, 3))
+    den = cv2.blur(seen.astype(np.float32), (3, 3))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = num / den
+    return np.where(seen, hm, np.where(den > 0.3, mean, np.nan)).astype(np.float32)
+
+
 def _colour_heights(scene: SlopeScene, size: tuple[int, int], k: float) -> np.ndarray:
     w, h = size
     if scene.heights is None:
         return np.full((h, w, 3), 110, np.uint8)
-    hm = np.asarray(scene.heights, dtype=np.float32)
+    hm = _fill_holes(np.asarray(scene.heights, dtype=np.float32))
     nv, nu = hm.shape
     u0, v0, u1, v1 = scene.roi_cm
     cu, cv = (u1 - u0) / nu, (v1 - v0) / nv  # cm per cell
