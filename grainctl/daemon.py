@@ -67,8 +67,15 @@ from grainctl.errors import GrainctlError
 from grainctl.events import EventBus
 from grainctl.notify import Notifier
 from grainctl.perception import Calibration, Observation, PerceptionError, calibrate, observe
-from grainctl.perception import slope_view
 from grainctl.perception.config import PerceptionConfig
+from grainctl.perception.slope_view import (
+    SlopeLayout,
+    height_map,
+    points,
+    render_png,
+    trajectories,
+    view_geometry,
+)
 from grainctl.policy import METHOD_MODEL, make_policy
 from grainctl.representations import depth_to_jet
 from grainctl.rig import Rig
@@ -81,8 +88,8 @@ from grainctl.store import (
     TrialStore,
 )
 from grainctl.store.records import jsonable
-from grainctl.trials.runner import TrialError, TrialRunner, leg_positions
 from grainctl.trial_media import Media, MediaError, build_media, plot_png
+from grainctl.trials.runner import TrialError, TrialRunner, leg_positions
 from grainctl.trials.tasks import TASKS, gantry_workspace, quadruped_workspace, spec_of
 
 if TYPE_CHECKING:
@@ -961,14 +968,14 @@ class Daemon:
 
     # --- the slope view and per-trial media ------------------------------------------
 
-    def slope_layout(self) -> slope_view.SlopeLayout:
+    def slope_layout(self) -> SlopeLayout:
         """The tank, the workspace and the dig locations, as :meth:`camera_geometry` has
         them (the tank alone before a calibration)."""
         calib = self.calibration
         cfg = calib.config if calib is not None else self.settings.perception
         geo = self.camera_geometry()
         regions = (geo.get("workspace") or {}).get("regions") or ()
-        return slope_view.SlopeLayout(
+        return SlopeLayout(
             tank_cm=(float(cfg.tank_cm[0]), float(cfg.tank_cm[1])),
             roi_cm=tuple(float(c) for c in cfg.roi_cm),  # type: ignore[arg-type]
             regions=tuple(tuple(float(c) for c in box) for box in regions),  # type: ignore[misc]
@@ -1001,9 +1008,8 @@ class Daemon:
             and time.monotonic() - self._idle_observed_at >= _IDLE_OBSERVE_S
         ):  # the obstacles seen while idle, as the depth view has them
             self._idle_observed_at = time.monotonic()
-            gantry_mm = (
-                tuple(rig.gantry.position_mm) if rig is not None and rig.gantry is not None else None
-            )
+            gantry = rig.gantry if rig is not None else None
+            gantry_mm = tuple(gantry.position_mm) if gantry is not None else None
             obs = await asyncio.to_thread(
                 self._observe_idle, frame, calib, self._idle_obs, gantry_mm
             )
@@ -1018,9 +1024,9 @@ class Daemon:
         live_id = live.id if live is not None else None
         layout = self.slope_layout()
         overlays = {
-            "obstacles": slope_view.points(self.obstacles),
-            "targets": slope_view.points(self.targets),
-            "predictions": slope_view.points(self.predictions),
+            "obstacles": points(self.obstacles),
+            "targets": points(self.targets),
+            "predictions": points(self.predictions),
         }
         store = self.store
 
@@ -1028,14 +1034,14 @@ class Daemon:
             heights = None
             if calib is not None:
                 try:
-                    heights = slope_view.height_map(calib.check_frame(frame), calib)
+                    heights = height_map(calib.check_frame(frame), calib)
                 except PerceptionError as err:
                     logger.debug("slope view without heights: %s", err)
             paths: dict[int, list[tuple[float, float]]] = {}
             if live_id is not None and store is not None:
                 with contextlib.suppress(StoreError):
-                    paths = slope_view.trajectories(store.steps(live_id))
-            return slope_view.render_png(layout.scene(heights=heights, paths=paths, **overlays))
+                    paths = trajectories(store.steps(live_id))
+            return render_png(layout.scene(heights=heights, paths=paths, **overlays))
 
         return await asyncio.to_thread(render)
 
@@ -1096,7 +1102,7 @@ class Daemon:
             "calibrated": calib is not None,
             "tank_cm": list(self.settings.perception.tank_cm),
             # the slope view (/api/camera/slope.png): pixels <-> slope cm, affine
-            "slope_view": slope_view.view_geometry(
+            "slope_view": view_geometry(
                 (calib.config if calib is not None else self.settings.perception).tank_cm
             ),
         }

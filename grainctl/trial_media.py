@@ -140,7 +140,7 @@ def write_mp4(frames: Sequence[np.ndarray], path: Path, fps: float = FPS) -> boo
     first = _even(frames[0])
     size = (first.shape[1], first.shape[0])
     for code in VIDEO_CODECS:
-        writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*code), fps, size)
+        writer = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*code), fps, size)
         try:
             if not writer.isOpened():
                 continue

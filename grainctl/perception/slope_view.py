@@ -208,8 +208,8 @@ def render(scene: SlopeScene, px_per_cm: float = PX_PER_CM) -> np.ndarray:
             line = [np.array(pts, np.int32)]
             cv2.polylines(img, line, False, _BLACK, 5, cv2.LINE_AA)
             cv2.polylines(img, line, False, colour(ident), 2, cv2.LINE_AA)
-        for p in pts[:-1]:
-            cv2.circle(img, p, 3, colour(ident), -1, cv2.LINE_AA)
+        for dot in pts[:-1]:
+            cv2.circle(img, dot, 3, colour(ident), -1, cv2.LINE_AA)
     for p in scene.predictions:
         if not (math.isfinite(p.x_cm) and math.isfinite(p.y_cm)):
             continue

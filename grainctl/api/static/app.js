@@ -36,6 +36,9 @@ let geometry = null; // GET /api/camera/geometry: pixel <-> slope cm homographie
 let placed = []; // [{kind: "target" | "obstacle", x_cm, y_cm}]
 let imageBusy = false;
 let imageAgain = false;
+let viewTab = "slope"; // the view shown: "slope" (GET /api/camera/slope.png) or "camera"
+let slopeBusy = false;
+let slopeAgain = false;
 let lastTrialLogged = ""; // the trial's last logged status: each is logged once
 let historyTimer = null; // a history reload due (steps come faster than it is needed)
 let tasksShown = ""; // the tasks the Task menu offers now, joined
@@ -127,6 +130,12 @@ async function loadGeometry() {
   } catch (err) {
     geometry = null;
   }
+  if (geometry && geometry.slope_view) {
+    const sv = geometry.slope_view;
+    $("slope-overlay").setAttribute("viewBox", `0 0 ${sv.width} ${sv.height}`);
+    $("slope").width = sv.width;
+    $("slope").height = sv.height;
+  }
   if (geometry) {
     $("overlay").setAttribute("viewBox", `0 0 ${geometry.width} ${geometry.height}`);
     $("depth").width = geometry.width;
@@ -143,6 +152,7 @@ function svg(name, attrs, text) {
 }
 
 function drawOverlay() {
+  drawSlopeOverlay();
   const o = $("overlay");
   o.replaceChildren();
   if (!geometry || !geometry.slope_to_pixel) return;
@@ -212,9 +222,113 @@ function onViewClick(ev) {
   say(`${kind} placed at (${x.toFixed(2)}, ${y.toFixed(2)}) cm`, false);
 }
 
+// --- the slope view: rectified, slope cm <-> pixels is an affine map -----------------------
+
+function drawSlopeOverlay() {
+  const o = $("slope-overlay");
+  o.replaceChildren();
+  const sv = geometry && geometry.slope_view;
+  if (!sv) return;
+  const k = sv.px_per_cm;
+  placedIndices().forEach(({ p, n }) => {
+    const [x, y] = apply(sv.slope_to_pixel, p.x_cm, p.y_cm);
+    if (p.kind === "target") {
+      // the success distance: 2.5 cm
+      o.appendChild(svg("rect", { x: x - 2.5 * k, y: y - 2.5 * k, width: 5 * k, height: 5 * k, class: "target" }));
+    } else {
+      o.appendChild(svg("circle", { cx: x, cy: y, r: 2.5 * k, class: "obstacle" }));
+    }
+    o.appendChild(svg("text", { x: x + 2.5 * k + 3, y: y - 2.5 * k, class: "label" }, String(n)));
+  });
+}
+
+function onSlopeClick(ev) {
+  const sv = geometry && geometry.slope_view;
+  if (!sv) {
+    say("no slope geometry yet", true);
+    return;
+  }
+  const r = $("slope").getBoundingClientRect();
+  const px = ((ev.clientX - r.left) * sv.width) / r.width;
+  const py = ((ev.clientY - r.top) * sv.height) / r.height;
+  const [x, y] = apply(sv.pixel_to_slope, px, py);
+  const kind = document.querySelector("input[name=place]:checked").value;
+  place(kind, x, y);
+  say(`${kind} placed at (${x.toFixed(2)}, ${y.toFixed(2)}) cm`, false);
+}
+
+function showTab(name) {
+  viewTab = name;
+  $("slope-view").hidden = name !== "slope";
+  $("view").hidden = name !== "camera";
+  $("tab-slope").setAttribute("aria-selected", String(name === "slope"));
+  $("tab-camera").setAttribute("aria-selected", String(name === "camera"));
+  refreshImage();
+}
+
+function refreshSlope() {
+  if (slopeBusy) {
+    slopeAgain = true;
+    return;
+  }
+  slopeBusy = true;
+  $("slope").src = "/api/camera/slope.png?t=" + Date.now();
+}
+
+function slopeDone(ok) {
+  slopeBusy = false;
+  $("view-note").textContent = ok ? "" : "no camera frame yet";
+  if (slopeAgain) {
+    slopeAgain = false;
+    refreshSlope();
+  }
+}
+
+// --- a trial's page: its steps, trajectory plot and video ------------------------------------
+
+function pos(list) {
+  return (list || []).map((o) => `${o.id} ${fmt(o)}`).join(", ");
+}
+
+async function showTrial(id) {
+  let t;
+  try {
+    t = await api("GET", `/api/trials/${id}`);
+  } catch (err) {
+    say(`trial ${id}: ${err.message}`, true);
+    return;
+  }
+  $("trial-detail").hidden = false;
+  $("detail-title").textContent = `Trial ${t.id}`;
+  let outcome = t.status;
+  if (t.status === "completed") outcome = t.success ? "success" : "no success";
+  $("detail-summary").textContent =
+    `${t.kind} ${t.method}${t.task ? " " + t.task : ""}: ${outcome}` +
+    `${t.reason ? " (" + t.reason + ")" : ""}, ${steps(t.excavations)}`;
+  const have = t.steps.length > 0;
+  $("detail-media").hidden = !have;
+  $("detail-plot").hidden = !have;
+  if (have) {
+    $("detail-media").href = `/api/trials/${t.id}/media`;
+    $("detail-plot").src = `/api/trials/${t.id}/plot.png?steps=${t.steps.length}`;
+  }
+  const tbody = $("detail-steps");
+  tbody.replaceChildren();
+  for (const s of t.steps) {
+    const dig = s.action === null || s.action === undefined ? "final" : String(s.action);
+    tbody.appendChild(
+      row([s.index, dig, pos(s.obstacles_before), pos(s.obstacles_after), pos(s.predicted), s.why]),
+    );
+  }
+}
+
 // --- the depth view -------------------------------------------------------------------
 
 function refreshImage() {
+  if (viewTab === "slope") {
+    refreshSlope();
+    return;
+  }
   if (imageBusy) {
     imageAgain = true;
     return;
@@ -539,6 +653,15 @@ function wire() {
   });
   $("kind").addEventListener("change", fillMethods);
   $("view").addEventListener("click", onViewClick);
+  $("slope-view").addEventListener("click", onSlopeClick);
+  $("tab-slope").addEventListener("click", () => showTab("slope"));
+  $("tab-camera").addEventListener("click", () => showTab("camera"));
+  $("slope").addEventListener("load", () => slopeDone(true));
+  $("slope").addEventListener("error", () => slopeDone(false));
+  $("history").addEventListener("click", (ev) => {
+    const tr = ev.target.closest("tr[data-trial]");
+    if (tr) showTrial(Number(tr.dataset.trial));
+  });
   $("point-form").addEventListener("submit", (ev) => {
     ev.preventDefault();
     const kind = document.querySelector("input[name=place]:checked").value;

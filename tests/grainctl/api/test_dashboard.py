@@ -151,6 +151,7 @@ def _drive(
     page.goto(url + "/")
     expect(page.locator("#state")).to_have_text("idle", timeout=10_000)
     expect(page.locator("#devices tr")).to_have_count(3)  # gantry, leg0, camera
+    page.click("#tab-camera")  # the slope view is the first tab (test_dashboard_slope.py)
     page.wait_for_function("document.getElementById('depth').naturalWidth === 640")
     page.wait_for_function("document.querySelectorAll('#overlay .grid').length > 0")
     # where targets may go, as trials check it; only the tasks this (gantry) rig runs
