@@ -72,6 +72,7 @@ from grainctl.perception.slope_view import (
     SlopeLayout,
     height_map,
     points,
+    predicted_outcomes,
     render_png,
     trajectories,
     view_geometry,
@@ -1040,7 +1041,11 @@ class Daemon:
             paths: dict[int, list[tuple[float, float]]] = {}
             if live_id is not None and store is not None:
                 with contextlib.suppress(StoreError):
-                    paths = trajectories(store.steps(live_id))
+                    steps = store.steps(live_id)
+                    paths = trajectories(steps)
+                    # the last dig's predicted outcomes, with their spread when recorded
+                    if steps and predicted_outcomes(steps[-1].predictions):
+                        overlays["predictions"] = predicted_outcomes(steps[-1].predictions)
             return render_png(layout.scene(heights=heights, paths=paths, **overlays))
 
         return await asyncio.to_thread(render)

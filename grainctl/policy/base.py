@@ -79,9 +79,12 @@ class Decision:
     # predicted next centre, per obstacle id: (n_candidates, 2) cm, in candidate order
     predictions: dict[int, np.ndarray] | None
     reason: str  # why this action (or why stop), for the record and the dashboard
+    # the spread of each prediction, per obstacle id: (n_candidates, 2) cm, one standard
+    # deviation across and downhill (a model that gives samples of the outcome)
+    spread: dict[int, np.ndarray] | None = None
 
     def to_json(self) -> dict[str, object]:
-        return {
+        doc: dict[str, object] = {
             "action": None if self.action is None else self.action.index,
             "scores": [float(s) for s in self.scores],
             "predictions": None
@@ -89,6 +92,11 @@ class Decision:
             else {str(k): np.asarray(v).round(3).tolist() for k, v in self.predictions.items()},
             "reason": self.reason,
         }
+        if self.spread is not None:
+            doc["spread"] = {
+                str(k): np.asarray(v).round(3).tolist() for k, v in self.spread.items()
+            }
+        return doc
 
 
 class Predictor(Protocol):

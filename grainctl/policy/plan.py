@@ -217,6 +217,7 @@ class PlanPolicy:
             )
             for i in ids
         }
+        spread = {i: _spread(first, i, predictions[i]) for i in ids}
         scores = tuple(float(x) for x in q)
         cand = cands[best]
         what = f"expected value {q[best]:.3f} against {now:.3f} now"
@@ -227,6 +228,7 @@ class PlanPolicy:
                 predictions,
                 f"stop: no excavation is expected to raise the chance of placing every "
                 f"obstacle ({what}, best at {cand.index}; {self.outcomes.name})",
+                spread,
             )
         row = first[best]
         placed = expect(row, [sum(self._placed(s)) for s in row])
@@ -235,7 +237,7 @@ class PlanPolicy:
             f"excavate at {cand.index}: {what} (after it: {placed:.1f} placed, "
             f"{100 * lost:.0f} % lost; depth {self.config.depth}; {self.outcomes.name})"
         )
-        return Decision(cand, scores, predictions, reason)
+        return Decision(cand, scores, predictions, reason, spread)
 
     def _branch(self, outcomes: list[PlanState]) -> list[PlanState]:
         """At most ``branch`` of a dig's sampled outcomes, evenly spaced (in the model's
@@ -258,6 +260,20 @@ class PlanPolicy:
     def _history_moves(self, inp: DecisionInput) -> tuple[dict[int, float], ...]:
         """The movements of the trial's last excavations (perceived)."""
         return tuple(movements(s) for s in inp.history[-self.config.still_steps :])
+
+
+def _spread(first: list[list[PlanState]], ident: int, mean: np.ndarray) -> np.ndarray:
+    """``(A, 2)`` cm: the weighted standard deviation of obstacle ``ident``'s sampled
+    outcomes of each candidate, across and downhill, about their expectation ``mean``."""
+    return np.array(
+        [
+            [
+                math.sqrt(max(expect(row, [(s.positions[ident][k] - m[k]) ** 2 for s in row]), 0))
+                for k in (0, 1)
+            ]
+            for row, m in zip(first, mean, strict=True)
+        ]
+    )
 
 
 class ModelOutcomes:

@@ -144,3 +144,11 @@ def test_media_of_unknown_or_empty_trials_is_404_and_changes_nothing(
         assert r.status_code == 404 and "no recorded steps" in r.json()["detail"]
     assert client.get("/api/trials/0/media").status_code == 422
     assert sorted(p.name for p in (daemon.data_dir / "media").glob("*")) == before
+
+
+def test_the_new_endpoints_are_in_the_schema(ran: tuple[TestClient, int, dict]) -> None:
+    client, _, _ = ran
+    paths = client.get("/openapi.json").json()["paths"]
+    assert "get" in paths["/api/camera/slope.png"]
+    assert "get" in paths["/api/trials/{trial_id}/media"]
+    assert "get" in paths["/api/trials/{trial_id}/plot.png"]

@@ -209,3 +209,17 @@ def test_model_outcomes_give_the_samples_with_their_weights_or_the_median_alone(
         [(12.0, 1.0)],
     ]
     assert "median" in median.name
+
+
+def test_the_decision_records_the_spread_of_each_predicted_outcome() -> None:
+    # dig 0: two equally likely outcomes 6 cm apart downhill; dig 1: one sure outcome
+    def two(pos: dict[int, XY]) -> list[dict[int, XY]]:
+        return [{0: (30.0, 30.0)}, {0: (30.0, 36.0)}]
+
+    table = TableOutcomes({0: two, 1: shift(o0=(0, 8))})
+    d = PlanPolicy(table, config=PlanConfig(depth=1)).decide(
+        _inp({0: (30.0, 10.0)}, {0: (30.0, 30.0)}, 2)
+    )
+    assert d.spread is not None
+    assert d.spread[0].tolist() == [[0.0, pytest.approx(3.0)], [0.0, 0.0]]
+    assert d.to_json()["spread"] == {"0": [[0.0, 3.0], [0.0, 0.0]]}
