@@ -685,8 +685,35 @@ def write_report(result: EvaluateResult, out: Path) -> dict[str, Any]:
             f"{task}: the oracle completed {f['checked'] - f['rejected']} of {f['checked']} "
             f"drawn placements; the {f['rejected']} others were drawn again."
         )
+    md += trials_table(result.outcomes, plots=cfg.plots)
     (out / "report.md").write_text("\n".join(md))
     return doc
+
+
+def trials_table(outcomes: list[TrialOutcome], *, plots: bool) -> list[str]:
+    """``report.md``'s lines on each trial: its outcome and its trajectory plot."""
+    if not outcomes:
+        return []
+    lines = [
+        "",
+        "## Trials",
+        "",
+        "| trial | task | method | outcome | excavations | final distance cm | plot |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for o in outcomes:
+        verdict = {True: "success", False: "failure", None: o.status}[o.success]
+        dists = ", ".join("--" if d is None else f"{d:.1f}" for d in o.final_distances_cm)
+        plot = f"[plot](plots/{plot_name(o)})" if plots else ""
+        lines.append(
+            f"| {o.trial_id} | {o.task} | {o.method} | {verdict} | {o.steps} | {dists} | {plot} |"
+        )
+    return [*lines, ""]
+
+
+def plot_name(outcome: TrialOutcome) -> str:
+    """The file name of a trial's trajectory plot in ``plots/``."""
+    return f"{outcome.task}-{outcome.trial_id:05d}-{outcome.method}.png"
 
 
 def plot_trial(store: TrialStore, outcome: TrialOutcome, runner: TrialRunner, out: Path) -> Path:
@@ -694,6 +721,6 @@ def plot_trial(store: TrialStore, outcome: TrialOutcome, runner: TrialRunner, ou
     cands = [(c.index, c.at_cm[0], c.at_cm[1]) for c in runner.candidates]
     png = trajectory_png(steps, outcome, cands, runner.workspace.regions, runner.options.success_cm)
     out.mkdir(parents=True, exist_ok=True)
-    path = out / f"{outcome.task}-{outcome.trial_id:05d}-{outcome.method}.png"
+    path = out / plot_name(outcome)
     path.write_bytes(png)
     return path

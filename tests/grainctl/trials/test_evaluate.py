@@ -135,4 +135,6 @@ def test_evaluate_command_writes_table_report_and_plots(
     assert "| Single obstacle, single task | GRAIN |" in (out / "report.md").read_text()
     plots = sorted((out / "plots").glob("*.png"))
     assert len(plots) == 2 and all(p.stat().st_size > 1000 for p in plots)
+    md = (out / "report.md").read_text()
+    assert "## Trials" in md and all(f"[plot](plots/{p.name})" in md for p in plots)
     assert (out / "store" / "trials.sqlite").is_file()
