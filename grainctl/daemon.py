@@ -978,8 +978,8 @@ class Daemon:
         regions = (geo.get("workspace") or {}).get("regions") or ()
         return SlopeLayout(
             tank_cm=(float(cfg.tank_cm[0]), float(cfg.tank_cm[1])),
-            roi_cm=tuple(float(c) for c in cfg.roi_cm),  # type: ignore[arg-type]
-            regions=tuple(tuple(float(c) for c in box) for box in regions),  # type: ignore[misc]
+            roi_cm=cfg.roi_cm,
+            regions=tuple((float(b[0]), float(b[1]), float(b[2]), float(b[3])) for b in regions),
             grid=tuple((int(g["index"]), g["x_cm"], g["y_cm"]) for g in geo.get("grid", ())),
         )
 

@@ -204,7 +204,8 @@ def build_media(
     finally:
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
-    for old in cache_dir.glob(f"trial-{trial_id}-*"):  # made for fewer steps
+    # made for fewer steps, or left half-written by a killed process
+    for old in [*cache_dir.glob(f"trial-{trial_id}-*"), *cache_dir.glob(f".trial-{trial_id}-*")]:
         if old.name != media.path.name:
             with contextlib.suppress(OSError):
                 old.unlink()

@@ -63,6 +63,7 @@ def test_the_video_has_a_frame_a_step_and_is_rebuilt_for_more_steps(tmp_path: Pa
             assert (np.abs(ring - colour).max(axis=1) < 60).any()
         assert trial_media.build_media(store, tid, None, LAYOUT, cache) == media  # cached
         _add(store, tid, 2, 20.0)
+        (cache / f".trial-{tid}-3-killed.mp4").write_bytes(b"half")  # a killed build's
         again = trial_media.build_media(store, tid, None, LAYOUT, cache)
         assert again.path.name.startswith(f"trial-{tid}-3.")
         assert sorted(p.name for p in cache.iterdir()) == [again.path.name]  # old one gone
