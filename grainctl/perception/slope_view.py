@@ -123,22 +123,23 @@ def height_map_from_mm(depth_mm: np.ndarray, calib: Calibration) -> np.ndarray:
     return height_map(depth, calib)
 
 
-def _fill_holes(hm: np.ndarray) -> np.ndarray:
-    """Cells no depth pixel fell in, between seen ones (the forward mapping leaves some
-    at 0.25 cm cells), get the mean of their seen 3x3 neighbours."""
+def _smooth(hm: np.ndarray) -> np.ndarray:
+    """The mean of each cell's seen 3x3 neighbours (0.75 cm at 0.25 cm cells, far below an
+    obstacle's size): the sensor's noise smoothed, and the cells no depth pixel fell in
+    between seen ones (the forward mapping leaves some) filled."""
     seen = np.isfinite(hm)
     num = cv2.blur(np.where(seen, hm, 0.0).astype(np.float32), (3, 3))
     den = cv2.blur(seen.astype(np.float32), (3, 3))
     with np.errstate(invalid="ignore", divide="ignore"):
         mean = num / den
-    return np.where(seen, hm, np.where(den > 0.3, mean, np.nan)).astype(np.float32)
+    return np.where(den > 0.3, mean, np.nan).astype(np.float32)
 
 
 def _colour_heights(scene: SlopeScene, size: tuple[int, int], k: float) -> np.ndarray:
     w, h = size
     if scene.heights is None:
         return np.full((h, w, 3), 110, np.uint8)
-    hm = _fill_holes(np.asarray(scene.heights, dtype=np.float32))
+    hm = _smooth(np.asarray(scene.heights, dtype=np.float32))
     nv, nu = hm.shape
     u0, v0, u1, v1 = scene.roi_cm
     cu, cv = (u1 - u0) / nu, (v1 - v0) / nv  # cm per cell

@@ -186,6 +186,7 @@ function placedIndices() {
 function place(kind, x, y) {
   placed.push({ kind, x_cm: Math.round(x * 100) / 100, y_cm: Math.round(y * 100) / 100 });
   renderPlaced();
+  refreshImage(); // the view as it is now: an ended trial's drawings are gone
 }
 
 function renderPlaced() {

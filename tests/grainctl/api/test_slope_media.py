@@ -73,6 +73,15 @@ def test_the_slope_view_is_a_png_of_the_tank_at_the_geometry_scale(
     assert img.std() > 5
 
 
+def test_an_ended_trials_drawings_are_cleared_for_the_next_one(
+    ran: tuple[TestClient, int, dict],
+) -> None:
+    client, _, trial = ran
+    assert trial["targets"]  # the trial had a target, drawn while it ran
+    st = client.get("/api/status").json()
+    assert st["state"] == "idle" and st["targets"] == [] and st["predicted"] == []
+
+
 def test_the_slope_view_is_503_without_a_frame(ran: tuple[TestClient, int, dict]) -> None:
     client, _, _ = ran
     camera = client.app.state.daemon.rig.camera  # type: ignore[attr-defined]
