@@ -31,6 +31,7 @@ logger = logging.getLogger(__name__)
 VIDEO_CODECS: tuple[str, ...] = ("avc1", "mp4v")  # MP4 fourccs, tried in order
 FPS = 2.0  # steps a second
 GIF_FRAME_MS = 500
+_UNAVAILABLE: set[str] = set()  # codecs whose writer did not open: not tried again
 
 
 class MediaError(GrainctlError):
@@ -140,9 +141,13 @@ def write_mp4(frames: Sequence[np.ndarray], path: Path, fps: float = FPS) -> boo
     first = _even(frames[0])
     size = (first.shape[1], first.shape[0])
     for code in VIDEO_CODECS:
+        if code in _UNAVAILABLE:
+            continue
         writer = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*code), fps, size)
         try:
             if not writer.isOpened():
+                logger.info("no %s video codec here", code)
+                _UNAVAILABLE.add(code)
                 continue
             for f in frames:
                 writer.write(_even(f))
