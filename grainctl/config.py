@@ -84,7 +84,7 @@ class ApiSettings(BaseModel):
 
 NOTIFY_SECRET_ENV = "GRAINCTL_NOTIFY_SECRET"
 # what a webhook may be sent for: a trial's end as ``trial.<its status>``, a latched fault,
-# a latched e-stop (README "Notifications")
+# a latched e-stop, the trial queue run to its end (README "Notifications")
 NOTIFY_EVENTS = (
     "trial.completed",
     "trial.aborted",
@@ -93,6 +93,7 @@ NOTIFY_EVENTS = (
     "trial.interrupted",
     "fault",
     "estop",
+    "queue.finished",
 )
 
 

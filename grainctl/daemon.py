@@ -86,6 +86,7 @@ from grainctl.trials.tasks import TASKS, gantry_workspace, quadruped_workspace, 
 if TYPE_CHECKING:
     from drivers.realsense import DepthFrame
     from grainctl.collect_plan import PlanEntry
+    from grainctl.queue import QueueRunner
 
 logger = logging.getLogger(__name__)
 
@@ -554,6 +555,7 @@ class Daemon:
         self._background: set[asyncio.Task[None]] = set()
         self._shutdown_done = False
         self._switch_interval: float | None = None
+        self.queue: QueueRunner | None = None  # the trial queue, from start()
 
     # --- start ------------------------------------------------------------------------
 
@@ -588,6 +590,15 @@ class Daemon:
         except OSError as err:
             self._latch(RigState.FAULT, f"rig failed to open: {err}")
         await self._load_calibration()
+        await self._start_queue()
+
+    async def _start_queue(self) -> None:
+        # imported here: grainctl.queue reads trial bodies as the API does, and the API
+        # imports this module (by now grainctl.queue's imports are loaded)
+        from grainctl.queue import QueueRunner
+
+        self.queue = QueueRunner(self)
+        await self.queue.start()
 
     async def _load_calibration(self) -> None:
         path = self.data_dir / CALIBRATION_FILE
@@ -764,6 +775,8 @@ class Daemon:
         if self._shutdown_done:
             return
         self._shutdown_done = True
+        if self.queue is not None:  # first: no queued trial starts from here
+            await self.queue.stop()
         live = self.trial
         if live is not None and live.task is not None:
             if live.override is None:
@@ -885,6 +898,7 @@ class Daemon:
             # the learned models' number format; null until torch is loaded
             "inference": self.inference,
             "uptime_s": round(time.time() - self.started_at, 3),
+            "queue": self.queue.summary() if self.queue is not None else None,
         }
 
     # --- the depth view ---------------------------------------------------------------

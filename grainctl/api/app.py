@@ -18,6 +18,7 @@ from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
 
 from grainctl import __version__
 from grainctl.api import camera, events, system, trials
+from grainctl.api import queue as trial_queue
 from grainctl.api.auth import ApiToken, resolve_token
 from grainctl.api.limits import BodyLimit
 from grainctl.config import DEFAULT_CONFIG, Settings
@@ -99,7 +100,7 @@ def create_app(
         app.add_middleware(
             CORSMiddleware,
             allow_origins=list(settings.api.cors_origins),
-            allow_methods=["GET", "POST"],
+            allow_methods=["GET", "POST", "DELETE"],
             allow_headers=["Authorization", "Content-Type"],
         )
     app.add_exception_handler(RequestValidationError, _validation_error)
@@ -110,6 +111,7 @@ def create_app(
     app.include_router(events.router)
     app.include_router(trials.router)
     app.include_router(camera.router)
+    app.include_router(trial_queue.router)
     _mount_docs(app)
     _mount_dashboard(app)
     return app
