@@ -93,3 +93,41 @@ def test_sigkill_mid_trial_leaves_it_interrupted_with_every_step(
         report = store.check_integrity()
         assert report.ok, report.problems
         assert report.n_frames_checked >= len(committed) + 1
+
+
+@pytest.mark.timeout(300)
+def test_sigkill_mid_queue_leaves_the_trial_interrupted_and_the_queue_goes_on(
+    tmp_path: Path, serve: Callable[[], Served]
+) -> None:
+    first = serve()
+    batch = {
+        "kind": "manipulate",
+        "methods": ["baseline"],
+        "tasks": ["single"],
+        "seeds": [1, 2, 3],
+        "max_steps": 4,
+        # a target the obstacle does not reach in a few steps: every trial runs 4 steps
+        "obstacles": [{"x_cm": 20.0, "y_cm": 12.0}],
+        "targets": [{"x_cm": 35.0, "y_cm": 37.5}],
+    }
+    r = first.http.post("/api/queue", json={"batch": batch}, headers=AUTH)
+    assert r.status_code == 201, r.text
+    one, two, three = (e["id"] for e in r.json()["entries"])
+    q = first.wait("/api/queue", lambda q: q["current"] == two and q["trial_id"] is not None)
+    second_trial = q["trial_id"]
+    first.wait(f"/api/trials/{second_trial}", lambda t: t["n_steps"] >= 1)
+    first.stop(signal.SIGKILL)
+
+    again = serve()
+    q = again.wait("/api/queue", lambda q: q["state"] == "empty", timeout=120)
+    assert q["entries"] == []
+    done = {e["id"]: e for e in q["done"]}
+    assert [e["id"] for e in q["done"]] == [three, two, one]  # newest first
+    assert done[one]["status"] == "completed"
+    assert done[two]["status"] == "interrupted" and done[two]["trial_id"] == second_trial
+    assert done[three]["status"] == "completed"
+    assert done[three]["trial_id"] > second_trial
+    trial = again.http.get(f"/api/trials/{second_trial}").json()
+    assert trial["status"] == "interrupted", trial
+    third = again.http.get(f"/api/trials/{done[three]['trial_id']}").json()
+    assert third["status"] == "completed" and third["seed"] == 3
