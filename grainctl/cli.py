@@ -19,6 +19,7 @@ PLUGINS = (
     "grainctl.model.cli",
     "grainctl.collect",
     "grainctl.client",
+    "grainctl.queue_cli",
     "grainctl.trials.cli",
     "grainctl.record",
     "grainctl.tokens",

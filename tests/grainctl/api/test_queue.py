@@ -38,8 +38,8 @@ def test_bad_entries_are_refused_and_nothing_is_queued(client: TestClient) -> No
     batch = {"kind": "manipulate", "methods": ["baseline"], "seeds": [1]}
     r = client.post("/api/queue", json={"batch": {**batch, "tasks": ["quadruped"]}}, headers=AUTH)
     assert _loc(r) == ["body", "batch", "tasks"]
-    r = client.post("/api/queue", json={"batch": {**batch, "tasks": ["single"],
-                                                  "methods": ["telepathy"]}}, headers=AUTH)  # fmt: skip
+    telepathy = {**batch, "tasks": ["single"], "methods": ["telepathy"]}
+    r = client.post("/api/queue", json={"batch": telepathy}, headers=AUTH)
     assert _loc(r) == ["body", "batch", "methods"]
     big = {**batch, "tasks": ["single"], "seeds": list(range(101)), "repeats": 10}
     r = client.post("/api/queue", json={"batch": big}, headers=AUTH)
