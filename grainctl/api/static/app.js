@@ -438,6 +438,10 @@ function connectEvents() {
     loadStatus();
     loadHistory();
   });
+  // the trial queue changed (queue.js)
+  es.addEventListener("queue", () => {
+    if (typeof loadQueue === "function") loadQueue();
+  });
   es.addEventListener("fault", (ev) => {
     const f = JSON.parse(ev.data);
     log(`fault ${f.device}: ${f.reason}`, "ev-fault");
