@@ -63,9 +63,12 @@ def test_every_mutating_route_needs_the_token(client: TestClient) -> None:
         if method not in ("GET", "HEAD", "OPTIONS")
     ]
     expected = {"/api/estop", "/api/reset", "/api/trials", "/api/trials/1/abort",
-                "/api/trials/1/continue"}  # fmt: skip
+                "/api/trials/1/continue", "/api/queue", "/api/queue/1/move",
+                "/api/queue/pause", "/api/queue/resume", "/api/queue/1"}  # fmt: skip
     assert expected <= {p for p, _ in mutating}, mutating
     for path, method in mutating + hidden:
+        # a new window of failed authentications for each route (429 after too many)
+        client.app.state.auth_limiter = None  # type: ignore[attr-defined]
         assert client.request(method, path).status_code == 401, path
         bad = {"Authorization": "Bearer wrong"}
         assert client.request(method, path, headers=bad).status_code == 401, path
