@@ -37,7 +37,6 @@ from typing import TYPE_CHECKING, Any
 
 from pydantic import ValidationError
 
-from grainctl.api.trials import TrialBody, collect_request, manipulate_request
 from grainctl.daemon import Conflict, InvalidRequest, NotFound, RigState, Unavailable
 from grainctl.errors import GrainctlError
 from grainctl.store import StoreError, TrialNotFound
@@ -96,6 +95,9 @@ class QueueEntry:
 def trial_request(body: Mapping[str, Any]) -> Any:
     """The daemon's request for a trial body, validated as ``POST /api/trials`` does
     (pydantic's ``ValidationError``, :class:`InvalidRequest` or ``ValueError``)."""
+    # imported here: grainctl.api imports this module (loaded by the time this runs)
+    from grainctl.api.trials import TrialBody, collect_request, manipulate_request
+
     parsed = TrialBody.model_validate(body)
     return collect_request(parsed) if parsed.kind == "collect" else manipulate_request(parsed)
 
