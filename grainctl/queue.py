@@ -267,13 +267,14 @@ class QueueRunner:
         return changed
 
     def _recovered_trial(self, entry: QueueEntry) -> int | None:
-        """The trial that the store marked interrupted at this start and that began
-        after the entry was started: the entry's, recorded before its id was saved."""
+        """The first trial stored after the entry was started: the entry's, recorded
+        before its id was saved (the store marked it interrupted at this start, or the
+        shutdown that stopped the queue recorded its end)."""
         store = self.daemon.store
         assert store is not None and entry.started_at is not None
-        for trial_id in store.recovered:
-            if store.get_trial(trial_id).created_at >= entry.started_at:
-                return trial_id
+        for record in reversed(store.list_trials(limit=10)):
+            if record.created_at >= entry.started_at:
+                return record.id
         return None
 
     async def save(self) -> None:
