@@ -8,7 +8,8 @@ trial's end status, or ``refused`` for a request this rig turned down at its sta
 
 A queued trial that ends ``fault`` or ``estopped`` holds the queue until the daemon is
 reset (``POST /api/reset``); a fault or e-stop latched between trials holds it too, as
-the rig is not idle. ``pause`` holds it until ``resume``, across restarts.
+the rig is not idle. ``pause`` holds it until ``resume``, across restarts (``resume``
+also lifts the hold of a queued trial's fault once the rig is idle again).
 
 Persistence: the queue is ``<data dir>/queue.json``, rewritten whole and atomically
 (temp file, fsync, rename, fsync of the folder) after every change, before the change
@@ -316,7 +317,10 @@ class QueueRunner:
         self._changed()
 
     async def resume(self) -> None:
+        """Lift a pause, and the hold of a queued trial's fault or e-stop (the rig's own
+        latched state still holds the queue until the reset)."""
         self.queue.paused, self.queue.pause_reason = False, ""
+        self.held = ""
         await self.save()
         self._changed()
 
