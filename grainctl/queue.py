@@ -42,10 +42,13 @@ from grainctl.daemon import Conflict, InvalidRequest, NotFound, RigState, Unavai
 from grainctl.errors import GrainctlError
 from grainctl.store import StoreError, TrialNotFound
 from grainctl.store.frames import FileOps, write_atomic
+from grainctl.trials.runner import leg_positions
+from grainctl.trials.tasks import gantry_workspace, quadruped_workspace
 
 if TYPE_CHECKING:
     from grainctl.daemon import Daemon
     from grainctl.events import Event, Subscription
+    from grainctl.trials.tasks import Workspace
 
 logger = logging.getLogger(__name__)
 
@@ -495,25 +498,50 @@ class EntryInvalid(InvalidRequest):
         self.loc = loc
 
 
-def check_body(body: Mapping[str, Any], tasks: Sequence[str]) -> None:
+def check_body(
+    body: Mapping[str, Any], tasks: Sequence[str], workspace: Workspace | None = None
+) -> None:
     """Refuse (``ValidationError``, :class:`InvalidRequest`, ``ValueError``) a trial body
-    that ``POST /api/trials`` would refuse before starting anything: out of range, or a
-    task that this rig does not run (``tasks``: the daemon's)."""
+    that ``POST /api/trials`` would refuse before starting anything: out of range, a task
+    that this rig does not run (``tasks``: the daemon's), targets outside ``workspace``
+    (the rig's, None before a calibration)."""
     request = trial_request(body)
-    if body.get("kind") == "manipulate" and request.task not in tasks:
+    if body.get("kind") != "manipulate":
+        return
+    if request.task not in tasks:
         raise InvalidRequest(
             "task", f"task {request.task!r} cannot run on this rig (it runs {', '.join(tasks)})"
         )
+    if workspace is not None:
+        try:
+            request.check_workspace(workspace)
+        except ValueError as err:
+            raise InvalidRequest("targets", str(err)) from None
+
+
+def rig_workspace(daemon: Daemon) -> Workspace | None:
+    """Where a trial's targets may lie on this rig, as the trial runner and the camera's
+    geometry (:meth:`Daemon.camera_geometry`) have it; None without a calibration."""
+    calib = daemon.calibration
+    if calib is None:
+        return None
+    tank = calib.config.tank_cm
+    if daemon.settings.rig.mode == "quadruped":
+        return quadruped_workspace(list(leg_positions(daemon.settings).values()), tank)
+    return gantry_workspace([(float(u), float(v)) for u, v in calib.grid_slope_cm()], tank)
 
 
 def check_bodies(
-    bodies: Sequence[Mapping[str, Any]], tasks: Sequence[str], where: tuple[str | int, ...]
+    bodies: Sequence[Mapping[str, Any]],
+    tasks: Sequence[str],
+    where: tuple[str | int, ...],
+    workspace: Workspace | None = None,
 ) -> None:
     """:func:`check_body` for each; :class:`EntryInvalid` for the first refused, its
     ``loc`` ``where + (index, field)``."""
     for i, body in enumerate(bodies):
         try:
-            check_body(body, tasks)
+            check_body(body, tasks, workspace)
         except ValidationError as err:
             first = err.errors()[0]
             loc = tuple(first.get("loc", ()))
@@ -558,15 +586,36 @@ def expand_batch(batch: Mapping[str, Any]) -> list[dict[str, Any]]:
     return out
 
 
-def check_batch(batch: Mapping[str, Any], tasks: Sequence[str]) -> list[dict[str, Any]]:
+def check_batch(
+    batch: Mapping[str, Any], tasks: Sequence[str], workspace: Workspace | None = None
+) -> list[dict[str, Any]]:
     """The batch's trial bodies, checked; a refused one is named by the batch's field
     (``("batch", "tasks")`` for a task this rig does not run)."""
     bodies = expand_batch(batch)
     fields = {v: k for k, v in BATCH_AXES.items()}
     try:
-        check_bodies(bodies, tasks, ())
+        check_bodies(bodies, tasks, (), workspace)
     except EntryInvalid as err:
         field = next((str(p) for p in err.loc[1:] if isinstance(p, str)), "")
         name = fields.get(field, field)
         raise EntryInvalid(("batch", name) if name else ("batch",), str(err)) from None
+    return bodies
+
+
+def checked_bodies(
+    trials: Sequence[Mapping[str, Any]] | None,
+    batch: Mapping[str, Any] | None,
+    tasks: Sequence[str],
+    workspace: Workspace | None,
+) -> list[dict[str, Any]]:
+    """The trial bodies of ``POST /api/queue`` (``trials`` or a ``batch``), each checked
+    (:class:`EntryInvalid` naming the first refused). Pure: a worker thread runs it, as
+    a thousand entries take tens of ms."""
+    if (trials is None) == (batch is None):
+        raise EntryInvalid((), "give either trials or batch")
+    if batch is not None:
+        return check_batch(batch, tasks, workspace)
+    assert trials is not None
+    bodies = [dict(t) for t in trials]
+    check_bodies(bodies, tasks, ("trials",), workspace)
     return bodies

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import asyncio
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Path, Query, status
@@ -13,7 +14,13 @@ from grainctl.api.auth import Authorized
 from grainctl.api.deps import DaemonDep
 from grainctl.api.trials import MAX_STEPS, SlopePoint, TrialBody
 from grainctl.daemon import Daemon, Unavailable
-from grainctl.queue import MAX_ENTRIES, EntryInvalid, QueueRunner, check_batch, check_bodies
+from grainctl.queue import (
+    MAX_ENTRIES,
+    EntryInvalid,
+    QueueRunner,
+    checked_bodies,
+    rig_workspace,
+)
 
 router = APIRouter(prefix="/api", tags=["queue"])
 
@@ -78,20 +85,19 @@ async def get_queue(
 @router.post("/queue", status_code=status.HTTP_201_CREATED)
 async def add_to_queue(body: QueueBody, daemon: DaemonDep, _: Authorized) -> dict[str, Any]:
     """Queue trials, or a batch; 422 (naming the entry and field) queues nothing."""
-    if (body.trials is None) == (body.batch is None):
-        raise _invalid(EntryInvalid((), "give either trials or batch"))
+    runner = _runner(daemon)
+    trials = [t.model_dump(mode="json", exclude_unset=True) for t in body.trials or ()]
+    batch = body.batch.model_dump(mode="json", exclude_unset=True) if body.batch else None
     try:
-        if body.batch is not None:
-            bodies = check_batch(
-                body.batch.model_dump(mode="json", exclude_unset=True), daemon.tasks()
-            )
-        else:
-            assert body.trials is not None
-            bodies = [t.model_dump(mode="json", exclude_unset=True) for t in body.trials]
-            check_bodies(bodies, daemon.tasks(), ("trials",))
+        bodies = await asyncio.to_thread(
+            checked_bodies,
+            trials if body.trials is not None else None,
+            batch,
+            daemon.tasks(),
+            rig_workspace(daemon),
+        )
     except EntryInvalid as err:
         raise _invalid(err) from None
-    runner = _runner(daemon)
     added = await runner.add(bodies)
     return {"entries": [e.to_json() for e in added], **runner.summary()}
 

@@ -35,6 +35,11 @@ def test_bad_entries_are_refused_and_nothing_is_queued(client: TestClient) -> No
     assert _loc(r)[:3] == ["body", "trials", 1] and "max_steps" in _loc(r)
     r = client.post("/api/queue", json={"trials": [{"kind": "manipulate"}]}, headers=AUTH)
     assert r.status_code == 422
+    outside = {**M, "targets": [{"x_cm": 5.0, "y_cm": 5.0}]}  # as POST /api/trials refuses
+    r = client.post("/api/queue", json={"trials": [outside]}, headers=AUTH)
+    assert _loc(r) == ["body", "trials", 0, "targets"] and "workspace" in r.text
+    r = client.post("/api/queue", json={"trials": [M] * 1000}, headers=AUTH)
+    assert r.status_code == 413  # over the 64 KiB body limit
     batch = {"kind": "manipulate", "methods": ["baseline"], "seeds": [1]}
     r = client.post("/api/queue", json={"batch": {**batch, "tasks": ["quadruped"]}}, headers=AUTH)
     assert _loc(r) == ["body", "batch", "tasks"]
