@@ -11,7 +11,7 @@ from typing import Any
 
 import pytest
 
-from grainctl.daemon import Conflict, NotFound
+from grainctl.daemon import Conflict, Daemon, NotFound
 from grainctl.queue import (
     MAX_ENTRIES,
     QUEUE_FILE,
@@ -23,6 +23,8 @@ from grainctl.queue import (
     expand_batch,
 )
 from grainctl.store import TrialStore
+from tests.grainctl.api.support import sim_settings
+from tests.grainctl.test_notify import SECRET, Receiver, verified
 
 TASKS = ("single", "sequential", "multi", "unseen")
 M = {"kind": "manipulate", "task": "single", "method": "baseline"}
@@ -150,3 +152,20 @@ def test_an_entry_whose_trial_id_was_not_saved_finds_it_or_is_interrupted(
         assert runner.queue.entries == []
     finally:
         runner.daemon.store.close()  # type: ignore[union-attr]
+
+
+async def test_the_queue_run_to_its_end_sends_queue_finished(tmp_path: Path) -> None:
+    async with Receiver() as rx:
+        notify = {"urls": [rx.url], "secret": SECRET, "events": ["queue.finished"]}
+        d = Daemon(sim_settings(notify=notify), data_dir=tmp_path, preload_model=False)
+        await d.start()
+        try:
+            assert d.queue is not None
+            added = await d.queue.add([{**M, "max_steps": 1, "seed": s} for s in (1, 2)])
+            (got,) = await rx.wait(1, "queue.finished")
+        finally:
+            await d.shutdown()
+    done = verified(got)["data"]["done"]
+    assert [e["id"] for e in done] == [e.id for e in added]
+    assert [e["status"] for e in done] == ["completed", "completed"]
+    assert all(isinstance(e["trial_id"], int) for e in done)
