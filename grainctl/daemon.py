@@ -563,9 +563,16 @@ class Daemon:
         """Open the store and the rig, load or compute the calibration. A device that
         fails to open leaves the daemon up, in ``fault``; a store that cannot be opened
         (another process holds it, say) stops start-up."""
+        # imported here, before the devices open: grainctl.queue reads trial bodies as
+        # the API does, and the API imports this module
+        from grainctl.queue import QueueRunner
+
+        self.queue = QueueRunner(self)
         # first, so that a device fault at open is sent too
         await self.notifier.start(self.events)
         self.store = await asyncio.to_thread(TrialStore, self.data_dir)
+        # the trial queue's file; entries a dead process left running are settled
+        await self.queue.open()
         if self.preload_model:
             self.inference = await asyncio.to_thread(_preload_model, self.settings.rig.model_dtype)
         # The event loop shares the interpreter with the emulators' and workers' threads;
@@ -590,15 +597,7 @@ class Daemon:
         except OSError as err:
             self._latch(RigState.FAULT, f"rig failed to open: {err}")
         await self._load_calibration()
-        await self._start_queue()
-
-    async def _start_queue(self) -> None:
-        # imported here: grainctl.queue reads trial bodies as the API does, and the API
-        # imports this module (by now grainctl.queue's imports are loaded)
-        from grainctl.queue import QueueRunner
-
-        self.queue = QueueRunner(self)
-        await self.queue.start()
+        self.queue.start()  # it starts queued trials whenever the rig is idle
 
     async def _load_calibration(self) -> None:
         path = self.data_dir / CALIBRATION_FILE

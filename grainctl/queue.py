@@ -215,8 +215,9 @@ class TrialQueue:
 
 
 class QueueRunner:
-    """Runs the daemon's queue (see the module's doc); the daemon calls :meth:`start`
-    once its store is open and :meth:`stop` first thing at shutdown."""
+    """Runs the daemon's queue (see the module's doc); the daemon calls :meth:`open` once
+    its store is open, :meth:`start` once its rig is, and :meth:`stop` first thing at
+    shutdown."""
 
     def __init__(self, daemon: Daemon) -> None:
         self.daemon = daemon
@@ -231,10 +232,15 @@ class QueueRunner:
 
     # --- life cycle -------------------------------------------------------------------
 
-    async def start(self) -> None:
+    async def open(self) -> None:
+        """Read the queue's file (:class:`QueueFileError` when it cannot be) and settle
+        the entries a dead process left running; once the store is open."""
         self.queue = await asyncio.to_thread(TrialQueue.load, self.queue.path)
         if await asyncio.to_thread(self._recover):
             await self.save()
+
+    def start(self) -> None:
+        """Start entries from now on (once the rig is open)."""
         self._task = asyncio.get_running_loop().create_task(self._run(), name="queue")
 
     async def stop(self) -> None:

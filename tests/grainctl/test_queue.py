@@ -169,3 +169,17 @@ async def test_the_queue_run_to_its_end_sends_queue_finished(tmp_path: Path) -> 
     assert [e["id"] for e in done] == [e.id for e in added]
     assert [e["status"] for e in done] == ["completed", "completed"]
     assert all(isinstance(e["trial_id"], int) for e in done)
+
+
+async def test_a_corrupt_queue_file_stops_the_start_before_the_devices_open(
+    tmp_path: Path,
+) -> None:
+    (tmp_path / QUEUE_FILE).write_text('{"version": 1, "entries": [')
+    d = Daemon(sim_settings(), data_dir=tmp_path, preload_model=False)
+    try:
+        with pytest.raises(QueueFileError, match="fix or move it away"):
+            await d.start()
+        assert d.rig is None
+    finally:
+        await d.shutdown()
+    assert (tmp_path / QUEUE_FILE).read_text() == '{"version": 1, "entries": ['  # kept
