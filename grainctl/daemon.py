@@ -96,6 +96,7 @@ from grainctl.trials.tasks import TASKS, gantry_workspace, quadruped_workspace, 
 if TYPE_CHECKING:
     from drivers.realsense import DepthFrame
     from grainctl.collect_plan import PlanEntry
+    from grainctl.queue import QueueRunner
 
 logger = logging.getLogger(__name__)
 
@@ -567,6 +568,7 @@ class Daemon:
         self._background: set[asyncio.Task[None]] = set()
         self._shutdown_done = False
         self._switch_interval: float | None = None
+        self.queue: QueueRunner | None = None  # the trial queue, from start()
 
     # --- start ------------------------------------------------------------------------
 
@@ -574,9 +576,16 @@ class Daemon:
         """Open the store and the rig, load or compute the calibration. A device that
         fails to open leaves the daemon up, in ``fault``; a store that cannot be opened
         (another process holds it, say) stops start-up."""
+        # imported here, before the devices open: grainctl.queue reads trial bodies as
+        # the API does, and the API imports this module
+        from grainctl.queue import QueueRunner
+
+        self.queue = QueueRunner(self)
         # first, so that a device fault at open is sent too
         await self.notifier.start(self.events)
         self.store = await asyncio.to_thread(TrialStore, self.data_dir)
+        # the trial queue's file; entries a dead process left running are settled
+        await self.queue.open()
         if self.preload_model:
             self.inference = await asyncio.to_thread(_preload_model, self.settings.rig.model_dtype)
         # The event loop shares the interpreter with the emulators' and workers' threads;
@@ -601,6 +610,7 @@ class Daemon:
         except OSError as err:
             self._latch(RigState.FAULT, f"rig failed to open: {err}")
         await self._load_calibration()
+        self.queue.start()  # it starts queued trials whenever the rig is idle
 
     async def _load_calibration(self) -> None:
         path = self.data_dir / CALIBRATION_FILE
@@ -777,6 +787,8 @@ class Daemon:
         if self._shutdown_done:
             return
         self._shutdown_done = True
+        if self.queue is not None:  # first: no queued trial starts from here
+            await self.queue.stop()
         live = self.trial
         if live is not None and live.task is not None:
             if live.override is None:
@@ -901,6 +913,7 @@ class Daemon:
             # the learned models' number format; null until torch is loaded
             "inference": self.inference,
             "uptime_s": round(time.time() - self.started_at, 3),
+            "queue": self.queue.summary() if self.queue is not None else None,
         }
 
     # --- the depth view ---------------------------------------------------------------
