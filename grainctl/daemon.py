@@ -69,6 +69,7 @@ from grainctl.notify import Notifier
 from grainctl.perception import Calibration, Observation, PerceptionError, calibrate, observe
 from grainctl.perception.config import PerceptionConfig
 from grainctl.policy import METHOD_MODEL, make_policy
+from grainctl.provenance import trial_provenance
 from grainctl.representations import depth_to_jet
 from grainctl.rig import Rig
 from grainctl.store import (
@@ -79,6 +80,7 @@ from grainctl.store import (
     TrialStatus,
     TrialStore,
 )
+from grainctl.store.filters import TrialFilter
 from grainctl.store.records import jsonable
 from grainctl.trials.runner import TrialError, TrialRunner, leg_positions
 from grainctl.trials.tasks import TASKS, gantry_workspace, quadruped_workspace, spec_of
@@ -116,7 +118,8 @@ OBSTACLE_RADIUS_CM = 2.5
 TARGET_HALF_CM = 2.5
 SWITCH_INTERVAL_S = 0.001  # the interpreter's GIL switch interval while the daemon runs
 _IDLE_OBSERVE_S = 1.0  # at most one idle observation (for the depth view) this often
-_TRIALS_PAGES_KEPT = 8  # trial-history pages (limit, offset) kept encoded
+_TRIALS_PAGES_KEPT = 8  # trial-history pages (limit, offset, filters) kept encoded
+_PageKey = tuple[int, int, TrialFilter | None]
 _WIND_DOWN_S = 10.0  # an abort waits this long for the trial to record its end
 # an e-stop's reply waits at most this long for the trial's end and the devices' reports
 # after the stop (a leg's heartbeat every 0.1 s, the gantry's status at 5 Hz)
@@ -290,18 +293,22 @@ class _WatchedStore:
         on_record: Callable[[LiveTrial, TrialRecord], None],
         *,
         hide_history: bool = False,
+        provenance: Callable[[], Mapping[str, str | None]] | None = None,
     ) -> None:
         self._store = store
         self._live = live
         self._loop = loop
         self._on_record = on_record
         self._hide_history = hide_history
+        self._provenance = provenance  # what runs the trial (files read: a worker thread)
         self._trial_id: int | None = None
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._store, name)
 
     def create_trial(self, *args: Any, **kwargs: Any) -> TrialRecord:
+        if self._provenance is not None and "provenance" not in kwargs:
+            kwargs["provenance"] = self._provenance()
         record = self._store.create_trial(*args, **kwargs)
         if self._trial_id is None:
             self._trial_id = record.id
@@ -511,8 +518,10 @@ class Daemon:
         checkpoint: Path | str | None = None,
         vector_checkpoint: Path | str | None = None,
         preload_model: bool = True,
+        config_path: Path | str | None = None,
     ) -> None:
         self.settings = settings
+        self.config_path = config_path  # the config file given (its digest is recorded)
         self.data_dir = (
             Path(data_dir) if data_dir is not None else settings.data_dir(DEFAULT_CONFIG.parent)
         )
@@ -547,8 +556,8 @@ class Daemon:
         self.inference: dict[str, Any] | None = None
         self.preload_model = preload_model
         self._png: tuple[tuple[int, int], asyncio.Future[bytes]] | None = None
-        # (limit, offset) -> (store version, the page's JSON)
-        self._trials_pages: dict[tuple[int, int], tuple[int, asyncio.Future[bytes]]] = {}
+        # (limit, offset, filters) -> (store version, the page's JSON)
+        self._trials_pages: dict[_PageKey, tuple[int, asyncio.Future[bytes]]] = {}
         self._idle_obs: Observation | None = None
         self._idle_observed_at = -math.inf
         self._background: set[asyncio.Task[None]] = set()
@@ -786,23 +795,29 @@ class Daemon:
 
     # --- queries ----------------------------------------------------------------------
 
-    async def trials_page(self, limit: int = 50, offset: int = 0) -> bytes:
-        """Trials newest first, ``{trials: [...], total, limit, offset}`` as JSON. A page
-        is read and encoded once per version of the store, and requests that come while
-        it is being read share that read: every open dashboard polls it."""
+    async def trials_page(
+        self, limit: int = 50, offset: int = 0, filters: TrialFilter | None = None
+    ) -> bytes:
+        """Trials newest first, ``{trials: [...], total, limit, offset}`` as JSON (with
+        ``filters``: those it selects, ``total`` counting them). A page is read and
+        encoded once per version of the store, and requests that come while it is being
+        read share that read: every open dashboard polls it."""
         store = self._store()
         version = store.version  # read before the page, so a later write re-reads it
-        slot = self._trials_pages.get((limit, offset))
+        key = (limit, offset, filters if filters is not None and not filters.empty else None)
+        slot = self._trials_pages.get(key)
         if slot is None or slot[0] != version:
-            fut = asyncio.ensure_future(asyncio.to_thread(_trials_page, store, limit, offset))
-            fut.add_done_callback(functools.partial(self._forget_failed_page, (limit, offset)))
-            self._trials_pages.pop((limit, offset), None)
-            self._trials_pages[(limit, offset)] = slot = (version, fut)
+            fut = asyncio.ensure_future(
+                asyncio.to_thread(_trials_page, store, limit, offset, key[2])
+            )
+            fut.add_done_callback(functools.partial(self._forget_failed_page, key))
+            self._trials_pages.pop(key, None)
+            self._trials_pages[key] = slot = (version, fut)
             while len(self._trials_pages) > _TRIALS_PAGES_KEPT:
                 del self._trials_pages[next(iter(self._trials_pages))]
         return await asyncio.shield(slot[1])
 
-    def _forget_failed_page(self, key: tuple[int, int], fut: asyncio.Future[bytes]) -> None:
+    def _forget_failed_page(self, key: _PageKey, fut: asyncio.Future[bytes]) -> None:
         failed = fut.cancelled() or fut.exception() is not None
         slot = self._trials_pages.get(key)
         if failed and slot is not None and slot[1] is fut:  # read again next time
@@ -1031,7 +1046,12 @@ class Daemon:
             )
             plan = dataclasses.replace(plan, entries=(entry,))
         store = _WatchedStore(
-            self.store, live, asyncio.get_running_loop(), self._on_record, hide_history=True
+            self.store,
+            live,
+            asyncio.get_running_loop(),
+            self._on_record,
+            hide_history=True,
+            provenance=functools.partial(self.provenance, None),
         )
 
         async def confirm(index: int, entry: PlanEntry) -> bool:
@@ -1059,7 +1079,13 @@ class Daemon:
     async def _manipulate_runner(self, live: LiveTrial, request: Any) -> Callable[[], Any]:
         rig, calib = self.rig, self.calibration
         assert rig is not None and calib is not None and self.store is not None
-        store = _WatchedStore(self.store, live, asyncio.get_running_loop(), self._on_record)
+        store = _WatchedStore(
+            self.store,
+            live,
+            asyncio.get_running_loop(),
+            self._on_record,
+            provenance=functools.partial(self.provenance, str(request.method)),
+        )
         try:
             runner = TrialRunner(
                 rig,
@@ -1087,6 +1113,26 @@ class Daemon:
                 raise _TrialFault(str(outcome.reason))
 
         return run
+
+    def method_checkpoint(self, method: str | None) -> Path | str | None:
+        """The model checkpoint a method's trials use (None: no model)."""
+        model = METHOD_MODEL.get(method) if method is not None else None
+        if model is None:
+            return None
+        paths = {
+            "image": self.checkpoint,
+            "vector": self.vector_checkpoint,
+            "plan": self.plan_checkpoint,
+        }
+        return paths[model]
+
+    def provenance(self, method: str | None) -> dict[str, str | None]:
+        """What a trial of ``method`` runs with (reads files: call it in a worker thread)."""
+        return trial_provenance(
+            self.settings,
+            checkpoint=self.method_checkpoint(method),
+            config_path=self.config_path,
+        )
 
     async def _policy(self, method: str, calib: Calibration) -> Any:
         """The policy of ``method``; learned ones share the predictor of their model's
@@ -1347,15 +1393,19 @@ def _device_fault(err: BaseException | None) -> DeviceFault | None:
     return None
 
 
-def _trials_page(store: TrialStore, limit: int, offset: int) -> bytes:
-    trials = store.list_trials(offset=offset, limit=limit)
+def _trials_page(
+    store: TrialStore, limit: int, offset: int, filters: TrialFilter | None = None
+) -> bytes:
+    trials = store.list_trials(offset=offset, limit=limit, filters=filters)
     dug = store.excavations([t.id for t in trials])
-    doc = {
+    doc: dict[str, Any] = {
         "trials": [{**_trial_summary(t), "excavations": dug.get(t.id, 0)} for t in trials],
-        "total": store.count_trials(),
+        "total": store.count_trials(filters=filters),
         "limit": limit,
         "offset": offset,
     }
+    if filters is not None and not filters.empty:
+        doc["filters"] = filters.to_json()
     return encode_json(doc)
 
 
@@ -1379,6 +1429,11 @@ def _trial_summary(t: TrialRecord) -> dict[str, Any]:
         "started_at": t.started_at,
         "ended_at": t.ended_at,
         "n_steps": t.n_steps,
+        "checkpoint": t.checkpoint,
+        "checkpoint_sha256": t.checkpoint_sha256,
+        "settings_sha256": t.settings_sha256,
+        "config_sha256": t.config_sha256,
+        "code_version": t.code_version,
     }
 
 

@@ -98,7 +98,7 @@ def serve(
     base = (config_path or DEFAULT_CONFIG).resolve().parent
     # here, not in the lifespan: a missing webhook secret stops start-up with one line
     require_secret(settings.notify)
-    app = create_app(settings, data_dir=settings.data_dir(base))
+    app = create_app(settings, data_dir=settings.data_dir(base), config_path=config_path)
     server = uvicorn.Server(
         server_config(
             app,

@@ -17,7 +17,7 @@ from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
 
 from grainctl import __version__
-from grainctl.api import camera, events, system, trials
+from grainctl.api import camera, events, history, system, trials
 from grainctl.api.auth import ApiToken, resolve_token
 from grainctl.api.limits import BodyLimit
 from grainctl.config import DEFAULT_CONFIG, Settings
@@ -62,11 +62,13 @@ def create_app(
     token: str | None = None,
     data_dir: Path | str | None = None,
     preload_model: bool = True,
+    config_path: Path | str | None = None,
 ) -> FastAPI:
     """Build the API around a new :class:`Daemon`; devices open in the lifespan.
     ``data_dir`` overrides the settings' data directory (the store, the calibration and
     the generated API token, the named tokens); ``token`` is the API token (default: see
-    :func:`resolve_token`); ``preload_model`` see :class:`Daemon`."""
+    :func:`resolve_token`); ``preload_model`` see :class:`Daemon`; ``config_path`` is
+    the config file the settings were read from (None: none given), recorded by digest."""
     folder = Path(data_dir) if data_dir is not None else settings.data_dir(DEFAULT_CONFIG.parent)
     # first: a bad token file stops the start (TokenFileError) before anything is written
     named_tokens = TokenSet(folder / TOKENS_FILE)
@@ -78,7 +80,9 @@ def create_app(
         if resolved.source != "given":
             # on stdout, before the devices' logs; the token itself only when new
             print(resolved.describe(), flush=True)
-        daemon = Daemon(settings, data_dir=data_dir, preload_model=preload_model)
+        daemon = Daemon(
+            settings, data_dir=data_dir, preload_model=preload_model, config_path=config_path
+        )
         app.state.daemon = daemon
         try:
             await daemon.start()
@@ -108,6 +112,7 @@ def create_app(
     app.add_exception_handler(Unavailable, _error(status.HTTP_503_SERVICE_UNAVAILABLE))
     app.include_router(system.router)
     app.include_router(events.router)
+    app.include_router(history.router)  # before trials': /trials/export is no trial id
     app.include_router(trials.router)
     app.include_router(camera.router)
     _mount_docs(app)

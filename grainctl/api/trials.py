@@ -12,6 +12,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from grainctl.api.auth import Authorized
 from grainctl.api.deps import DaemonDep
+from grainctl.api.history import TrialFilterDep
 from grainctl.daemon import CollectRequest, InvalidRequest, encode_json
 from grainctl.trials.runner import MAX_STEPS, TrialRequest
 from grainctl.trials.tasks import spec_of
@@ -175,11 +176,15 @@ async def start_trial(body: TrialBody, daemon: DaemonDep, _: Authorized) -> Tria
 @router.get("/trials")
 async def list_trials(
     daemon: DaemonDep,
+    filters: TrialFilterDep,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
     offset: Annotated[int, Query(ge=0, le=_MAX_ID)] = 0,
 ) -> Response:
-    """Trials newest first: ``{trials: [...], total, limit, offset}``."""
-    body = await daemon.trials_page(limit=limit, offset=offset)
+    """Trials newest first: ``{trials: [...], total, limit, offset}``; filtered by
+    creation time (``since`` inclusive, ``until`` exclusive: Unix seconds or ISO 8601),
+    ``status``, ``method``, ``task``, ``kind``, ``ids`` (comma lists), ``total``
+    counting what they select (422 naming a bad one)."""
+    body = await daemon.trials_page(limit=limit, offset=offset, filters=filters)
     return Response(body, media_type="application/json")
 
 

@@ -36,7 +36,7 @@ from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, cast
+from typing import Any, Literal
 
 import numpy as np
 
@@ -49,6 +49,7 @@ from grainctl.store.errors import (
     from_os_error,
     from_sqlite_error,
 )
+from grainctl.store.filters import TrialFilter
 from grainctl.store.frames import (
     TEMP_SUFFIX,
     DepthLike,
@@ -122,6 +123,19 @@ _TRIAL_COLS = (
     "id, kind, method, task, config, targets, seed, status, success, reason, created_at, "
     "started_at, ended_at, (SELECT COUNT(*) FROM steps WHERE steps.trial_id = trials.id)"
 )
+# Columns added to ``trials`` after schema 1, nullable (what ran each trial): added at
+# open when missing, so older stores gain them (their trials read None) and an older
+# grainctl, which names its columns, still reads newer stores.
+PROVENANCE_COLS = (
+    "checkpoint",
+    "checkpoint_sha256",
+    "settings_sha256",
+    "config_sha256",
+    "code_version",
+)
+_TRIAL_COLS_NOW = _TRIAL_COLS + ", " + ", ".join(PROVENANCE_COLS)
+# a read-only store opened before the columns were added
+_TRIAL_COLS_OLD = _TRIAL_COLS + ", " + ", ".join("NULL" for _ in PROVENANCE_COLS)
 _STEP_COLS = (
     "trial_id, idx, started_at, ended_at, recorded_at, action_index, action_x_mm, "
     "action_y_mm, obstacles_before, obstacles_after, predictions, frame_path, frame_sha256, "
@@ -197,7 +211,34 @@ def _trial_from_row(row: Sequence[Any]) -> TrialRecord:
         started_at=row[11],
         ended_at=row[12],
         n_steps=int(row[13]),
+        **dict(zip(PROVENANCE_COLS, row[14:19], strict=True)),
     )
+
+
+def _where(status: str | None, filters: TrialFilter | None) -> tuple[str, tuple[Any, ...]]:
+    """The ``WHERE`` clause of one status and a filter (both optional) over ``trials``."""
+    where, args = filters.where() if filters is not None else ("", ())
+    if status is None:
+        return where, args
+    term = "status = ?"
+    where = f"{where} AND {term}" if where else f"WHERE {term}"
+    return where, (*args, str(TrialStatus(status)))
+
+
+def _provenance_columns(conn: sqlite3.Connection) -> bool:
+    """Whether ``trials`` has every column of :data:`PROVENANCE_COLS`."""
+    have = {str(r[1]) for r in conn.execute("PRAGMA table_info(trials)").fetchall()}
+    return set(PROVENANCE_COLS) <= have
+
+
+def _add_provenance_columns(conn: sqlite3.Connection) -> list[str]:
+    """Add the missing :data:`PROVENANCE_COLS` to ``trials`` (inside the caller's
+    transaction); the columns added."""
+    have = {str(r[1]) for r in conn.execute("PRAGMA table_info(trials)").fetchall()}
+    added = [c for c in PROVENANCE_COLS if c not in have]
+    for column in added:
+        conn.execute(f"ALTER TABLE trials ADD COLUMN {column} TEXT")
+    return added
 
 
 def _step_from_row(row: Sequence[Any]) -> StepRecord:
@@ -240,6 +281,7 @@ class TrialStore:
         self._readers_lock = threading.Lock()
         self._closed = False
         self._default_max_pages = 0
+        self._trial_cols = _TRIAL_COLS_NOW
         self.recovered: tuple[int, ...] = ()
         # committed write transactions so far: equal versions, equal contents (a
         # reader's cache key; this process is the store's only writer)
@@ -249,6 +291,8 @@ class TrialStore:
                 if not self.db_path.is_file():
                     raise StoreError(f"{self.db_path}: no trial store here")
                 self._check_schema(self._reader())
+                if not _provenance_columns(self._reader()):
+                    self._trial_cols = _TRIAL_COLS_OLD
             else:
                 self._open_writer()
         except BaseException:
@@ -324,6 +368,10 @@ class TrialStore:
                     f"{self.db_path}: schema version {version}, this grainctl reads "
                     f"{SCHEMA_VERSION}"
                 )
+        with self._tx("adding the provenance columns") as c:
+            added = _add_provenance_columns(c)
+        if added and version != 0:
+            logger.info("%s: trials gained the columns %s", self.root, ", ".join(added))
         self.recovered = self._recover()
 
     def _check_schema(self, conn: sqlite3.Connection) -> None:
@@ -460,9 +508,11 @@ class TrialStore:
         targets: Any = None,
         seed: int | None = None,
         status: str = TrialStatus.RUNNING,
+        provenance: Mapping[str, str | None] | None = None,
     ) -> TrialRecord:
         """Record a new trial as ``running`` (or ``pending``), committed before returning:
-        call this before any motion."""
+        call this before any motion. ``provenance`` gives what runs it (any of
+        :data:`PROVENANCE_COLS`, text)."""
         try:
             kind_v = TrialKind(kind)
         except ValueError:
@@ -474,6 +524,12 @@ class TrialStore:
             raise ValueError("method must not be empty")
         if seed is not None and not isinstance(seed, (int, np.integer)):
             raise ValueError("seed must be an integer or None")
+        prov = dict(provenance or {})
+        unknown = sorted(set(prov) - set(PROVENANCE_COLS))
+        if unknown:
+            raise ValueError(f"provenance: unknown keys {unknown}")
+        if not all(v is None or isinstance(v, str) for v in prov.values()):
+            raise ValueError("provenance: values must be text or None")
         now = time.time()
         values = (
             str(kind_v),
@@ -485,11 +541,13 @@ class TrialStore:
             str(st),
             now,
             now if st is TrialStatus.RUNNING else None,
+            *(prov.get(c) for c in PROVENANCE_COLS),
         )
         with self._tx("recording a new trial") as c:
             cur = c.execute(
                 "INSERT INTO trials (kind, method, task, config, targets, seed, status, "
-                "created_at, started_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                f"created_at, started_at, {', '.join(PROVENANCE_COLS)}) "
+                f"VALUES ({', '.join('?' * len(values))})",
                 values,
             )
             trial_id = int(cur.lastrowid or 0)
@@ -643,7 +701,9 @@ class TrialStore:
     # ------------------------------------------------------------------ reads
 
     def _get_trial(self, conn: sqlite3.Connection, trial_id: int) -> TrialRecord:
-        row = conn.execute(f"SELECT {_TRIAL_COLS} FROM trials WHERE id = ?", (trial_id,)).fetchone()
+        row = conn.execute(
+            f"SELECT {self._trial_cols} FROM trials WHERE id = ?", (trial_id,)
+        ).fetchone()
         if row is None:
             raise TrialNotFound(f"trial {trial_id} not found")
         return _trial_from_row(row)
@@ -661,22 +721,41 @@ class TrialStore:
             return self._get_trial(c, trial_id)
 
     def list_trials(
-        self, offset: int = 0, limit: int = 50, status: str | None = None
+        self,
+        offset: int = 0,
+        limit: int = 50,
+        status: str | None = None,
+        *,
+        filters: TrialFilter | None = None,
     ) -> list[TrialRecord]:
-        """Trials newest first, ``limit`` of them from ``offset``, optionally of one status."""
+        """Trials newest first, ``limit`` of them from ``offset``, optionally of one status
+        and those ``filters`` select."""
         if offset < 0:
             raise ValueError("offset must be >= 0")
         if limit < 0:
             raise ValueError("limit must be >= 0")
-        where, args = "", cast(tuple[Any, ...], ())
-        if status is not None:
-            where, args = "WHERE status = ?", (str(TrialStatus(status)),)
+        where, args = _where(status, filters)
         with self._snapshot("listing trials") as c:
             rows = c.execute(
-                f"SELECT {_TRIAL_COLS} FROM trials {where} ORDER BY id DESC LIMIT ? OFFSET ?",
+                f"SELECT {self._trial_cols} FROM trials {where} ORDER BY id DESC LIMIT ? OFFSET ?",
                 (*args, limit, offset),
             ).fetchall()
         return [_trial_from_row(r) for r in rows]
+
+    def last_steps(self, trial_ids: Sequence[int]) -> dict[int, StepRecord]:
+        """The last committed step of each trial that has one."""
+        ids = [int(i) for i in trial_ids]
+        if not ids:
+            return {}
+        marks = ",".join("?" * len(ids))
+        with self._snapshot("reading last steps") as c:
+            rows = c.execute(
+                f"SELECT {_STEP_COLS} FROM steps WHERE (trial_id, idx) IN "
+                f"(SELECT trial_id, MAX(idx) FROM steps WHERE trial_id IN ({marks}) "
+                "GROUP BY trial_id)",
+                ids,
+            ).fetchall()
+        return {int(r[0]): _step_from_row(r) for r in rows}
 
     def excavations(self, trial_ids: Sequence[int]) -> dict[int, int]:
         """Steps with an action (excavations; the final observation is none) per trial."""
@@ -694,10 +773,8 @@ class TrialStore:
         counts.update({int(t): int(n) for t, n in rows})
         return counts
 
-    def count_trials(self, status: str | None = None) -> int:
-        where, args = "", cast(tuple[Any, ...], ())
-        if status is not None:
-            where, args = "WHERE status = ?", (str(TrialStatus(status)),)
+    def count_trials(self, status: str | None = None, *, filters: TrialFilter | None = None) -> int:
+        where, args = _where(status, filters)
         with self._snapshot("counting trials") as c:
             return int(c.execute(f"SELECT COUNT(*) FROM trials {where}", args).fetchone()[0])
 

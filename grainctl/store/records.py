@@ -101,6 +101,14 @@ class TrialRecord:
     started_at: float | None
     ended_at: float | None
     n_steps: int
+    # what ran it (None for trials recorded before these were kept): the model
+    # checkpoint's file name and SHA-256 (None for methods without a model), the SHA-256
+    # of the resolved settings (canonical JSON) and of the config file, the code version
+    checkpoint: str | None = None
+    checkpoint_sha256: str | None = None
+    settings_sha256: str | None = None
+    config_sha256: str | None = None
+    code_version: str | None = None
 
     def to_json(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)

@@ -1,0 +1,88 @@
+"""The trial history's filters (query parameters) and its exports (CSV, JSON, the
+release format as a zip)."""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Depends, Query
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, Response
+from starlette.background import BackgroundTask
+
+from grainctl.api.deps import DaemonDep
+from grainctl.history import MAX_RELEASE_TRIALS, export_trials, remove_folder
+from grainctl.store.filters import FilterError, TrialFilter
+
+router = APIRouter(prefix="/api", tags=["trials"])
+
+_TIME = "Unix seconds or ISO 8601 (2026-12-18T04:00:00Z; no offset: UTC)"
+
+
+def invalid_query(err: FilterError, value: object = None) -> RequestValidationError:
+    """A 422 naming the query parameter, in FastAPI's own error shape."""
+    return RequestValidationError(
+        [{"type": "value_error", "loc": ("query", err.field), "msg": str(err), "input": value}]
+    )
+
+
+def trial_filter(
+    since: Annotated[
+        str | None, Query(max_length=64, description=f"created at or after: {_TIME}")
+    ] = None,
+    until: Annotated[
+        str | None, Query(max_length=64, description=f"created before: {_TIME}")
+    ] = None,
+    status: Annotated[str | None, Query(max_length=512, description="comma list")] = None,
+    method: Annotated[str | None, Query(max_length=512, description="comma list")] = None,
+    task: Annotated[str | None, Query(max_length=512, description="comma list")] = None,
+    kind: Annotated[str | None, Query(max_length=512, description="comma list")] = None,
+    ids: Annotated[
+        str | None, Query(max_length=10_000, description="comma list of trial ids")
+    ] = None,
+) -> TrialFilter:
+    """The trials a query selects (422 naming the parameter for a bad value)."""
+    values = {"since": since, "until": until, "status": status, "method": method,
+              "task": task, "kind": kind, "ids": ids}  # fmt: skip
+    try:
+        return TrialFilter.parse(**values)
+    except FilterError as err:
+        raise invalid_query(err, values.get(err.field)) from None
+
+
+TrialFilterDep = Annotated[TrialFilter, Depends(trial_filter)]
+
+
+@router.get("/trials/export")
+async def export(
+    daemon: DaemonDep,
+    filters: TrialFilterDep,
+    format: Literal["csv", "json", "release"] = "csv",
+    every_obstacle: bool = False,
+) -> Response:
+    """The trials the filters select, by id: ``csv`` (one row per trial, with the model
+    checkpoint's, settings' and config file's SHA-256 and the code version), ``json``
+    (``{trials, total, filters}``), or ``release``: a zip of the release's folder format
+    (at most 100 trials; ``every_obstacle``: a row per obstacle, the others masked) with
+    ``trials.csv`` and ``export.json`` beside. 409 while another release export runs."""
+    try:
+        out = await export_trials(daemon, format, filters, every_obstacle=every_obstacle)
+    except FilterError as err:
+        raise invalid_query(err) from None
+    if out.path is not None:
+        folder = out.folder
+        return FileResponse(
+            out.path,
+            media_type=out.media_type,
+            filename=out.filename,
+            background=BackgroundTask(remove_folder, folder) if folder is not None else None,
+        )
+    assert out.body is not None
+    return Response(
+        out.body,
+        media_type=out.media_type,
+        headers={"Content-Disposition": f'attachment; filename="{out.filename}"'},
+    )
+
+
+__all__ = ["MAX_RELEASE_TRIALS", "TrialFilterDep", "router", "trial_filter"]
