@@ -7,6 +7,10 @@
   ``Last-Event-ID`` (the daemon replays what was missed); when it cannot be, the
   command says so and exits 3 (:data:`EXIT_STREAM_LOST`): the trial may still run.
 - ``grainctl trial list``, ``show ID``, ``abort ID``, ``continue ID``.
+- ``grainctl trial export --format csv|json|release --out FILE``: the history (one row
+  per trial, with the digests of what ran it) or a release-format zip; ``list`` and
+  ``export`` take the history's filters (``--since``, ``--until``, ``--status``,
+  ``--method``, ``--task``, ``--kind``; ``--ids`` for export).
 
 The daemon is at ``--url`` (default ``$GRAINCTL_URL`` or ``http://127.0.0.1:8000``);
 mutating requests carry ``--token`` (default ``$GRAINCTL_API_TOKEN``).
@@ -22,6 +26,7 @@ import os
 import sys
 import time
 from collections.abc import Iterator
+from pathlib import Path
 from typing import IO, Any
 
 from grainctl.errors import GrainctlError
@@ -76,11 +81,38 @@ class ApiClient:
     def start(self, body: dict[str, Any]) -> int:
         return int(self.request("POST", "/api/trials", json=body)["id"])
 
-    def list(self, limit: int = 20, offset: int = 0) -> dict[str, Any]:
-        out: dict[str, Any] = self.request(
-            "GET", "/api/trials", params={"limit": limit, "offset": offset}
-        )
+    def list(
+        self, limit: int = 20, offset: int = 0, filters: dict[str, str] | None = None
+    ) -> dict[str, Any]:
+        params = {**(filters or {}), "limit": limit, "offset": offset}
+        out: dict[str, Any] = self.request("GET", "/api/trials", params=params)
         return out
+
+    def export(self, fmt: str, out: Path, filters: dict[str, str] | None = None) -> int:
+        """Write ``GET /api/trials/export`` to ``out`` (whole or not at all: written
+        beside it, then renamed); the bytes written."""
+        import httpx
+
+        params = {**(filters or {}), "format": fmt}
+        tmp = out.with_name(out.name + ".part")
+        size = 0
+        try:
+            with self._http.stream("GET", "/api/trials/export", params=params) as r:
+                if r.status_code >= 400:
+                    r.read()
+                    raise ClientError(f"GET /api/trials/export: HTTP {r.status_code}: {_detail(r)}")
+                with tmp.open("wb") as f:
+                    for chunk in r.iter_bytes():
+                        f.write(chunk)
+                        size += len(chunk)
+            os.replace(tmp, out)
+        except httpx.TransportError as err:
+            raise ClientError(f"cannot reach the daemon at {self.url}: {err}") from None
+        except OSError as err:
+            raise ClientError(f"cannot write {out}: {err}") from None
+        finally:
+            tmp.unlink(missing_ok=True)
+        return size
 
     def show(self, trial_id: int) -> dict[str, Any]:
         out: dict[str, Any] = self.request("GET", f"/api/trials/{trial_id}")
@@ -366,9 +398,17 @@ def _cmd_start(args: argparse.Namespace) -> int:
                 events.close()
 
 
+_FILTERS = ("since", "until", "status", "method", "task", "kind", "ids")
+
+
+def filters_of(args: argparse.Namespace) -> dict[str, str]:
+    """The history's query parameters given on the command line."""
+    return {n: str(getattr(args, n)) for n in _FILTERS if getattr(args, n, None) is not None}
+
+
 def _cmd_list(args: argparse.Namespace) -> int:
     with _client(args) as client:
-        page = client.list(args.limit, args.offset)
+        page = client.list(args.limit, args.offset, filters_of(args))
     if args.json:
         print(json.dumps(page, indent=2))
         return 0
@@ -380,6 +420,13 @@ def _cmd_list(args: argparse.Namespace) -> int:
         )
     shown = len(page["trials"])
     print(f"({page['offset'] + shown} of {page['total']} trials)")
+    return 0
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    with _client(args) as client:
+        size = client.export(args.format, args.out, filters_of(args))
+    print(f"{args.out}: {size} bytes ({args.format})")
     return 0
 
 
@@ -470,11 +517,35 @@ def register(subparsers: Any) -> None:
     q.add_argument("--follow", action="store_true", help="print the steps until the trial ends")
     q.set_defaults(func=_cmd_start)
 
+    def filters(q: argparse.ArgumentParser, ids: bool) -> None:
+        when = "Unix seconds or ISO 8601 (2026-12-18T04:00:00Z; no offset: UTC)"
+        q.add_argument("--since", default=None, help=f"created at or after: {when}")
+        q.add_argument("--until", default=None, help=f"created before: {when}")
+        for name in ("status", "method", "task", "kind"):
+            q.add_argument(f"--{name}", default=None, help="a comma list")
+        if ids:
+            q.add_argument("--ids", default=None, help="a comma list of trial ids")
+
     q = sub.add_parser("list", help="the trial history, newest first")
     common(q)
     q.add_argument("--limit", type=int, default=20)
     q.add_argument("--offset", type=int, default=0)
+    filters(q, ids=False)
     q.set_defaults(func=_cmd_list)
+
+    q = sub.add_parser(
+        "export",
+        help="export the history: csv, json, or a release-format zip",
+        description="Export the trials the filters select, by id: csv (one row per trial "
+        "with the model checkpoint's, settings' and config file's SHA-256 and the code "
+        "version), json, or release (a zip of the release's folder format, at most 100 "
+        "trials).",
+    )
+    common(q)
+    q.add_argument("--format", choices=("csv", "json", "release"), default="csv")
+    q.add_argument("--out", type=Path, required=True, help="the file to write")
+    filters(q, ids=True)
+    q.set_defaults(func=_cmd_export)
 
     for name, func, text in (
         ("show", _cmd_show, "one trial with its steps"),

@@ -21,8 +21,9 @@ _TIME = "Unix seconds or ISO 8601 (2026-12-18T04:00:00Z; no offset: UTC)"
 
 def invalid_query(err: FilterError, value: object = None) -> RequestValidationError:
     """A 422 naming the query parameter, in FastAPI's own error shape."""
+    msg = str(err).removeprefix(f"{err.field}: ")  # the loc names it
     return RequestValidationError(
-        [{"type": "value_error", "loc": ("query", err.field), "msg": str(err), "input": value}]
+        [{"type": "value_error", "loc": ("query", err.field), "msg": msg, "input": value}]
     )
 
 
