@@ -326,10 +326,27 @@ async function loadStatus() {
   }
 }
 
+// the history filter row as query parameters ("" when nothing is chosen)
+function historyQuery() {
+  const q = new URLSearchParams();
+  for (const name of ["status", "method", "task"]) {
+    const value = $("filter-" + name).value.trim();
+    if (value) q.set(name, value);
+  }
+  return q.toString();
+}
+
+function onHistoryFilter() {
+  const q = historyQuery();
+  $("export-csv").href = "/api/trials/export?format=csv" + (q ? "&" + q : "");
+  loadHistory();
+}
+
 async function loadHistory() {
   let doc;
   try {
-    doc = await api("GET", "/api/trials?limit=20");
+    const q = historyQuery();
+    doc = await api("GET", "/api/trials?limit=20" + (q ? "&" + q : ""));
   } catch (err) {
     return;
   }
@@ -547,6 +564,11 @@ function wire() {
   $("clear-placed").addEventListener("click", () => {
     placed = [];
     renderPlaced();
+  });
+  $("history-filter").addEventListener("change", onHistoryFilter);
+  $("history-filter").addEventListener("submit", (ev) => {
+    ev.preventDefault();
+    onHistoryFilter();
   });
   $("depth").addEventListener("load", () => imageDone(true));
   $("depth").addEventListener("error", () => imageDone(false));
