@@ -7,17 +7,20 @@ import hashlib
 import io
 import json
 import zipfile
+from pathlib import Path
 from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
 
 import grainctl
+from grainctl.api import create_app
+from grainctl.config import DEFAULT_CONFIG
 from grainctl.daemon import DEFAULT_CHECKPOINTS
 from grainctl.history import CSV_FIELDS
 from grainctl.provenance import settings_sha256
 from grainctl.store import TrialStore
-from tests.grainctl.api.support import AUTH, wait_trial_end
+from tests.grainctl.api.support import AUTH, TOKEN, sim_settings, wait_trial_end
 
 M = {"kind": "manipulate", "task": "single", "max_steps": 1, "seed": 2}
 
@@ -150,3 +153,15 @@ def test_bad_filters_answer_422_naming_the_parameter(client: TestClient) -> None
     r = client.get("/api/trials/export?format=xml")
     assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["query", "format"]
     assert client.get("/api/trials").json()["total"] == 1
+
+
+def test_a_config_file_given_is_recorded_by_digest(tmp_path: Path) -> None:
+    config = tmp_path / "rig.toml"
+    config.write_text(DEFAULT_CONFIG.read_text() + "\n# this rig\n")
+    app = create_app(
+        sim_settings(), token=TOKEN, data_dir=tmp_path, preload_model=False, config_path=config
+    )
+    with TestClient(app) as client:
+        trial = _run(client, "baseline")
+    assert trial["config_sha256"] == hashlib.sha256(config.read_bytes()).hexdigest()
+    assert trial["checkpoint"] is None and trial["checkpoint_sha256"] is None
