@@ -69,7 +69,7 @@ from grainctl.notify import Notifier
 from grainctl.perception import Calibration, Observation, PerceptionError, calibrate, observe
 from grainctl.perception.config import PerceptionConfig
 from grainctl.policy import METHOD_MODEL, make_policy
-from grainctl.provenance import trial_provenance
+from grainctl.provenance import code_version, trial_provenance
 from grainctl.representations import depth_to_jet
 from grainctl.rig import Rig
 from grainctl.store import (
@@ -573,6 +573,7 @@ class Daemon:
         # first, so that a device fault at open is sent too
         await self.notifier.start(self.events)
         self.store = await asyncio.to_thread(TrialStore, self.data_dir)
+        await asyncio.to_thread(code_version)  # once per process (git), before any trial
         if self.preload_model:
             self.inference = await asyncio.to_thread(_preload_model, self.settings.rig.model_dtype)
         # The event loop shares the interpreter with the emulators' and workers' threads;

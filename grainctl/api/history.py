@@ -3,7 +3,7 @@ release format as a zip)."""
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Depends, Query
 from fastapi.exceptions import RequestValidationError
@@ -54,7 +54,10 @@ def trial_filter(
 TrialFilterDep = Annotated[TrialFilter, Depends(trial_filter)]
 
 
-@router.get("/trials/export")
+_FILES: dict[str, Any] = {"text/csv": {}, "application/json": {}, "application/zip": {}}
+
+
+@router.get("/trials/export", responses={200: {"content": _FILES}})
 async def export(
     daemon: DaemonDep,
     filters: TrialFilterDep,
