@@ -778,6 +778,7 @@ async def collect(
     """
     from grainctl.collect_plan import build_plan
     from grainctl.perception import Calibration, calibrate
+    from grainctl.provenance import trial_provenance
     from grainctl.rig import DirectRig, Rig
     from grainctl.store import ExportConfig, TrialStatus, TrialStore, export_release
     from grainctl.store.export import LABEL_CSV
@@ -787,6 +788,7 @@ async def collect(
         raise CollectError(f"{export / LABEL_CSV} exists; export to a new folder")
     calib: Calibration | None = Calibration.read(calibration) if calibration else None
     with TrialStore(out) as store:
+        store.provenance_of = lambda kind, method: trial_provenance(settings)  # no model
         done = completed_entries(store, plan)
         result: CollectResult
         if len(done) == len(plan.entries) and (export is None or calib is not None):

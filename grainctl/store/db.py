@@ -32,7 +32,7 @@ import os
 import sqlite3
 import threading
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -283,6 +283,9 @@ class TrialStore:
         self._default_max_pages = 0
         self._trial_cols = _TRIAL_COLS_NOW
         self.recovered: tuple[int, ...] = ()
+        # (kind, method) -> the provenance of a new trial created without one (a
+        # command's own store sets it: what runs its trials); runs in create_trial's thread
+        self.provenance_of: Callable[[str, str], Mapping[str, str | None]] | None = None
         # committed write transactions so far: equal versions, equal contents (a
         # reader's cache key; this process is the store's only writer)
         self.version = 0
@@ -524,6 +527,8 @@ class TrialStore:
             raise ValueError("method must not be empty")
         if seed is not None and not isinstance(seed, (int, np.integer)):
             raise ValueError("seed must be an integer or None")
+        if provenance is None and self.provenance_of is not None:
+            provenance = self.provenance_of(str(kind_v), str(method))
         prov = dict(provenance or {})
         unknown = sorted(set(prov) - set(PROVENANCE_COLS))
         if unknown:

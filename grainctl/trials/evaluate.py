@@ -32,6 +32,7 @@ is busy, at any speedup) are run again on a reopened rig (``max_faults``).
 from __future__ import annotations
 
 import asyncio
+import functools
 import json
 import logging
 import math
@@ -451,6 +452,17 @@ def _checkpoint(config: EvaluateConfig, method: str) -> tuple[str, Path]:
     return what, paths.get(what, config.plan_checkpoint)
 
 
+def _provenance(
+    settings: Settings, config: EvaluateConfig, kind: str, method: str
+) -> dict[str, str | None]:
+    """What runs a trial of ``method``: its model's checkpoint, the settings, the code."""
+    from grainctl.policy import METHOD_MODEL
+    from grainctl.provenance import trial_provenance
+
+    checkpoint = _checkpoint(config, method)[1] if method in METHOD_MODEL else None
+    return trial_provenance(settings, checkpoint=checkpoint)
+
+
 def check_checkpoints(config: EvaluateConfig) -> None:
     """:class:`EvaluateError` naming a checkpoint the methods need that is missing."""
     for m in config.methods:
@@ -529,6 +541,7 @@ async def evaluate(
     store_dir = out / "store"
     t0 = time.monotonic()
     with TrialStore(store_dir) as store:
+        store.provenance_of = functools.partial(_provenance, settings, config)
         async with Feasibility(settings, out / "feasibility") as feasible:
             for task in config.tasks:
                 if task in config.feasible:

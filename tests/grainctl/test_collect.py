@@ -39,6 +39,7 @@ from grainctl.config import Settings, parse_settings
 from grainctl.data.release import read_release
 from grainctl.perception import Calibration, calibrate
 from grainctl.perception.config import PerceptionConfig
+from grainctl.provenance import code_version, settings_sha256
 from grainctl.rig import Rig
 from grainctl.store import TrialStatus, TrialStore
 
@@ -221,6 +222,9 @@ def test_small_collection_records_every_step(small: Small) -> None:
         plan = build_plan(small.plan_config)
         for trial, entry in zip(trials, plan.entries, strict=True):
             assert trial.kind == "collect" and trial.method == entry.group
+            # what ran it: no model; the settings and the code
+            assert trial.checkpoint is None and trial.code_version == code_version()
+            assert trial.settings_sha256 == settings_sha256(_settings())
             assert trial.config["collect"]["plan"]["digest"] == plan.digest
             assert trial.config["collect"]["entry"]["index"] == entry.index
             steps = store.steps(trial.id)

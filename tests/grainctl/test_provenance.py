@@ -91,3 +91,26 @@ def test_trial_provenance_digests_what_was_given(tmp_path: Path) -> None:
     none = trial_provenance(sim_settings(), checkpoint=tmp_path / "gone.pt")
     assert none["checkpoint"] == "gone.pt" and none["checkpoint_sha256"] is None
     assert none["config_sha256"] is None and none["settings_sha256"] == prov["settings_sha256"]
+
+
+@pytest.mark.timeout(300)
+async def test_evaluate_records_what_ran_each_trial(tmp_path: Path) -> None:
+    from grainctl.config import load_settings
+    from grainctl.store import TrialStore
+    from grainctl.trials.evaluate import EvaluateConfig, evaluate
+
+    cfg = EvaluateConfig(
+        tasks=("single",), methods=("grain", "baseline"), trials=1, seed=3, plots=False,
+        fast=True, max_steps=1,
+    )  # fmt: skip
+    settings = load_settings()
+    await evaluate(settings, cfg, tmp_path)
+    with TrialStore(tmp_path / "store", readonly=True) as store:
+        trials = {t.method: t for t in store.list_trials()}
+    grain, baseline = trials["grain"], trials["baseline"]
+    assert grain.checkpoint == cfg.checkpoint.name
+    assert grain.checkpoint_sha256 == hashlib.sha256(cfg.checkpoint.read_bytes()).hexdigest()
+    assert baseline.checkpoint is None and baseline.checkpoint_sha256 is None
+    for t in (grain, baseline):
+        assert t.settings_sha256 == settings_sha256(settings)
+        assert t.code_version == code_version()

@@ -162,3 +162,18 @@ def test_an_older_store_opens_lists_and_gains_the_columns(tmp_path: Path) -> Non
     cols = [r[1] for r in conn.execute("PRAGMA table_info(trials)")]
     conn.close()
     assert cols[-len(PROVENANCE_COLS) :] == list(PROVENANCE_COLS)
+
+
+def test_a_stores_provenance_hook_fills_new_trials(store: TrialStore) -> None:
+    asked: list[tuple[str, str]] = []
+
+    def of(kind: str, method: str) -> dict[str, str | None]:
+        asked.append((kind, method))
+        return {**PROV, "checkpoint": f"{method}.pt"}
+
+    store.provenance_of = of
+    hooked = store.create_trial("manipulate", "vector", task="single")
+    given = store.create_trial("collect", "same_start", provenance={"code_version": "x"})
+    assert hooked.checkpoint == "vector.pt" and hooked.settings_sha256 == PROV["settings_sha256"]
+    assert given.code_version == "x" and given.checkpoint is None
+    assert asked == [("manipulate", "vector")]
