@@ -293,22 +293,18 @@ class _WatchedStore:
         on_record: Callable[[LiveTrial, TrialRecord], None],
         *,
         hide_history: bool = False,
-        provenance: Callable[[], Mapping[str, str | None]] | None = None,
     ) -> None:
         self._store = store
         self._live = live
         self._loop = loop
         self._on_record = on_record
         self._hide_history = hide_history
-        self._provenance = provenance  # what runs the trial (files read: a worker thread)
         self._trial_id: int | None = None
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._store, name)
 
     def create_trial(self, *args: Any, **kwargs: Any) -> TrialRecord:
-        if self._provenance is not None and "provenance" not in kwargs:
-            kwargs["provenance"] = self._provenance()
         record = self._store.create_trial(*args, **kwargs)
         if self._trial_id is None:
             self._trial_id = record.id
@@ -573,6 +569,8 @@ class Daemon:
         # first, so that a device fault at open is sent too
         await self.notifier.start(self.events)
         self.store = await asyncio.to_thread(TrialStore, self.data_dir)
+        # every new trial records what runs it (in the store write's worker thread)
+        self.store.provenance_of = lambda kind, method: self.provenance(method)
         await asyncio.to_thread(code_version)  # once per process (git), before any trial
         if self.preload_model:
             self.inference = await asyncio.to_thread(_preload_model, self.settings.rig.model_dtype)
@@ -1047,12 +1045,7 @@ class Daemon:
             )
             plan = dataclasses.replace(plan, entries=(entry,))
         store = _WatchedStore(
-            self.store,
-            live,
-            asyncio.get_running_loop(),
-            self._on_record,
-            hide_history=True,
-            provenance=functools.partial(self.provenance, None),
+            self.store, live, asyncio.get_running_loop(), self._on_record, hide_history=True
         )
 
         async def confirm(index: int, entry: PlanEntry) -> bool:
@@ -1080,13 +1073,7 @@ class Daemon:
     async def _manipulate_runner(self, live: LiveTrial, request: Any) -> Callable[[], Any]:
         rig, calib = self.rig, self.calibration
         assert rig is not None and calib is not None and self.store is not None
-        store = _WatchedStore(
-            self.store,
-            live,
-            asyncio.get_running_loop(),
-            self._on_record,
-            provenance=functools.partial(self.provenance, str(request.method)),
-        )
+        store = _WatchedStore(self.store, live, asyncio.get_running_loop(), self._on_record)
         try:
             runner = TrialRunner(
                 rig,
@@ -1128,7 +1115,8 @@ class Daemon:
         return paths[model]
 
     def provenance(self, method: str | None) -> dict[str, str | None]:
-        """What a trial of ``method`` runs with (reads files: call it in a worker thread)."""
+        """What a trial of ``method`` runs with (a collection's plan group: no model);
+        reads files: call it in a worker thread."""
         return trial_provenance(
             self.settings,
             checkpoint=self.method_checkpoint(method),
