@@ -94,9 +94,13 @@ def final_error_cm(trial: TrialRecord, last: StepRecord | None) -> float | None:
     dists = []
     for ident, ts in zip(ids, trial.targets, strict=False):
         p = seen.get(ident)
-        if p is None or not ts:
+        try:
+            goal = (float(ts[-1][0]), float(ts[-1][1]))  # ts: [[x, y], ...] cm
+        except (TypeError, ValueError, IndexError):
             return None
-        dists.append(math.dist(p, (float(ts[-1][0]), float(ts[-1][1]))))
+        if p is None:
+            return None
+        dists.append(math.dist(p, goal))
     return round(sum(dists) / len(dists), 4) if dists else None
 
 
