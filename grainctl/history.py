@@ -26,7 +26,7 @@ from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 
@@ -231,14 +231,15 @@ _exporting: weakref.WeakSet[Daemon] = weakref.WeakSet()  # a release export unde
 
 @dataclass(frozen=True)
 class Export:
-    """An export to answer: ``body`` (CSV, JSON) or the file at ``path`` (the release
-    zip, in ``folder``, which is removed once it is sent)."""
+    """An export to answer: ``body`` (CSV, JSON) or ``file``, open for reading, of
+    ``size`` bytes (the release zip, whose folder is already removed: the file goes
+    when it is closed, however the answer ends)."""
 
     media_type: str
     filename: str
     body: bytes | None = None
-    path: Path | None = None
-    folder: Path | None = None
+    file: BinaryIO | None = None
+    size: int = 0
 
 
 def release_options(daemon: Daemon, every_obstacle: bool) -> ReleaseOptions:
@@ -268,13 +269,16 @@ def _rows_file(store: TrialStore, fmt: str, filters: TrialFilter) -> bytes:
 
 
 def _release(
-    daemon: Daemon, store: TrialStore, filters: TrialFilter, every_obstacle: bool, folder: Path
-) -> Path:
+    daemon: Daemon, store: TrialStore, filters: TrialFilter, every_obstacle: bool
+) -> tuple[BinaryIO, int]:
+    """The release zip, open for reading, and its size; nothing is left on disk."""
+    folder = temp_folder()
     try:
-        return release_zip(store, filters, release_options(daemon, every_obstacle), folder)
-    except BaseException:
+        path = release_zip(store, filters, release_options(daemon, every_obstacle), folder)
+        f = path.open("rb")
+        return f, path.stat().st_size
+    finally:
         remove_folder(folder)
-        raise
 
 
 async def export_trials(
@@ -295,18 +299,22 @@ async def export_trials(
     if daemon in _exporting:
         raise Conflict("a release export is under way; try again when it has finished")
     _exporting.add(daemon)
-    folder = await asyncio.to_thread(temp_folder)
     work = asyncio.ensure_future(
-        asyncio.to_thread(_release, daemon, store, filters, every_obstacle, folder)
+        asyncio.to_thread(_release, daemon, store, filters, every_obstacle)
     )
     work.add_done_callback(lambda _: _exporting.discard(daemon))
     try:
-        path = await asyncio.shield(work)
-    except asyncio.CancelledError:  # the client left: the zip is removed once it is made
-        loop = asyncio.get_running_loop()
-        work.add_done_callback(lambda _: loop.run_in_executor(None, remove_folder, folder))
+        f, size = await asyncio.shield(work)
+    except asyncio.CancelledError:  # the client left: the zip is closed once made
+        work.add_done_callback(_close_unclaimed)
         raise
     except TrialNotFound as err:
         raise NotFound(str(err)) from None
-    logger.info("release export of %s: %s", filters.to_json(), path)
-    return Export("application/zip", "grainctl-release.zip", path=path, folder=folder)
+    logger.info("release export of %s: %d bytes", filters.to_json(), size)
+    return Export("application/zip", "grainctl-release.zip", file=f, size=size)
+
+
+def _close_unclaimed(work: asyncio.Future[tuple[BinaryIO, int]]) -> None:
+    """The zip of an export whose client left before it was made: closed (so removed)."""
+    if not work.cancelled() and work.exception() is None:
+        work.result()[0].close()

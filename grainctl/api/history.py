@@ -3,15 +3,15 @@ release format as a zip)."""
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal
+from collections.abc import Iterator
+from typing import Annotated, Any, BinaryIO, Literal
 
 from fastapi import APIRouter, Depends, Query
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import FileResponse, Response
-from starlette.background import BackgroundTask
+from fastapi.responses import Response, StreamingResponse
 
 from grainctl.api.deps import DaemonDep
-from grainctl.history import MAX_RELEASE_TRIALS, export_trials, remove_folder
+from grainctl.history import MAX_RELEASE_TRIALS, export_trials
 from grainctl.store.filters import FilterError, TrialFilter
 
 router = APIRouter(prefix="/api", tags=["trials"])
@@ -52,6 +52,15 @@ def trial_filter(
 
 
 TrialFilterDep = Annotated[TrialFilter, Depends(trial_filter)]
+_CHUNK = 1 << 20  # bytes of a file sent at a time
+
+
+def _chunks(f: BinaryIO) -> Iterator[bytes]:
+    """The file's bytes, then closed (also when the client leaves: the generator is
+    closed). Starlette iterates a plain generator in a worker thread."""
+    with f:
+        while chunk := f.read(_CHUNK):
+            yield chunk
 
 
 _FILES: dict[str, Any] = {"text/csv": {}, "application/json": {}, "application/zip": {}}
@@ -73,13 +82,14 @@ async def export(
         out = await export_trials(daemon, format, filters, every_obstacle=every_obstacle)
     except FilterError as err:
         raise invalid_query(err) from None
-    if out.path is not None:
-        folder = out.folder
-        return FileResponse(
-            out.path,
+    if out.file is not None:
+        return StreamingResponse(
+            _chunks(out.file),
             media_type=out.media_type,
-            filename=out.filename,
-            background=BackgroundTask(remove_folder, folder) if folder is not None else None,
+            headers={
+                "Content-Disposition": f'attachment; filename="{out.filename}"',
+                "Content-Length": str(out.size),
+            },
         )
     assert out.body is not None
     return Response(

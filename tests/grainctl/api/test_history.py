@@ -76,8 +76,11 @@ def test_csv_export_has_a_row_per_trial_with_the_digests(client: TestClient) -> 
 
 
 def test_release_export_is_a_zip_of_the_release_format(
-    client: TestClient, monkeypatch: pytest.MonkeyPatch
+    client: TestClient, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:
+    temp = tmp_path / "temp"
+    temp.mkdir()
+    monkeypatch.setattr("tempfile.tempdir", str(temp))
     trial = _run(client, "baseline")
     other = _store(client).create_trial("collect", "same_start").id  # no steps
     r = client.get(f"/api/trials/export?format=release&ids={trial['id']}")
@@ -95,6 +98,8 @@ def test_release_export_is_a_zip_of_the_release_format(
             f"train_images(Action)/{stem}_action.png"} <= names  # fmt: skip
     assert [int(row["id"]) for row in rows] == [trial["id"]]
     assert report["rows"] == 1 and report["trials"] == [f"grainctl_{trial['id']}"]
+    assert r.headers["content-length"] == str(len(r.content))
+    assert list(temp.iterdir()) == []  # the export's folder is gone once it is sent
 
     r = client.get("/api/trials/export?format=release&ids=999")
     assert r.status_code == 404 and "999" in r.json()["detail"]
