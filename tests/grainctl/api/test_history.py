@@ -6,6 +6,7 @@ import csv
 import hashlib
 import io
 import json
+import threading
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -170,3 +171,32 @@ def test_a_config_file_given_is_recorded_by_digest(tmp_path: Path) -> None:
         trial = _run(client, "baseline")
     assert trial["config_sha256"] == hashlib.sha256(config.read_bytes()).hexdigest()
     assert trial["checkpoint"] is None and trial["checkpoint_sha256"] is None
+
+
+def test_one_release_export_at_a_time(client: TestClient, monkeypatch: pytest.MonkeyPatch) -> None:
+    import grainctl.history as history
+
+    entered, release = threading.Event(), threading.Event()
+    real = history.release_zip
+
+    def held(*args: Any, **kwargs: Any) -> Any:
+        entered.set()
+        assert release.wait(30.0)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(history, "release_zip", held)
+    first: list[Any] = []
+    worker = threading.Thread(
+        target=lambda: first.append(client.get("/api/trials/export?format=release"))
+    )
+    worker.start()
+    try:
+        assert entered.wait(30.0)
+        r = client.get("/api/trials/export?format=release")
+        assert r.status_code == 409 and "under way" in r.json()["detail"]
+        assert client.get("/api/trials/export?format=csv").status_code == 200
+    finally:
+        release.set()
+        worker.join(30.0)
+    assert first[0].status_code == 200
+    assert client.get("/api/trials/export?format=release").status_code == 200
