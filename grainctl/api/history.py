@@ -27,7 +27,7 @@ def invalid_query(err: FilterError, value: object = None) -> RequestValidationEr
     )
 
 
-def trial_filter(
+async def trial_filter(
     since: Annotated[
         str | None, Query(max_length=64, description=f"created at or after: {_TIME}")
     ] = None,
@@ -42,7 +42,8 @@ def trial_filter(
         str | None, Query(max_length=10_000, description="comma list of trial ids")
     ] = None,
 ) -> TrialFilter:
-    """The trials a query selects (422 naming the parameter for a bad value)."""
+    """The trials a query selects (422 naming the parameter for a bad value); async, so
+    that it runs on the event loop, not in a thread pool hop."""
     values = {"since": since, "until": until, "status": status, "method": method,
               "task": task, "kind": kind, "ids": ids}  # fmt: skip
     try:
