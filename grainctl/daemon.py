@@ -78,6 +78,7 @@ from grainctl.perception.slope_view import (
     view_geometry,
 )
 from grainctl.policy import METHOD_MODEL, make_policy
+from grainctl.provenance import code_version, trial_provenance
 from grainctl.representations import depth_to_jet
 from grainctl.rig import Rig
 from grainctl.store import (
@@ -88,6 +89,7 @@ from grainctl.store import (
     TrialStatus,
     TrialStore,
 )
+from grainctl.store.filters import TrialFilter
 from grainctl.store.records import jsonable
 from grainctl.trial_media import Media, MediaError, build_media, plot_png
 from grainctl.trials.runner import TrialError, TrialRunner, leg_positions
@@ -128,7 +130,8 @@ OBSTACLE_RADIUS_CM = 2.5
 TARGET_HALF_CM = 2.5
 SWITCH_INTERVAL_S = 0.001  # the interpreter's GIL switch interval while the daemon runs
 _IDLE_OBSERVE_S = 1.0  # at most one idle observation (for the depth view) this often
-_TRIALS_PAGES_KEPT = 8  # trial-history pages (limit, offset) kept encoded
+_TRIALS_PAGES_KEPT = 8  # trial-history pages (limit, offset, filters) kept encoded
+_PageKey = tuple[int, int, TrialFilter | None]
 _WIND_DOWN_S = 10.0  # an abort waits this long for the trial to record its end
 # an e-stop's reply waits at most this long for the trial's end and the devices' reports
 # after the stop (a leg's heartbeat every 0.1 s, the gantry's status at 5 Hz)
@@ -523,8 +526,10 @@ class Daemon:
         checkpoint: Path | str | None = None,
         vector_checkpoint: Path | str | None = None,
         preload_model: bool = True,
+        config_path: Path | str | None = None,
     ) -> None:
         self.settings = settings
+        self.config_path = config_path  # the config file given (its digest is recorded)
         self.data_dir = (
             Path(data_dir) if data_dir is not None else settings.data_dir(DEFAULT_CONFIG.parent)
         )
@@ -561,8 +566,8 @@ class Daemon:
         self._png: tuple[tuple[int, int], asyncio.Future[bytes]] | None = None
         self._slope_png: tuple[tuple[int, int], asyncio.Future[bytes]] | None = None
         self._media: dict[int, asyncio.Future[Media]] = {}  # videos being built, by trial
-        # (limit, offset) -> (store version, the page's JSON)
-        self._trials_pages: dict[tuple[int, int], tuple[int, asyncio.Future[bytes]]] = {}
+        # (limit, offset, filters) -> (store version, the page's JSON)
+        self._trials_pages: dict[_PageKey, tuple[int, asyncio.Future[bytes]]] = {}
         self._idle_obs: Observation | None = None
         self._idle_observed_at = -math.inf
         self._background: set[asyncio.Task[None]] = set()
@@ -586,6 +591,9 @@ class Daemon:
         self.store = await asyncio.to_thread(TrialStore, self.data_dir)
         # the trial queue's file; entries a dead process left running are settled
         await self.queue.open()
+        # every new trial records what runs it (in the store write's worker thread)
+        self.store.provenance_of = lambda kind, method: self.provenance(method)
+        await asyncio.to_thread(code_version)  # once per process (git), before any trial
         if self.preload_model:
             self.inference = await asyncio.to_thread(_preload_model, self.settings.rig.model_dtype)
         # The event loop shares the interpreter with the emulators' and workers' threads;
@@ -814,23 +822,29 @@ class Daemon:
 
     # --- queries ----------------------------------------------------------------------
 
-    async def trials_page(self, limit: int = 50, offset: int = 0) -> bytes:
-        """Trials newest first, ``{trials: [...], total, limit, offset}`` as JSON. A page
-        is read and encoded once per version of the store, and requests that come while
-        it is being read share that read: every open dashboard polls it."""
+    async def trials_page(
+        self, limit: int = 50, offset: int = 0, filters: TrialFilter | None = None
+    ) -> bytes:
+        """Trials newest first, ``{trials: [...], total, limit, offset}`` as JSON (with
+        ``filters``: those it selects, ``total`` counting them). A page is read and
+        encoded once per version of the store, and requests that come while it is being
+        read share that read: every open dashboard polls it."""
         store = self._store()
         version = store.version  # read before the page, so a later write re-reads it
-        slot = self._trials_pages.get((limit, offset))
+        key = (limit, offset, filters if filters is not None and not filters.empty else None)
+        slot = self._trials_pages.get(key)
         if slot is None or slot[0] != version:
-            fut = asyncio.ensure_future(asyncio.to_thread(_trials_page, store, limit, offset))
-            fut.add_done_callback(functools.partial(self._forget_failed_page, (limit, offset)))
-            self._trials_pages.pop((limit, offset), None)
-            self._trials_pages[(limit, offset)] = slot = (version, fut)
+            fut = asyncio.ensure_future(
+                asyncio.to_thread(_trials_page, store, limit, offset, key[2])
+            )
+            fut.add_done_callback(functools.partial(self._forget_failed_page, key))
+            self._trials_pages.pop(key, None)
+            self._trials_pages[key] = slot = (version, fut)
             while len(self._trials_pages) > _TRIALS_PAGES_KEPT:
                 del self._trials_pages[next(iter(self._trials_pages))]
         return await asyncio.shield(slot[1])
 
-    def _forget_failed_page(self, key: tuple[int, int], fut: asyncio.Future[bytes]) -> None:
+    def _forget_failed_page(self, key: _PageKey, fut: asyncio.Future[bytes]) -> None:
         failed = fut.cancelled() or fut.exception() is not None
         slot = self._trials_pages.get(key)
         if failed and slot is not None and slot[1] is fut:  # read again next time
@@ -1241,6 +1255,27 @@ class Daemon:
 
         return run
 
+    def method_checkpoint(self, method: str | None) -> Path | str | None:
+        """The model checkpoint a method's trials use (None: no model)."""
+        model = METHOD_MODEL.get(method) if method is not None else None
+        if model is None:
+            return None
+        paths = {
+            "image": self.checkpoint,
+            "vector": self.vector_checkpoint,
+            "plan": self.plan_checkpoint,
+        }
+        return paths[model]
+
+    def provenance(self, method: str | None) -> dict[str, str | None]:
+        """What a trial of ``method`` runs with (a collection's plan group: no model);
+        reads files: call it in a worker thread."""
+        return trial_provenance(
+            self.settings,
+            checkpoint=self.method_checkpoint(method),
+            config_path=self.config_path,
+        )
+
     async def _policy(self, method: str, calib: Calibration) -> Any:
         """The policy of ``method``; learned ones share the predictor of their model's
         checkpoint, loaded (off the event loop) on first use."""
@@ -1500,15 +1535,19 @@ def _device_fault(err: BaseException | None) -> DeviceFault | None:
     return None
 
 
-def _trials_page(store: TrialStore, limit: int, offset: int) -> bytes:
-    trials = store.list_trials(offset=offset, limit=limit)
+def _trials_page(
+    store: TrialStore, limit: int, offset: int, filters: TrialFilter | None = None
+) -> bytes:
+    trials = store.list_trials(offset=offset, limit=limit, filters=filters)
     dug = store.excavations([t.id for t in trials])
-    doc = {
+    doc: dict[str, Any] = {
         "trials": [{**_trial_summary(t), "excavations": dug.get(t.id, 0)} for t in trials],
-        "total": store.count_trials(),
+        "total": store.count_trials(filters=filters),
         "limit": limit,
         "offset": offset,
     }
+    if filters is not None and not filters.empty:
+        doc["filters"] = filters.to_json()
     return encode_json(doc)
 
 
@@ -1532,6 +1571,11 @@ def _trial_summary(t: TrialRecord) -> dict[str, Any]:
         "started_at": t.started_at,
         "ended_at": t.ended_at,
         "n_steps": t.n_steps,
+        "checkpoint": t.checkpoint,
+        "checkpoint_sha256": t.checkpoint_sha256,
+        "settings_sha256": t.settings_sha256,
+        "config_sha256": t.config_sha256,
+        "code_version": t.code_version,
     }
 
 
