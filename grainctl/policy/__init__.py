@@ -31,7 +31,7 @@ from grainctl.policy.base import (
 from grainctl.policy.baseline import BaselinePolicy
 from grainctl.policy.errors import PolicyError
 from grainctl.policy.greedy import GreedyPolicy
-from grainctl.policy.plan import ModelOutcomes, PlanPolicy
+from grainctl.policy.plan import ModelOutcomes, PlanConfig, PlanPolicy
 from grainctl.policy.plus import GrainPlusPolicy
 
 if TYPE_CHECKING:
@@ -50,9 +50,16 @@ MODEL_ACTION_INPUT = {
 }
 
 
-def make_policy(method: str, predictor: Predictor | None = None) -> Policy:
+def make_policy(
+    method: str,
+    predictor: Predictor | None = None,
+    *,
+    plan: PlanConfig | None = None,
+    plan_median: bool = False,
+) -> Policy:
     """The policy of ``method``; raises ValueError naming an unknown method, or a learned
-    one without a predictor or with a model of the wrong action input."""
+    one without a predictor or with a model of the wrong action input. ``plan`` and
+    ``plan_median`` set ``grain-plan``'s planner and outcomes (the evaluation's ablations)."""
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}, not {method!r}")
     if method == "baseline":
@@ -69,7 +76,8 @@ def make_policy(method: str, predictor: Predictor | None = None) -> Policy:
     if method == "grain-plus":
         return GrainPlusPolicy(predictor)
     if method == "grain-plan":
-        return PlanPolicy(ModelOutcomes(predictor), name=method)
+        outcomes = ModelOutcomes(predictor, median=plan_median)
+        return PlanPolicy(outcomes, name=method, config=plan)
     return GreedyPolicy(predictor, name=method)
 
 

@@ -480,7 +480,7 @@ def build_policies(
     model in ``precision`` (:func:`grainctl.model.precision.inference_path`); the oracle
     digs in copies of ``rig``'s simulated world."""
     from grainctl.policy import make_policy
-    from grainctl.policy.plan import ModelOutcomes, PlanConfig, PlanPolicy
+    from grainctl.policy.plan import PlanConfig
 
     preds: dict[Path, Any] = {}  # by checkpoint
     out: dict[str, Policy] = {}
@@ -495,12 +495,14 @@ def build_policies(
         if path not in preds:
             preds[path] = _predictor(path, calib, what, precision)
         try:
-            out[m] = make_policy(m, preds[path])
+            out[m] = make_policy(
+                m,
+                preds[path],
+                plan=PlanConfig(depth=config.plan_depth),
+                plan_median=config.plan_samples == "median",
+            )
         except ValueError as err:
             raise EvaluateError(f"{m}: {err}") from None
-        if m == "grain-plan":
-            outcomes = ModelOutcomes(preds[path], median=config.plan_samples == "median")
-            out[m] = PlanPolicy(outcomes, name=m, config=PlanConfig(depth=config.plan_depth))
     return out
 
 
