@@ -461,6 +461,32 @@ def _cmd_continue(args: argparse.Namespace) -> int:
     return 0
 
 
+def add_placement_options(q: argparse.ArgumentParser) -> None:
+    """A trial request's K, targets, placed obstacles and reset confirmation (shared by
+    ``grainctl trial start`` and ``grainctl queue``)."""
+    q.add_argument("--k", type=int, default=None, help="manipulate: obstacles (K)")
+    q.add_argument(
+        "--target",
+        type=_target,
+        action="append",
+        metavar="[ID:]X,Y",
+        help="a target in cm (repeat; ID groups p then q of one obstacle)",
+    )
+    q.add_argument(
+        "--obstacle",
+        type=_target,
+        action="append",
+        metavar="X,Y",
+        help="simulated rig: place an obstacle here, cm (repeat)",
+    )
+    q.add_argument(
+        "--obstacle-kind", default=None, help="simulated rig: the placed obstacles' kind"
+    )
+    q.add_argument(
+        "--confirm-reset", action="store_true", help="collect: wait for `trial continue` first"
+    )
+
+
 def register(subparsers: Any) -> None:
     """Add ``trial`` (start, list, show, abort, continue) to the ``grainctl`` parser."""
     p = subparsers.add_parser("trial", help="start, follow and manage trials on a running daemon")
@@ -493,27 +519,7 @@ def register(subparsers: Any) -> None:
     )
     q.add_argument("--max-steps", dest="max_steps", type=int, default=None)
     q.add_argument("--seed", type=int, default=None)
-    q.add_argument("--k", type=int, default=None, help="manipulate: obstacles (K)")
-    q.add_argument(
-        "--target",
-        type=_target,
-        action="append",
-        metavar="[ID:]X,Y",
-        help="a target in cm (repeat; ID groups p then q of one obstacle)",
-    )
-    q.add_argument(
-        "--obstacle",
-        type=_target,
-        action="append",
-        metavar="X,Y",
-        help="simulated rig: place an obstacle here, cm (repeat)",
-    )
-    q.add_argument(
-        "--obstacle-kind", default=None, help="simulated rig: the placed obstacles' kind"
-    )
-    q.add_argument(
-        "--confirm-reset", action="store_true", help="collect: wait for `trial continue` first"
-    )
+    add_placement_options(q)
     q.add_argument("--follow", action="store_true", help="print the steps until the trial ends")
     q.set_defaults(func=_cmd_start)
 

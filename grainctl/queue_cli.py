@@ -18,7 +18,14 @@ import json
 import os
 from typing import Any
 
-from grainctl.client import DEFAULT_URL, TOKEN_ENV, URL_ENV, _client, _target, body_of
+from grainctl.client import (
+    DEFAULT_URL,
+    TOKEN_ENV,
+    URL_ENV,
+    _client,
+    add_placement_options,
+    body_of,
+)
 
 
 def _seeds(text: str) -> list[int]:
@@ -134,27 +141,7 @@ def _trial_options(q: argparse.ArgumentParser) -> None:
     """What a trial shares with ``grainctl trial start`` (a batch's lists aside)."""
     q.add_argument("--kind", choices=("manipulate", "collect"), required=True)
     q.add_argument("--max-steps", dest="max_steps", type=int, default=None)
-    q.add_argument("--k", type=int, default=None, help="manipulate: obstacles (K)")
-    q.add_argument(
-        "--target",
-        type=_target,
-        action="append",
-        metavar="[ID:]X,Y",
-        help="a target in cm (repeat; ID groups p then q of one obstacle)",
-    )
-    q.add_argument(
-        "--obstacle",
-        type=_target,
-        action="append",
-        metavar="X,Y",
-        help="simulated rig: place an obstacle here, cm (repeat)",
-    )
-    q.add_argument(
-        "--obstacle-kind", default=None, help="simulated rig: the placed obstacles' kind"
-    )
-    q.add_argument(
-        "--confirm-reset", action="store_true", help="collect: wait for `trial continue` first"
-    )
+    add_placement_options(q)
 
 
 def register(subparsers: Any) -> None:

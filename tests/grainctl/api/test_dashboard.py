@@ -12,22 +12,15 @@ from typing import Any
 import httpx
 import pytest
 
+from tests.grainctl.api.browser import launch, needs_chromium, sync_api
 from tests.grainctl.api.support import TOKEN, live_server, sim_settings
 
-CHROMIUM = Path("/usr/bin/chromium")
 # A leg's watchdog starved by a busy machine (the feed is due every 50 ms): not the
 # dashboard's doing. The page clears it (Clear fault) and runs its scenario again.
 STARVED = ("WATCHDOG_TIMER_EXPIRED", "last heartbeat")
 ATTEMPTS = 3
 
-sync_api = pytest.importorskip(
-    "playwright.sync_api",
-    reason="playwright is not installed: .venv/bin/pip install -e '.[dev]'",
-)
-pytestmark = pytest.mark.skipif(
-    not CHROMIUM.exists(),
-    reason=f"{CHROMIUM} is missing: apt-get install chromium (scripts/setup.sh does)",
-)
+pytestmark = needs_chromium
 
 logger = logging.getLogger(__name__)
 
@@ -62,15 +55,6 @@ def _placed(page: Any) -> list[tuple[str, float, float]]:
     return out
 
 
-def _launch(pw: Any, tmp_path: Path) -> Any:
-    """Debian's Chromium at a lower CPU priority than the daemon (whose legs' watchdog
-    feed must not be starved on a small machine), headless."""
-    wrapper = tmp_path / "chromium"
-    wrapper.write_text(f'#!/bin/sh\nexec nice -n 10 {CHROMIUM} "$@"\n')
-    wrapper.chmod(0o755)
-    return pw.chromium.launch(executable_path=str(wrapper), headless=True)
-
-
 def _starved(http: httpx.Client) -> str | None:
     st = http.get("/api/status").json()
     if st["state"] == "fault" and any(s in st["reason"] for s in STARVED):
@@ -91,7 +75,7 @@ def _explain(err: Exception, page: Any, http: httpx.Client) -> AssertionError:
 def test_dashboard_places_a_target_runs_a_trial_and_estops(tmp_path: Path) -> None:
     # the browser starts first: its start-up is the heaviest moment of the test
     with sync_api.sync_playwright() as pw:
-        browser = _launch(pw, tmp_path)
+        browser = launch(pw, tmp_path)
         try:
             page = browser.new_page(viewport={"width": 1280, "height": 1000})
             page.set_default_timeout(15_000)

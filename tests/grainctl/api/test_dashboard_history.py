@@ -8,29 +8,17 @@ import io
 from pathlib import Path
 
 import httpx
-import pytest
 
+from tests.grainctl.api.browser import launch, needs_chromium, sync_api
 from tests.grainctl.api.support import live_server, sim_settings
 
-CHROMIUM = Path("/usr/bin/chromium")
-
-sync_api = pytest.importorskip(
-    "playwright.sync_api",
-    reason="playwright is not installed: .venv/bin/pip install -e '.[dev]'",
-)
-pytestmark = pytest.mark.skipif(
-    not CHROMIUM.exists(),
-    reason=f"{CHROMIUM} is missing: apt-get install chromium (scripts/setup.sh does)",
-)
+pytestmark = needs_chromium
 
 
 def test_history_filter_row_filters_the_table_and_the_export(tmp_path: Path) -> None:
     expect = sync_api.expect
-    wrapper = tmp_path / "chromium"
-    wrapper.write_text(f'#!/bin/sh\nexec nice -n 10 {CHROMIUM} "$@"\n')
-    wrapper.chmod(0o755)
     with sync_api.sync_playwright() as pw:
-        browser = pw.chromium.launch(executable_path=str(wrapper), headless=True)
+        browser = launch(pw, tmp_path)
         try:
             page = browser.new_page(viewport={"width": 1280, "height": 1000})
             page.set_default_timeout(15_000)

@@ -11,27 +11,10 @@ from typing import Any
 import httpx
 import pytest
 
+from tests.grainctl.api.browser import launch, needs_chromium, sync_api
 from tests.grainctl.api.support import TOKEN, live_server, sim_settings
 
-CHROMIUM = Path("/usr/bin/chromium")
-
-sync_api = pytest.importorskip(
-    "playwright.sync_api",
-    reason="playwright is not installed: .venv/bin/pip install -e '.[dev]'",
-)
-pytestmark = pytest.mark.skipif(
-    not CHROMIUM.exists(),
-    reason=f"{CHROMIUM} is missing: apt-get install chromium (scripts/setup.sh does)",
-)
-
-
-def _launch(pw: Any, tmp_path: Path) -> Any:
-    """Debian's Chromium, headless, at a lower CPU priority than the daemon (whose legs'
-    watchdog feed must not be starved on a small machine)."""
-    wrapper = tmp_path / "chromium"
-    wrapper.write_text(f'#!/bin/sh\nexec nice -n 10 {CHROMIUM} "$@"\n')
-    wrapper.chmod(0o755)
-    return pw.chromium.launch(executable_path=str(wrapper), headless=True)
+pytestmark = needs_chromium
 
 
 def _entries(page: Any, body: str) -> list[tuple[int, str]]:
@@ -48,7 +31,7 @@ def test_dashboard_queues_a_batch_and_an_estop_holds_it_until_clear_fault(
     tmp_path: Path,
 ) -> None:
     with sync_api.sync_playwright() as pw:
-        browser = _launch(pw, tmp_path)
+        browser = launch(pw, tmp_path)
         try:
             page = browser.new_page(viewport={"width": 1280, "height": 1400})
             page.set_default_timeout(20_000)

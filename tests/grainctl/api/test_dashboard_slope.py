@@ -13,21 +13,11 @@ from typing import Any
 import httpx
 import pytest
 
+from tests.grainctl.api.browser import launch, needs_chromium, sync_api
 from tests.grainctl.api.support import TOKEN, live_server, sim_settings
-from tests.grainctl.api.test_dashboard import (
-    ATTEMPTS,
-    CHROMIUM,
-    _explain,
-    _launch,
-    _placed,
-    _starved,
-    sync_api,
-)
+from tests.grainctl.api.test_dashboard import ATTEMPTS, _explain, _placed, _starved
 
-pytestmark = pytest.mark.skipif(
-    not CHROMIUM.exists(),
-    reason=f"{CHROMIUM} is missing: apt-get install chromium (scripts/setup.sh does)",
-)
+pytestmark = needs_chromium
 
 logger = logging.getLogger(__name__)
 
@@ -47,7 +37,7 @@ def test_the_slope_view_places_targets_and_a_trials_page_shows_its_media(
     tmp_path: Path,
 ) -> None:
     with sync_api.sync_playwright() as pw:
-        browser = _launch(pw, tmp_path)
+        browser = launch(pw, tmp_path)
         try:
             page = browser.new_page(viewport={"width": 1280, "height": 1400})
             page.set_default_timeout(15_000)
