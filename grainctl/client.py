@@ -461,6 +461,17 @@ def _cmd_continue(args: argparse.Namespace) -> int:
     return 0
 
 
+def add_connection_options(q: argparse.ArgumentParser) -> None:
+    """The daemon's URL, the token and ``--json`` (every client command)."""
+    q.add_argument(
+        "--url",
+        default=os.environ.get(URL_ENV, DEFAULT_URL),
+        help=f"the daemon (default ${URL_ENV} or {DEFAULT_URL})",
+    )
+    q.add_argument("--token", default=None, help=f"API token (default ${TOKEN_ENV})")
+    q.add_argument("--json", action="store_true", help="print the API's JSON")
+
+
 def add_placement_options(q: argparse.ArgumentParser) -> None:
     """A trial request's K, targets, placed obstacles and reset confirmation (shared by
     ``grainctl trial start`` and ``grainctl queue``)."""
@@ -492,15 +503,6 @@ def register(subparsers: Any) -> None:
     p = subparsers.add_parser("trial", help="start, follow and manage trials on a running daemon")
     sub = p.add_subparsers(dest="trial_command", required=True)
 
-    def common(q: argparse.ArgumentParser) -> None:
-        q.add_argument(
-            "--url",
-            default=os.environ.get(URL_ENV, DEFAULT_URL),
-            help=f"the daemon (default ${URL_ENV} or {DEFAULT_URL})",
-        )
-        q.add_argument("--token", default=None, help=f"API token (default ${TOKEN_ENV})")
-        q.add_argument("--json", action="store_true", help="print the API's JSON")
-
     q = sub.add_parser(
         "start",
         help="start a trial",
@@ -508,7 +510,7 @@ def register(subparsers: Any) -> None:
         f"success, 1 for any other end, {EXIT_STREAM_LOST} when the event stream was lost "
         "and could not be resumed (the trial may still run), 2 for a refused request.",
     )
-    common(q)
+    add_connection_options(q)
     q.add_argument("--kind", choices=("manipulate", "collect"), required=True)
     q.add_argument("--task", default=None, help="manipulate (required): single, sequential, ...")
     q.add_argument(
@@ -533,7 +535,7 @@ def register(subparsers: Any) -> None:
             q.add_argument("--ids", default=None, help="a comma list of trial ids")
 
     q = sub.add_parser("list", help="the trial history, newest first")
-    common(q)
+    add_connection_options(q)
     q.add_argument("--limit", type=int, default=20)
     q.add_argument("--offset", type=int, default=0)
     filters(q, ids=False)
@@ -547,7 +549,7 @@ def register(subparsers: Any) -> None:
         "version), json, or release (a zip of the release's folder format, at most 100 "
         "trials).",
     )
-    common(q)
+    add_connection_options(q)
     q.add_argument("--format", choices=("csv", "json", "release"), default="csv")
     q.add_argument("--out", type=Path, required=True, help="the file to write")
     filters(q, ids=True)
@@ -559,6 +561,6 @@ def register(subparsers: Any) -> None:
         ("continue", _cmd_continue, "confirm the tank's reset: the trial goes on"),
     ):
         q = sub.add_parser(name, help=text)
-        common(q)
+        add_connection_options(q)
         q.add_argument("id", type=int)
         q.set_defaults(func=func)

@@ -15,14 +15,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 from typing import Any
 
 from grainctl.client import (
-    DEFAULT_URL,
-    TOKEN_ENV,
-    URL_ENV,
     _client,
+    add_connection_options,
     add_placement_options,
     body_of,
 )
@@ -149,17 +146,8 @@ def register(subparsers: Any) -> None:
     p = subparsers.add_parser("queue", help="the trial queue of a running daemon")
     sub = p.add_subparsers(dest="queue_command", required=True)
 
-    def common(q: argparse.ArgumentParser) -> None:
-        q.add_argument(
-            "--url",
-            default=os.environ.get(URL_ENV, DEFAULT_URL),
-            help=f"the daemon (default ${URL_ENV} or {DEFAULT_URL})",
-        )
-        q.add_argument("--token", default=None, help=f"API token (default ${TOKEN_ENV})")
-        q.add_argument("--json", action="store_true", help="print the API's JSON")
-
     q = sub.add_parser("add", help="queue one trial")
-    common(q)
+    add_connection_options(q)
     _trial_options(q)
     q.add_argument("--task", default=None, help="manipulate (required): single, sequential, ...")
     q.add_argument("--method", default=None, help="the policy, or a collection's plan group")
@@ -167,7 +155,7 @@ def register(subparsers: Any) -> None:
     q.set_defaults(func=_cmd_add)
 
     q = sub.add_parser("batch", help="queue every method x task x seed, --repeats times each")
-    common(q)
+    add_connection_options(q)
     _trial_options(q)
     q.add_argument(
         "--methods", type=_names, default=None, help="comma-separated (collect: plan groups)"
@@ -178,17 +166,17 @@ def register(subparsers: Any) -> None:
     q.set_defaults(func=_cmd_batch)
 
     q = sub.add_parser("list", help="the running and pending entries, then finished ones")
-    common(q)
+    add_connection_options(q)
     q.add_argument("--done", type=int, default=10, help="finished entries shown (newest)")
     q.set_defaults(func=_cmd_list)
 
     q = sub.add_parser("rm", help="remove a pending entry")
-    common(q)
+    add_connection_options(q)
     q.add_argument("id", type=int)
     q.set_defaults(func=_cmd_rm)
 
     q = sub.add_parser("move", help="move a pending entry (position 0: the next to run)")
-    common(q)
+    add_connection_options(q)
     q.add_argument("id", type=int)
     q.add_argument("position", type=int)
     q.set_defaults(func=_cmd_move)
@@ -198,5 +186,5 @@ def register(subparsers: Any) -> None:
         ("resume", "go on"),
     ):
         q = sub.add_parser(name, help=text)
-        common(q)
+        add_connection_options(q)
         q.set_defaults(func=_cmd_pause)
