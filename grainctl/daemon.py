@@ -42,7 +42,7 @@ import logging
 import math
 import sys
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Awaitable, Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -563,8 +563,8 @@ class Daemon:
         # the model's number format (InferencePath.to_json()), once torch is imported
         self.inference: dict[str, Any] | None = None
         self.preload_model = preload_model
-        self._png: tuple[tuple[int, int], asyncio.Future[bytes]] | None = None
-        self._slope_png: tuple[tuple[int, int], asyncio.Future[bytes]] | None = None
+        # view name -> ((frame number, view version), its rendering)
+        self._views: dict[str, tuple[tuple[int, int], asyncio.Future[bytes]]] = {}
         self._media: dict[int, asyncio.Future[Media]] = {}  # videos being built, by trial
         # (limit, offset, filters) -> (store version, the page's JSON)
         self._trials_pages: dict[_PageKey, tuple[int, asyncio.Future[bytes]]] = {}
@@ -806,10 +806,7 @@ class Daemon:
         for task in list(self._background):
             task.cancel()
         await asyncio.gather(*self._background, return_exceptions=True)
-        if self._png is not None:
-            await asyncio.gather(self._png[1], return_exceptions=True)
-        if self._slope_png is not None:
-            await asyncio.gather(self._slope_png[1], return_exceptions=True)
+        await asyncio.gather(*(fut for _, fut in self._views.values()), return_exceptions=True)
         await asyncio.gather(*self._media.values(), return_exceptions=True)
         await asyncio.gather(*(f for _, f in self._trials_pages.values()), return_exceptions=True)
         if self.rig is not None:
@@ -932,45 +929,57 @@ class Daemon:
 
     # --- the depth view ---------------------------------------------------------------
 
-    async def depth_png(self) -> bytes:
-        """The latest frame as a PNG with obstacles, targets and predictions drawn
-        (:class:`Unavailable` before the first frame). Rendered off the event loop, once
-        per frame and view; concurrent requests share one rendering."""
+    def _latest_frame(self) -> DepthFrame:
         rig = self.rig
         frame = rig.camera.latest() if rig is not None and rig.camera is not None else None
         if frame is None:
             raise Unavailable("no camera frame yet")
+        return frame
+
+    async def _view_png(self, name: str, render: Callable[[DepthFrame], Awaitable[bytes]]) -> bytes:
+        """View ``name`` of the latest frame, rendered once per frame and view version;
+        concurrent requests share one rendering."""
+        frame = self._latest_frame()
         key = (int(frame.frame_number), self._view_version)
-        if self._png is not None and self._png[0] == key:
-            return await asyncio.shield(self._png[1])
-        observe_now = (
-            self.trial is None
-            and self.calibration is not None
-            and self.state is RigState.IDLE
-            and time.monotonic() - self._idle_observed_at >= _IDLE_OBSERVE_S
-        )
-        gantry_mm = (
-            tuple(rig.gantry.position_mm) if rig is not None and rig.gantry is not None else None
-        )
-        fut = asyncio.ensure_future(self._render(frame, observe_now, gantry_mm))
-        self._png = (key, fut)
+        cached = self._views.get(name)
+        if cached is not None and cached[0] == key:
+            return await asyncio.shield(cached[1])
+        fut = asyncio.ensure_future(render(frame))
+        self._views[name] = (key, fut)
         return await asyncio.shield(fut)
 
-    async def _render(
-        self, frame: DepthFrame, observe_now: bool, gantry_mm: tuple[float, ...] | None
-    ) -> bytes:
+    async def _observe_if_idle(self, frame: DepthFrame) -> None:
+        """The obstacles the views draw while no trial runs: ``frame`` observed when the
+        rig is idle and calibrated, at most every ``_IDLE_OBSERVE_S``."""
         calib = self.calibration
-        if observe_now and calib is not None:
-            self._idle_observed_at = time.monotonic()
-            prev = self._idle_obs
-            obs = await asyncio.to_thread(self._observe_idle, frame, calib, prev, gantry_mm)
-            if obs is not None and self.trial is None:
-                self._idle_obs = obs
-                self.obstacles = [
-                    {"id": o.id, "x_cm": round(o.u_cm, 2), "y_cm": round(o.v_cm, 2)}
-                    for o in obs.obstacles
-                    if o.missed == 0
-                ]
+        if not (
+            self.trial is None
+            and calib is not None
+            and self.state is RigState.IDLE
+            and time.monotonic() - self._idle_observed_at >= _IDLE_OBSERVE_S
+        ):
+            return
+        self._idle_observed_at = time.monotonic()
+        rig = self.rig
+        gantry = rig.gantry if rig is not None else None
+        gantry_mm = tuple(gantry.position_mm) if gantry is not None else None
+        obs = await asyncio.to_thread(self._observe_idle, frame, calib, self._idle_obs, gantry_mm)
+        if obs is not None and self.trial is None:
+            self._idle_obs = obs
+            self.obstacles = [
+                {"id": o.id, "x_cm": round(o.u_cm, 2), "y_cm": round(o.v_cm, 2)}
+                for o in obs.obstacles
+                if o.missed == 0
+            ]
+
+    async def depth_png(self) -> bytes:
+        """The latest frame as a PNG with obstacles, targets and predictions drawn
+        (:class:`Unavailable` before the first frame), rendered off the event loop."""
+        return await self._view_png("depth", self._render)
+
+    async def _render(self, frame: DepthFrame) -> bytes:
+        await self._observe_if_idle(frame)
+        calib = self.calibration
         view = DepthView(
             frame=frame,
             calib=calib,
@@ -1013,41 +1022,12 @@ class Daemon:
     async def slope_png(self) -> bytes:
         """The slope view of the latest frame as a PNG, with the trial under way's
         obstacles, targets, predictions and trajectories (:class:`Unavailable` before the
-        first frame). Rendered off the event loop, once per frame and view; concurrent
-        requests share one rendering."""
-        rig = self.rig
-        frame = rig.camera.latest() if rig is not None and rig.camera is not None else None
-        if frame is None:
-            raise Unavailable("no camera frame yet")
-        key = (int(frame.frame_number), self._view_version)
-        if self._slope_png is not None and self._slope_png[0] == key:
-            return await asyncio.shield(self._slope_png[1])
-        fut = asyncio.ensure_future(self._render_slope(frame))
-        self._slope_png = (key, fut)
-        return await asyncio.shield(fut)
+        first frame), rendered off the event loop."""
+        return await self._view_png("slope", self._render_slope)
 
     async def _render_slope(self, frame: DepthFrame) -> bytes:
+        await self._observe_if_idle(frame)
         calib = self.calibration
-        rig = self.rig
-        if (
-            self.trial is None
-            and calib is not None
-            and self.state is RigState.IDLE
-            and time.monotonic() - self._idle_observed_at >= _IDLE_OBSERVE_S
-        ):  # the obstacles seen while idle, as the depth view has them
-            self._idle_observed_at = time.monotonic()
-            gantry = rig.gantry if rig is not None else None
-            gantry_mm = tuple(gantry.position_mm) if gantry is not None else None
-            obs = await asyncio.to_thread(
-                self._observe_idle, frame, calib, self._idle_obs, gantry_mm
-            )
-            if obs is not None and self.trial is None:
-                self._idle_obs = obs
-                self.obstacles = [
-                    {"id": o.id, "x_cm": round(o.u_cm, 2), "y_cm": round(o.v_cm, 2)}
-                    for o in obs.obstacles
-                    if o.missed == 0
-                ]
         live = self.trial
         live_id = live.id if live is not None else None
         layout = self.slope_layout()
