@@ -6,10 +6,11 @@ pending entry whenever the rig is ``idle``, no trial runs and the queue is not p
 waits for the trial's end and records it on the entry (``trial_id``, ``status``: the
 trial's end status, or ``refused`` for a request this rig turned down at its start).
 
-A queued trial that ends ``fault`` or ``estopped`` holds the queue until the daemon is
-reset (``POST /api/reset``); a fault or e-stop latched between trials holds it too, as
-the rig is not idle. ``pause`` holds it until ``resume``, across restarts (``resume``
-also lifts the hold of a queued trial's fault once the rig is idle again).
+A queued trial that ends ``fault`` or ``estopped``, or a fault or e-stop latched while
+entries wait, holds the queue until the daemon is reset (``POST /api/reset``). The hold
+is saved: a daemon restarted after an e-stop does not move the rig for the queue until
+the operator says so (``resume``, as the restarted rig has nothing to reset). ``pause``
+holds it until ``resume``, across restarts too.
 
 Persistence: the queue is ``<data dir>/queue.json``, rewritten whole and atomically
 (temp file, fsync, rename, fsync of the folder) after every change, before the change
@@ -117,6 +118,7 @@ class TrialQueue:
         self.next_id = 1
         self.paused = False
         self.pause_reason = ""
+        self.held = ""  # why a fault or e-stop holds the queue until a reset or resume
 
     @classmethod
     def load(cls, path: Path) -> TrialQueue:
@@ -132,6 +134,7 @@ class TrialQueue:
             queue.next_id = int(doc["next_id"])
             queue.paused = bool(doc["paused"])
             queue.pause_reason = str(doc.get("pause_reason", ""))
+            queue.held = str(doc.get("held", ""))
         except (OSError, ValueError, KeyError, TypeError) as err:
             raise QueueFileError(
                 f"{path}: cannot read the trial queue ({err}); fix or move it away"
@@ -144,6 +147,7 @@ class TrialQueue:
             "next_id": self.next_id,
             "paused": self.paused,
             "pause_reason": self.pause_reason,
+            "held": self.held,
             "entries": [e.to_json() for e in self.entries],
             "done": [e.to_json() for e in self.done],
         }
@@ -224,9 +228,9 @@ class QueueRunner:
         self.queue = TrialQueue(daemon.data_dir / QUEUE_FILE)
         self.current: QueueEntry | None = None
         self._trial_task: asyncio.Task[None] | None = None
-        # a queued trial ended fault or estopped: no next entry until a reset is seen
-        self.held = ""
         self._last_state = ""
+        # a hold read from the file: the rig was reset by its restart, only resume lifts it
+        self._held_before_start = False
         self._save_lock = asyncio.Lock()
         self._task: asyncio.Task[None] | None = None
 
@@ -236,6 +240,7 @@ class QueueRunner:
         """Read the queue's file (:class:`QueueFileError` when it cannot be) and settle
         the entries a dead process left running; once the store is open."""
         self.queue = await asyncio.to_thread(TrialQueue.load, self.queue.path)
+        self._held_before_start = bool(self.queue.held)
         if await asyncio.to_thread(self._recover):
             await self.save()
 
@@ -329,7 +334,7 @@ class QueueRunner:
         """Lift a pause, and the hold of a queued trial's fault or e-stop (the rig's own
         latched state still holds the queue until the reset)."""
         self.queue.paused, self.queue.pause_reason = False, ""
-        self.held = ""
+        self.queue.held = ""
         await self.save()
         self._changed()
 
@@ -346,8 +351,10 @@ class QueueRunner:
             return "paused", self.queue.pause_reason
         if not self.queue.pending():
             return "empty", ""
-        if self.held:
-            return "held", f"{self.held}; POST /api/reset to go on"
+        if self.queue.held:
+            if self._held_before_start:
+                return "held", f"{self.queue.held} (before a restart); resume to go on"
+            return "held", f"{self.queue.held}; POST /api/reset to go on"
         if daemon.state in _HOLDING:
             return "held", f"the rig is {daemon.state}; POST /api/reset to go on"
         if daemon.trial is not None or daemon.state is not RigState.IDLE:
@@ -388,8 +395,17 @@ class QueueRunner:
                     await asyncio.sleep(1.0)
 
     async def _step(self, sub: Subscription) -> None:
+        changed = False
         while (event := await sub.get(timeout=0)) is not None:
-            self._see(event)
+            changed = self._see(event) or changed
+        daemon, queue = self.daemon, self.queue
+        if daemon.state in _HOLDING and queue.pending() and not queue.held:
+            queue.held = f"the rig is {daemon.state}: {daemon.reason or 'no reason given'}"
+            logger.warning("trial queue held: %s", queue.held)
+            changed = True
+        if changed:
+            await self.save()
+            self._changed()
         if self.current is not None:
             task = self._trial_task
             if task is None or task.done():
@@ -399,26 +415,29 @@ class QueueRunner:
             await self._start(self.queue.pending()[0])
             return
         event = await sub.get(timeout=_POLL_S)
-        if event is not None:
-            self._see(event)
-
-    def _see(self, event: Event) -> None:
-        """Follow the daemon's state changes: leaving fault or estopped for idle is a
-        reset, which lifts the hold of a queued trial's fault or e-stop."""
-        if event.kind != "state":
-            return
-        state = str(event.data.get("state"))
-        if state == RigState.IDLE and self._last_state in _HOLDING and self.held:
-            logger.info("trial queue: reset seen, going on")
-            self.held = ""
+        if event is not None and self._see(event):
+            await self.save()
             self._changed()
-        self._last_state = state
+
+    def _see(self, event: Event) -> bool:
+        """Follow the daemon's state changes: leaving fault or estopped for idle is a
+        reset, which lifts the hold. Whether it did."""
+        if event.kind != "state":
+            return False
+        state = str(event.data.get("state"))
+        last, self._last_state = self._last_state, state
+        queue = self.queue
+        if state == RigState.IDLE and last in _HOLDING and queue.held:
+            logger.info("trial queue: reset seen, going on")
+            queue.held, self._held_before_start = "", False
+            return True
+        return False
 
     def _startable(self) -> bool:
         daemon = self.daemon
         return (
             not self.queue.paused
-            and not self.held
+            and not self.queue.held
             and bool(self.queue.pending())
             and daemon.trial is None
             and daemon.state is RigState.IDLE
@@ -480,8 +499,8 @@ class QueueRunner:
         if status not in ("completed", "aborted", "fault", "estopped", "interrupted"):
             status = "interrupted"  # the daemon's own settling failed (logged there)
         if status in ("fault", "estopped"):
-            self.held = f"trial {entry.trial_id} ended {status}"
-            logger.warning("trial queue held: %s", self.held)
+            self.queue.held = f"trial {entry.trial_id} ended {status}"
+            logger.warning("trial queue held: %s", self.queue.held)
         self.current, self._trial_task = None, None
         self.queue.finish(entry, status, reason)
         await self.save()

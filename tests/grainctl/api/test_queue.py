@@ -3,6 +3,7 @@ pause and resume, the hold of an e-stop until the reset, and persistence."""
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -144,3 +145,27 @@ def test_the_queue_is_kept_across_restarts(make_client: Callable[..., TestClient
     assert q["entries"][1]["request"] == C  # the plan group drawn: method null kept
     r = second.post("/api/queue", json={"trials": [M]}, headers=AUTH)
     assert r.json()["entries"][0]["id"] == ids[-1] + 1
+
+
+def test_an_estop_hold_is_kept_across_a_restart(make_client: Callable[..., TestClient]) -> None:
+    first = make_client()
+    assert first.post("/api/estop", headers=AUTH).json()["state"] == "estopped"
+    r = first.post("/api/queue", json={"trials": [{**M, "seed": 5}]}, headers=AUTH)
+    (entry,) = (e["id"] for e in r.json()["entries"])
+    # the runner saves the hold of the latched e-stop
+    wait_for(first, "/api/queue", lambda q: "estopped" in q["reason"] and q["state"] == "held")
+    first.__exit__(None, None, None)
+
+    # the restarted rig is idle, and the queue does not move it until resume
+    second = make_client()
+    assert second.get("/api/status").json()["state"] == "idle"
+    q = _queue(second)
+    assert q["state"] == "held" and "restart" in q["reason"] and "resume" in q["reason"]
+    time.sleep(1.5)  # three of the runner's polls
+    q = _queue(second)
+    assert q["current"] is None and q["entries"][0]["status"] == "pending"
+    assert second.get("/api/trials").json()["total"] == 0
+
+    assert second.post("/api/queue/resume", headers=AUTH).status_code == 200
+    q = wait_for(second, "/api/queue", lambda q: q["state"] == "empty", timeout=60)
+    assert q["done"][0]["id"] == entry and q["done"][0]["status"] == "completed"
