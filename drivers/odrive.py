@@ -1,7 +1,8 @@
 """ODrive legs over CANSimple (firmware 0.5.6) on any python-can interface.
 
-:class:`OdriveBus` owns one ``can.Bus`` and one ``can.Notifier`` (frames go to the
-asyncio loop) for every leg on that bus, e.g. a quadruped's two front legs. On open
+:class:`OdriveBus` owns one ``can.Bus`` (read by the asyncio loop when the bus has a
+file descriptor, socketcan and slcan; else by a ``can.Notifier`` thread) for every leg
+on that bus, e.g. a quadruped's two front legs. On open
 it checks every board once, then arms each leg, and hands out :class:`OdriveLeg`
 handles:
 
@@ -856,6 +857,14 @@ class OdriveLeg:
                     w.set_exception(fault)
 
 
+def _fileno(bus: can.BusABC) -> int:
+    """The bus's file descriptor, -1 when it has none."""
+    try:
+        return int(bus.fileno())
+    except (NotImplementedError, can.CanError, OSError, ValueError):
+        return -1
+
+
 class _Receiver(can.Listener):
     def __init__(self, owner: OdriveBus) -> None:
         self._owner = owner
@@ -887,6 +896,7 @@ class OdriveBus:
         self._on_fault_cb = on_fault
         self._bus: can.BusABC | None = None
         self._notifier: can.Notifier | None = None
+        self._reader_fd = -1  # the bus's descriptor while the loop reads it
         self._tick_task: asyncio.Task[None] | None = None
         self._legs = {n: OdriveLeg(self, n) for n in self.config.node_ids}
         self._fault: LegFault | None = None
@@ -935,7 +945,9 @@ class OdriveBus:
             self._bus = self._given_bus
         else:
             try:
-                self._bus = can.Bus(
+                # off the loop: opening blocks (slcan waits 2 s for a serial adapter to boot)
+                self._bus = await asyncio.to_thread(
+                    can.Bus,
                     interface=cfg.interface,
                     channel=cfg.channel,
                     bitrate=cfg.bitrate,
@@ -947,8 +959,18 @@ class OdriveBus:
                     self.device, f"cannot open {cfg.interface}:{cfg.channel}: {exc}"
                 ) from exc
         self._is_open = True
-        # A short notifier timeout keeps close() from blocking the loop for long.
-        self._notifier = can.Notifier(self._bus, [_Receiver(self)], timeout=0.02, loop=loop)
+        fd = _fileno(self._bus)
+        if fd >= 0:
+            # A bus with a file descriptor (socketcan, slcan's serial port) is read by the
+            # loop when it is readable. Not by python-can's Notifier: in its loop reader a
+            # receive error is not passed to the listener, and a port that hung up stays
+            # readable, so the error would repeat at every loop turn and latch nothing.
+            loop.add_reader(fd, self._on_readable, fd)
+            self._reader_fd = fd
+        else:
+            # no descriptor (virtual, some vendor interfaces): python-can's reader thread;
+            # a short timeout keeps close() from blocking the loop for long
+            self._notifier = can.Notifier(self._bus, [_Receiver(self)], timeout=0.02, loop=loop)
         self._tick_task = loop.create_task(self._tick_loop(), name=f"{self.device}-tick")
         try:
             legs = tuple(self._legs.values())
@@ -983,6 +1005,7 @@ class OdriveBus:
             with contextlib.suppress(asyncio.CancelledError):
                 await self._tick_task
             self._tick_task = None
+        self._stop_reader()
         if self._notifier is not None:
             self._notifier.stop(timeout=0.5)
             self._notifier = None
@@ -1172,6 +1195,27 @@ class OdriveBus:
 
     def _on_receive_error(self, exc: Exception) -> None:
         self._latch(LegTransportLost(self.device, f"receive failed: {exc}"))
+
+    def _on_readable(self, fd: int) -> None:
+        bus = self._bus
+        if bus is None:
+            return
+        try:
+            msg = bus.recv(0)
+        except (can.CanError, OSError) as exc:
+            # the transport is gone (a serial adapter unplugged, its pty hung up): read no
+            # more, latch the fault once
+            self._stop_reader()
+            self._on_receive_error(exc)
+            return
+        if msg is not None:
+            self._on_frame(msg)
+
+    def _stop_reader(self) -> None:
+        if self._reader_fd >= 0:
+            with contextlib.suppress(RuntimeError, ValueError, OSError):
+                asyncio.get_running_loop().remove_reader(self._reader_fd)
+            self._reader_fd = -1
 
     async def _tick_loop(self) -> None:
         # A tick later than its period by more than a feed period means the host did not
