@@ -95,10 +95,7 @@ class Frame:
 def encode_frame(frame: Frame, timestamp_ms: int | None = None) -> bytes:
     """The frame's line with its CR; ``timestamp_ms`` (taken modulo 60000) appended
     when given, as an adapter with timestamps on sends a received frame."""
-    if frame.remote:
-        letter = "R" if frame.extended else "r"
-    else:
-        letter = "T" if frame.extended else "t"
+    letter = ("R" if frame.extended else "r") if frame.remote else "T" if frame.extended else "t"
     ident = f"{frame.arbitration_id:08X}" if frame.extended else f"{frame.arbitration_id:03X}"
     text = f"{letter}{ident}{frame.length:d}{frame.data.hex().upper()}"
     if timestamp_ms is not None:

@@ -64,6 +64,26 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     return serve(settings, host=args.host, port=args.port, config_path=args.config)
 
 
+def _cmd_sim(args: argparse.Namespace) -> int:
+    from grainctl.config import load_settings, parse_settings
+    from grainctl.sim_link import default_control_path, run_sim
+
+    if args.child:  # the settings come from the parent, on the first line of stdin
+        settings = parse_settings(json.loads(sys.stdin.readline()), "<parent>")
+        base = Path.cwd()
+    else:
+        settings = load_settings(args.config)
+        base = (args.config or Path("config.toml")).resolve().parent
+    control = args.control or default_control_path(settings.data_dir(base))
+    return run_sim(
+        settings,
+        control=control,
+        print_config=args.print_config,
+        config_out=args.config_out,
+        child=args.child,
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="grainctl", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -74,6 +94,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default=None, help="bind address (default from config)")
     p.add_argument("--port", type=int, default=None, help="TCP port (default from config)")
     p.set_defaults(func=_cmd_serve)
+
+    p = sub.add_parser(
+        "sim",
+        help="run the simulated rig as its own process, for `serve --config` of its config",
+    )
+    _add_config(p)
+    p.add_argument(
+        "--print-config",
+        action="store_true",
+        help="print the hardware-backend config that reaches it (then keep running)",
+    )
+    p.add_argument("--config-out", type=Path, default=None, help="write that config here")
+    p.add_argument(
+        "--control",
+        type=Path,
+        default=None,
+        help="its control socket (default: <data dir>/sim.sock)",
+    )
+    p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)  # the daemon's child
+    p.set_defaults(func=_cmd_sim)
 
     p = sub.add_parser("check-config", help="validate a config file and print it resolved")
     _add_config(p)

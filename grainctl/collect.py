@@ -319,17 +319,15 @@ class Collector:
         self.progress = progress
         self.on_step = on_step
         self.faults = faults or FaultLatch()
-        self.sim = rig.sim is not None
-        if self.sim:
-            inner = rig.sim.world.inner if rig.sim is not None else None
-            if not (hasattr(inner, "reset") and hasattr(inner, "obstacle_poses")):
-                raise CollectError("collect on the simulated rig needs sim.world = 'granular'")
+        self.sim = rig.simulator is not None
+        if rig.simulator is not None and not rig.simulator.granular:
+            raise CollectError("collect on the simulated rig needs sim.world = 'granular'")
         ask = self.options.confirm_resets
         self.ask = (not self.sim) if ask is None else ask
         if self.ask and confirm_reset is None:
             raise CollectError("collect needs a way to confirm each reset (confirm_reset)")
         self.confirm_reset = confirm_reset
-        self.scale = 1.0 / rig.sim.config.speedup if rig.sim is not None else 1.0
+        self.scale = 1.0 / rig.simulator.speedup if rig.simulator is not None else 1.0
         grid = [(float(x), float(y)) for x, y in calib.grid_gantry_mm()]
         if len(grid) != len(plan.grid_mm) or any(
             math.dist(a, b) > 0.01 for a, b in zip(grid, plan.grid_mm, strict=True)
@@ -722,21 +720,8 @@ async def calibration_frame(rig: Rig, *, ask: bool = True) -> DepthFrame:
     if rig.gantry is not None and math.dist(rig.gantry.position_mm, HOME_MM) > _AT_MM:
         await rig.gantry.move_to(*HOME_MM)
         await rig.gantry.wait_idle()
-    if rig.sim is not None:
-        world, camera = rig.sim.world, rig.sim.camera
-        seed = rig.settings.sim.seed
-
-        def reset_empty() -> int:
-            granular = hasattr(world.inner, "reset")  # a flat world is empty already
-            if granular:
-                world.reset(seed, obstacles=[])
-            with world.lock:
-                if granular:
-                    world.inner.obstacle_poses()  # type: ignore[attr-defined]
-                assert camera is not None
-                return camera.frames_numbered
-
-        numbered = await asyncio.to_thread(reset_empty)
+    if rig.simulator is not None:
+        numbered = await rig.simulator.reset_empty()
         while True:
             frame = await rig.camera.next_frame()
             if frame.frame_number > numbered:
@@ -804,7 +789,7 @@ async def collect(
                     calib = await asyncio.to_thread(calibrate, frame, settings.perception)
                 ask = confirm_reset
                 asks = (options or CollectOptions()).confirm_resets
-                if ask is None and (rig.sim is None if asks is None else asks):
+                if ask is None and (rig.simulator is None if asks is None else asks):
 
                     async def ask(index: int, entry: PlanEntry) -> bool:
                         return await stdin_confirm_reset(index, entry, plan)

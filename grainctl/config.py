@@ -57,8 +57,16 @@ else:
 
 class RigSettings(BaseModel):
     model_config = _STRICT
-    # "sim": every device is an emulator speaking the real wire protocol.
-    backend: Literal["sim", "hardware"] = "sim"
+    # "sim": every device is an emulator speaking the real wire protocol, in the daemon's
+    # interpreter; "sim-process": the same emulators in a child process (`grainctl sim`),
+    # reached as the hardware's devices are (pty, slcan, the camera's frames in shared
+    # memory); "hardware": the rig.
+    backend: Literal["sim", "sim-process", "hardware"] = "sim"
+    # On "hardware": the control socket of a running `grainctl sim` (its printed config
+    # sets it). The camera is then that process's depth frames, read from shared memory
+    # into a software_device, and the simulated world's commands (reset, placing
+    # obstacles, ground truth) go there. Empty: a real rig.
+    sim_socket: str = ""
     # "gantry": one leg on the 2-axis gantry; "quadruped": the front legs, no gantry.
     mode: Literal["gantry", "quadruped"] = "gantry"
     data_dir: str = Field(default="data", min_length=1)
@@ -70,6 +78,11 @@ class RigSettings(BaseModel):
     # the model's number format: "auto" takes bf16 where the CPU multiplies it natively
     # (AMX, AVX512-BF16, ARM BF16) and fp32 elsewhere; "bf16" or "fp32" forces one
     model_dtype: Literal["auto", "bf16", "fp32"] = "auto"
+
+    @property
+    def simulated(self) -> bool:
+        """The devices are the simulator's, in this process or another."""
+        return self.backend != "hardware" or bool(self.sim_socket)
 
 
 class ApiSettings(BaseModel):

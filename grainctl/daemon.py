@@ -547,7 +547,7 @@ class Daemon:
         self.predictions: list[dict[str, Any]] = []
         self._view_version = 0
         self._geometry: dict[str, Any] | None = None
-        shipped = DEFAULT_CHECKPOINTS[settings.rig.backend]
+        shipped = DEFAULT_CHECKPOINTS["sim" if settings.rig.simulated else "hardware"]
         self.checkpoint = checkpoint if checkpoint is not None else shipped["image"]
         self.vector_checkpoint = (
             vector_checkpoint if vector_checkpoint is not None else shipped["vector"]
@@ -602,7 +602,7 @@ class Daemon:
                 for trial_id in self.store.recovered:
                     record = await asyncio.to_thread(self.store.get_trial, trial_id)
                     self.notifier.send("trial.interrupted", {"trial": _trial_summary(record)})
-        self.rig = Rig(self.settings, on_fault=self._on_device_fault)
+        self.rig = Rig(self.settings, on_fault=self._on_device_fault, data_dir=self.data_dir)
         try:
             await self.rig.open()
         except DeviceFault as fault:
@@ -623,8 +623,13 @@ class Daemon:
             except PerceptionError as err:
                 logger.error("%s; run grainctl calibrate to write a new one", err)
         rig = self.rig
-        if rig is None or rig.sim is None or rig.camera is None or self.state is not RigState.IDLE:
-            if rig is not None and rig.sim is None:
+        if (
+            rig is None
+            or rig.simulator is None
+            or rig.camera is None
+            or self.state is not RigState.IDLE
+        ):
+            if rig is not None and rig.simulator is None:
                 logger.warning(
                     "no calibration in %s: trials are refused until grainctl calibrate "
                     "has written %s",
@@ -1169,7 +1174,7 @@ class Daemon:
     def _collect_runner(self, live: LiveTrial, request: CollectRequest) -> Callable[[], Any]:
         rig, calib = self.rig, self.calibration
         assert rig is not None and calib is not None and self.store is not None
-        if request.obstacles and rig.sim is None:
+        if request.obstacles and rig.simulator is None:
             raise InvalidRequest("obstacles", "obstacle placement is for the simulated rig only")
         try:
             plan = build_plan(request.plan_config(), self.settings.perception)

@@ -2,9 +2,13 @@
 stopped together, and closed by one shutdown path.
 
 On the simulated backend the :class:`drivers.sim.rig.SimRig` is started first and the
-same drivers are pointed at its emulators. With ``camera.playback`` the camera plays a
-recording instead: the scene is the recorded one, so the rig is seen as a real one
-(``sim`` is None; the gantry's and legs' emulators still run, in ``emulators``).
+same drivers are pointed at its emulators; on "sim-process" the simulator is a child
+process (``grainctl sim``) reached over a pty, an slcan pty and a shared-memory frame
+ring, as a hardware config with ``rig.sim_socket`` reaches one started by hand. The
+world's own operations are :attr:`Rig.simulator` in every form. With ``camera.playback``
+the camera plays a recording instead: the scene is the recorded one, so the rig is seen
+as a real one (``sim`` and ``simulator`` are None; the gantry's and legs' emulators
+still run, in ``emulators``).
 """
 
 from __future__ import annotations
@@ -14,7 +18,9 @@ import contextlib
 import gc
 import logging
 from collections.abc import Callable
+from pathlib import Path
 from types import TracebackType
+from typing import TYPE_CHECKING
 
 from drivers.faults import DeviceFault
 from drivers.grbl import GrblGantry
@@ -23,6 +29,18 @@ from drivers.realsense import RealSenseCamera
 from drivers.sim.rig import SimRig
 from drivers.sim.world import DepthCameraModel, FlatWorld, World
 from grainctl.config import Settings
+from grainctl.sim_link import (
+    SIM_DEVICE,
+    LocalSimControl,
+    RemoteSimControl,
+    SimChild,
+    SimControl,
+    SimLinkLost,
+    hardware_settings,
+)
+
+if TYPE_CHECKING:
+    from drivers.sim.shm_frames import ShmDepthTwin
 
 logger = logging.getLogger(__name__)
 
@@ -68,12 +86,19 @@ class Rig:
         *,
         world: World | None = None,
         on_fault: Callable[[DeviceFault], None] | None = None,
+        data_dir: Path | None = None,
     ) -> None:
         self.settings = settings
         self._world = world
         self._on_fault = on_fault
         self.sim: SimRig | None = None
         self.emulators: SimRig | None = None  # the simulated rig's devices, even in playback
+        # the simulated world's operations, whether the simulator is in this process
+        # (``sim``) or in another one (``rig.backend = "sim-process"``, ``rig.sim_socket``)
+        self.simulator: SimControl | None = None
+        self.sim_child: SimChild | None = None  # the simulator process this rig started
+        self._twin: ShmDepthTwin | None = None
+        self._data_dir = data_dir
         self.gantry: GrblGantry | None = None
         self.legs: OdriveBus | None = None
         self.camera: RealSenseCamera | None = None
@@ -120,7 +145,20 @@ class Rig:
                 legs_cfg = self.emulators.legs_config
                 if not s.camera.playback:
                     self.sim = self.emulators
+                    self.simulator = LocalSimControl(self.emulators)
                     source = self.emulators.camera_source
+            elif s.rig.backend == "sim-process":
+                # the simulator as a child process, reached as `grainctl sim` + `serve
+                # --config <its config>` reach it: nothing but transports in between
+                data_dir = self._data_dir if self._data_dir is not None else s.data_dir()
+                data_dir.mkdir(parents=True, exist_ok=True)
+                self.sim_child = await SimChild.start(s, data_dir)
+                hw = hardware_settings(s, self.sim_child.hello, self.sim_child.control)
+                gantry_cfg = hw.gantry if self.has_gantry else None
+                legs_cfg = hw.legs
+                source = await self._link(self.sim_child.control)
+            elif s.rig.sim_socket:
+                source = await self._link(Path(s.rig.sim_socket))
             self.camera = RealSenseCamera(s.camera, source=source)
             await self.camera.open()
             self.legs = OdriveBus(legs_cfg, on_fault=self._on_fault)
@@ -132,6 +170,25 @@ class Rig:
         except BaseException:
             await self.close()
             raise
+
+    async def _link(self, control: Path) -> ShmDepthTwin | None:
+        """Connect to a simulator process's control socket; the camera twin fed by its
+        depth ring (None in playback: the scene is the recording's)."""
+        from drivers.sim.shm_frames import RingError, ShmDepthTwin
+
+        link = await RemoteSimControl.connect(control)
+        if self.settings.camera.playback:
+            await link.close()
+            return None
+        self.simulator = link
+        cam = self.settings.camera
+        model = DepthCameraModel(width=cam.width, height=cam.height, fps=cam.fps)
+        try:
+            self._twin = ShmDepthTwin(link.depth_ring, model)
+        except RingError as err:
+            raise SimLinkLost(SIM_DEVICE, str(err)) from None
+        self._twin.start()
+        return self._twin
 
     async def emergency_stop(self) -> None:
         """E-stop every actuator at once; never raises, never waits on a queue."""
@@ -186,6 +243,15 @@ class Rig:
             if sim is not None:
                 with contextlib.suppress(Exception):
                     await asyncio.to_thread(sim.close)
+            if self._twin is not None:
+                with contextlib.suppress(Exception):
+                    await asyncio.to_thread(self._twin.close)
+            if self.simulator is not None:
+                with contextlib.suppress(Exception):
+                    await self.simulator.close()
+            if self.sim_child is not None:
+                with contextlib.suppress(Exception):
+                    await self.sim_child.close()
 
 
 # On a direct rig the waits of trials and collection (settling, pacing), in the rig's
@@ -212,6 +278,7 @@ class DirectRig(Rig):
             raise ValueError("a direct rig is simulated: rig.backend must be 'sim'")
         sim = DirectSim(self._world if self._world is not None else build_world(s), s.sim)
         self.sim = sim  # type: ignore[assignment]
+        self.simulator = LocalSimControl(sim)  # type: ignore[arg-type]
         self.camera = DirectCamera(sim.world, s.camera, sim.camera)  # type: ignore[assignment]
         self.legs = DirectLegs(sim.world, s.legs)  # type: ignore[assignment]
         if self.has_gantry:

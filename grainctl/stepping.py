@@ -40,7 +40,6 @@ HOME_MM = (0.0, 0.0)
 AT_MM = 0.05  # the gantry counts as at a target this close to it
 GANTRY_ACCEL_MM_S2 = 500.0  # GRBL's $120/$121 on the rig (and the emulator's default)
 MOTION_PHASES = ("move", "dig", "wait")
-_SETTLE_SLICE_S = 0.05  # avalanche work per hold of the simulated world's lock
 _T = TypeVar("_T")
 
 # A leg standing on the slope seen from above, relative to its axis (u0, u1, v0, v1 cm),
@@ -246,7 +245,7 @@ class RigSteps:
         self.phase_s: dict[str, float] = phase_s if phase_s is not None else {}
         self.motion_s: dict[str, float] = {}
         self.counts: dict[str, int] = {}  # how often each phase ran
-        self.scale = 1.0 / rig.sim.config.speedup if rig.sim is not None else 1.0
+        self.scale = 1.0 / rig.simulator.speedup if rig.simulator is not None else 1.0
         self.expected = 0
         self.asides = 0
         self.last_dig: float | None = None  # monotonic start of the last excavation
@@ -328,11 +327,9 @@ class RigSteps:
 
     async def reset_world(self, seed: int, obstacles: Sequence[tuple[str, float, float]]) -> None:
         """Simulator only: a freshly smoothed slope with ``obstacles`` (kind, u, v cm)."""
-        assert self.rig.sim is not None
-        world = self.rig.sim.world
-
+        assert self.rig.simulator is not None
         t = time.monotonic()
-        await asyncio.to_thread(world.reset, seed, obstacles)
+        await self.rig.simulator.reset_world(seed, obstacles)
         self.last_dig = None
         self.phase("reset", t)
 
@@ -343,10 +340,10 @@ class RigSteps:
         assert self.rig.camera is not None
         t = time.monotonic()
         truth: list[Any] | None = None
-        if self.rig.sim is not None:
+        if self.rig.simulator is not None:
             # The world settles any avalanche still running when asked for its poses; a
             # frame numbered past the last one rendered was rendered after that.
-            truth, sent = await asyncio.to_thread(self._truth_and_frame_count)
+            truth, sent = await self.rig.simulator.truth()
             while True:
                 frame = await self._next_frame()
                 if frame.frame_number > sent:
@@ -359,22 +356,6 @@ class RigSteps:
                     break
         self.phase("frame", t)
         return frame, truth
-
-    def _truth_and_frame_count(self) -> tuple[list[Any], int]:
-        assert self.rig.sim is not None and self.rig.sim.camera is not None
-        world = self.rig.sim.world
-        # An avalanche still running settles in slices with the lock let go between them,
-        # so the camera goes on streaming (it can take seconds on a loaded machine, past
-        # the camera's timeout); those frames are numbered below the count read below.
-        settled = not hasattr(world.inner, "advance_avalanche")  # a flat world has none
-        while not settled:
-            with world.lock:
-                settled = world.inner.advance_avalanche(_SETTLE_SLICE_S)  # type: ignore[attr-defined]
-            if not settled:
-                time.sleep(0.001)  # a lock is not handed over: let a waiting camera take it
-        with world.lock:
-            poses = list(world.inner.obstacle_poses())  # type: ignore[attr-defined]
-            return poses, self.rig.sim.camera.frames_numbered
 
     async def _next_frame(self) -> DepthFrame:
         assert self.rig.camera is not None

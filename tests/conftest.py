@@ -8,10 +8,14 @@ import sys
 import threading
 import time
 import traceback
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import pytest
+
+if TYPE_CHECKING:
+    from tests.grainctl.served import SimProcess
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 
@@ -76,3 +80,24 @@ def pytest_collection_finish(session: pytest.Session) -> None:
     daemon."""
     gc.collect()
     gc.freeze()
+
+
+@pytest.fixture
+def sim_process(tmp_path: Path) -> Iterator[Callable[[str], SimProcess]]:
+    """``start(config_text)``: a ``grainctl sim`` process on that config, up; every one
+    started is stopped (SIGTERM) at the test's end."""
+    from tests.grainctl.served import SimProcess
+
+    started: list[SimProcess] = []
+
+    def start(config: str) -> SimProcess:
+        path = tmp_path / f"sim-{len(started)}.toml"
+        path.write_text(config)
+        sim = SimProcess(path, tmp_path, tmp_path / f"sim-{len(started)}.log")
+        started.append(sim)
+        sim.wait_up()
+        return sim
+
+    yield start
+    for sim in started:
+        sim.stop()

@@ -209,6 +209,11 @@ class SimRig:
         )
 
     @property
+    def can_channel(self) -> str:
+        """The ``virtual`` CAN channel the ODrive emulator is on."""
+        return self._channel
+
+    @property
     def camera_source(self) -> RealSenseTwin:
         assert self.camera is not None, "SimRig is not started"
         return self.camera

@@ -73,6 +73,13 @@ class RingFrame:
     depth: np.ndarray  # (height, width) uint16, a copy
 
 
+def _buf(shm: shared_memory.SharedMemory) -> memoryview:
+    buf = shm.buf
+    if buf is None:
+        raise RingError(f"{shm.name!r} is closed")
+    return buf
+
+
 def _slot_size(width: int, height: int) -> int:
     return SLOT_HEADER_SIZE + width * height * 2
 
@@ -93,7 +100,7 @@ class FrameRingWriter:
         name = name or f"grainctl-depth-{os.getpid()}-{os.urandom(4).hex()}"
         self._shm = shared_memory.SharedMemory(name=name, create=True, size=size)
         self.name = self._shm.name
-        buf = self._shm.buf
+        buf = _buf(self._shm)
         HEADER.pack_into(
             buf,
             0,
@@ -115,10 +122,12 @@ class FrameRingWriter:
         """Publish one frame; returns its sequence number."""
         cam = self.camera
         if depth.shape != (cam.height, cam.width) or depth.dtype != np.uint16:
-            raise ValueError(f"frame is {depth.shape} {depth.dtype}, ring is {cam.height}x{cam.width} uint16")
+            raise ValueError(
+                f"frame is {depth.shape} {depth.dtype}, ring is {cam.height}x{cam.width} uint16"
+            )
         n = self.seq + 1
         at = self.begin(n)
-        buf = self._shm.buf
+        buf = _buf(self._shm)
         pixels = np.ndarray((cam.height, cam.width), np.uint16, buf, at + SLOT_HEADER_SIZE)
         pixels[...] = depth
         del pixels  # no view may outlive the segment
@@ -128,12 +137,12 @@ class FrameRingWriter:
     def begin(self, n: int) -> int:
         """Mark slot ``n % slots`` as being written; returns its offset."""
         at = HEADER_SIZE + (n % self.slots) * self._slot_size
-        struct.pack_into("<Q", self._shm.buf, at, n)  # begin
+        struct.pack_into("<Q", _buf(self._shm), at, n)  # begin
         return at
 
     def finish(self, n: int, frame_number: int, timestamp_ms: float) -> None:
         at = HEADER_SIZE + (n % self.slots) * self._slot_size
-        buf = self._shm.buf
+        buf = _buf(self._shm)
         struct.pack_into("<Qd", buf, at + 8, frame_number, timestamp_ms)
         struct.pack_into("<Q", buf, at + 24, n)  # end
         LATEST.pack_into(buf, LATEST_AT, n)
@@ -161,7 +170,7 @@ class FrameRingReader:
         # owns it.
         with contextlib.suppress(Exception):
             resource_tracker.unregister(self._shm._name, "shared_memory")  # type: ignore[attr-defined]
-        buf = self._shm.buf
+        buf = _buf(self._shm)
         if len(buf) < HEADER_SIZE:
             self._shm.close()
             raise RingError(f"{name!r} is too small for a frame ring")
@@ -181,7 +190,7 @@ class FrameRingReader:
 
     @property
     def latest(self) -> int:
-        return int(LATEST.unpack_from(self._shm.buf, LATEST_AT)[0])
+        return int(LATEST.unpack_from(_buf(self._shm), LATEST_AT)[0])
 
     def read(self, after: int = 0) -> RingFrame | None:
         """The newest whole frame if its sequence number is above ``after``, else None
@@ -190,7 +199,7 @@ class FrameRingReader:
         if n <= after:
             return None
         at = HEADER_SIZE + (n % self.slots) * self._slot_size
-        buf = self._shm.buf
+        buf = _buf(self._shm)
         end = struct.unpack_from("<Q", buf, at + 24)[0]
         _, frame_number, timestamp_ms, _ = SLOT_HEADER.unpack_from(buf, at)
         pixels = np.ndarray((self.height, self.width), np.uint16, buf, at + SLOT_HEADER_SIZE)

@@ -181,6 +181,5 @@ class SlcanPty:
         except OSError as exc:
             logger.debug("SLCAN adapter: write failed: %s", exc)
             return False
-        if n < len(data):  # a line cut by the buffer's end: the host drops it at the next CR
-            return False
-        return True
+        # a line cut by the buffer's end is not whole: the host drops it at the next CR
+        return n == len(data)

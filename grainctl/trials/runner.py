@@ -424,10 +424,8 @@ class TrialRunner:
             )
             self.workspace = gantry_workspace([c.at_cm for c in self.candidates], tank)
             self.grid_mm = [(float(x), float(y)) for x, y in calib.grid_gantry_mm()]
-        if rig.sim is not None:
-            inner = rig.sim.world.inner
-            if not (hasattr(inner, "reset") and hasattr(inner, "obstacle_poses")):
-                raise TrialError("trials on the simulated rig need sim.world = 'granular'")
+        if rig.simulator is not None and not rig.simulator.granular:
+            raise TrialError("trials on the simulated rig need sim.world = 'granular'")
         self._settings_doc = rig.settings.model_dump(mode="json", exclude={"api"})
         self._calib_doc = calib.to_dict()
 
@@ -513,7 +511,7 @@ class TrialRunner:
 
     def _placement(self, request: TrialRequest) -> Placement | None:
         """The simulator's placement (given or drawn); None on hardware."""
-        if self.rig.sim is None:
+        if self.rig.simulator is None:
             return None
         spec = spec_of(request.task)
         assert request.k is not None
@@ -567,7 +565,7 @@ class TrialRunner:
         placement: Placement | None,
         targets: Sequence[Sequence[XY]],
     ) -> dict[str, Any]:
-        speedup = self.rig.sim.config.speedup if self.rig.sim is not None else None
+        speedup = self.rig.simulator.speedup if self.rig.simulator is not None else None
         return {
             "manipulate": {
                 "request": request.to_json(),
@@ -855,7 +853,7 @@ class TrialRunner:
             )
         wall = time.monotonic() - run.t0
         phases = dict(self.ops.phase_s)
-        sim_s = self.ops.rig_seconds(wall) if self.rig.sim is not None else None
+        sim_s = self.ops.rig_seconds(wall) if self.rig.simulator is not None else None
         known = [d for d in dists if d is not None]
         return TrialOutcome(
             trial_id=run.trial.id,

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
@@ -79,10 +81,8 @@ def test_malformed_frames_raise_lawicel_error(line: str) -> None:
 
 @given(st.binary(max_size=40))
 def test_garbage_raises_only_lawicel_error(data: bytes) -> None:
-    try:
+    with contextlib.suppress(lw.LawicelError):
         lw.decode_frame(data)
-    except lw.LawicelError:
-        pass
 
 
 def test_line_splitter_takes_cr_drops_lf_and_marks_overruns() -> None:

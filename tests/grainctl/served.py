@@ -3,11 +3,14 @@ real process (killed, restarted, replaying a recording)."""
 
 from __future__ import annotations
 
+import contextlib
 import os
+import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -66,3 +69,50 @@ class Served:
             self.proc.wait(timeout=10)
         self.http.close()
         self._log.close()
+
+
+class SimProcess:
+    """One ``grainctl sim`` process: ``config_out`` is the hardware-backend config it
+    writes once it is up (``serve --config`` of it reaches it)."""
+
+    def __init__(self, config: Path, workdir: Path, log: Path) -> None:
+        # a unix socket's path is at most 107 bytes: a short folder of its own
+        self._sock_dir = Path(tempfile.mkdtemp(prefix="gsim-"))
+        self.control = self._sock_dir / "sim.sock"
+        self.config_out = workdir / "sim-hardware.toml"
+        self._log = log.open("ab")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "grainctl.cli", "sim", "--config", str(config),
+             "--control", str(self.control), "--config-out", str(self.config_out)],
+            cwd=ROOT, stdout=self._log, stderr=subprocess.STDOUT,
+        )  # fmt: skip
+
+    def wait_up(self, timeout: float = 60.0) -> None:
+        deadline = time.monotonic() + timeout
+        while not (self.config_out.exists() and self.control.exists()):
+            assert self.proc.poll() is None, "grainctl sim exited"
+            assert time.monotonic() < deadline, "grainctl sim did not come up"
+            time.sleep(0.05)
+
+    def stop(self, sig: int = signal.SIGTERM) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+        try:
+            self.proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(timeout=10)
+        self._log.close()
+        shutil.rmtree(self._sock_dir, ignore_errors=True)
+
+
+def sim_children_of(pid: int) -> list[int]:
+    """The process's children that run ``grainctl sim`` (Linux /proc)."""
+    out: list[int] = []
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        with contextlib.suppress(OSError):
+            for child in (task / "children").read_text().split():
+                argv = Path(f"/proc/{child}/cmdline").read_bytes().split(b"\0")
+                if b"grainctl.cli" in argv and b"sim" in argv:
+                    out.append(int(child))
+    return out
