@@ -24,6 +24,7 @@ import dataclasses
 import json
 import logging
 import os
+import socket
 import socketserver
 import threading
 from pathlib import Path
@@ -52,12 +53,34 @@ class _ControlServer(socketserver.ThreadingMixIn, socketserver.UnixStreamServer)
     daemon_threads = True
     host: SimHost
 
+    def __init__(self, path: str) -> None:
+        super().__init__(path, _ControlHandler)
+        self.connections: set[socket.socket] = set()
+        self.connections_lock = threading.Lock()
+
+    def hang_up(self) -> None:
+        """End every open connection (their clients read EOF)."""
+        with self.connections_lock:
+            for conn in self.connections:
+                with contextlib.suppress(OSError):
+                    conn.shutdown(socket.SHUT_RDWR)
+
 
 class _ControlHandler(socketserver.StreamRequestHandler):
     server: _ControlServer
 
     def handle(self) -> None:
         threading.current_thread().name = "sim-control-conn"
+        server = self.server
+        with server.connections_lock:
+            server.connections.add(self.request)
+        try:
+            self._serve()
+        finally:
+            with server.connections_lock:
+                server.connections.discard(self.request)
+
+    def _serve(self) -> None:
         host = self.server.host
         while True:
             line = self.rfile.readline(MAX_REQUEST)
@@ -129,7 +152,7 @@ class SimHost:
             self.feeder.start()
             with contextlib.suppress(FileNotFoundError):
                 self.control_path.unlink()  # a socket left by a simulator that was killed
-            self._server = _ControlServer(str(self.control_path), _ControlHandler)
+            self._server = _ControlServer(str(self.control_path))
             self._server.host = self
             self._server_thread = threading.Thread(
                 target=self._server.serve_forever,
@@ -158,6 +181,7 @@ class SimHost:
         if self._server is not None:
             self._server.shutdown()
             self._server.server_close()
+            self._server.hang_up()
             with contextlib.suppress(FileNotFoundError):
                 self.control_path.unlink()
         for part in (self.feeder, self.slcan):
