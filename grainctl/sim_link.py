@@ -350,8 +350,12 @@ class SimChild:
             async with asyncio.timeout(READY_TIMEOUT_S):
                 line = await proc.stdout.readline()
             if not line:
-                raise GrainctlError(f"the simulator process exited ({await proc.wait()})")
+                rc = await proc.wait()
+                raise SimLinkLost(SIM_DEVICE, f"the simulator process exited at start ({rc})")
             hello = json.loads(line)
+        except (TimeoutError, ValueError, OSError) as exc:
+            await cls._end(proc)
+            raise SimLinkLost(SIM_DEVICE, f"the simulator process did not start: {exc}") from exc
         except BaseException:
             await cls._end(proc)
             raise

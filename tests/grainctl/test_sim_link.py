@@ -47,7 +47,7 @@ def test_the_backends_and_sim_socket_in_the_config() -> None:
     assert parse_settings({"rig": {"backend": "sim-process"}}).rig.simulated
     assert parse_settings({"rig": {"sim_socket": "/run/sim.sock"}}).rig.simulated
     assert not parse_settings({"rig": {"backend": "hardware"}}).rig.simulated
-    with pytest.raises(ConfigError, match="rig.backend"):
+    with pytest.raises(ConfigError, match=r"rig\.backend"):
         parse_settings({"rig": {"backend": "simulator"}})
 
 
