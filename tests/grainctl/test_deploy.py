@@ -43,6 +43,7 @@ def test_check_config_accepts_the_quadruped_profile(capsys: pytest.CaptureFixtur
     resolved = json.loads(capsys.readouterr().out)
     assert resolved["rig"] == {
         "backend": "hardware",
+        "sim_socket": "",
         "mode": "quadruped",
         "data_dir": "/var/lib/grainctl",
         "model_threads": 1,
