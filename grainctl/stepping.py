@@ -5,7 +5,10 @@ moves a step is made of: move the gantry and wait for it, take a frame of the sc
 it is now (on the simulator: rendered after the world settled), observe it off the
 event loop, move the gantry aside when it would hide an obstacle, excavate with a leg,
 wait for the slope to settle and pace the excavations, and check for faults the devices
-latched on their own. Times given in the rig's seconds are divided by the simulator's
+latched on their own. Times given in the rig's seconds are, on the wire-level simulated
+rig, read off its clock (:class:`drivers.sim.clock.SimClock`, which stands still while
+the world computes an avalanche: a settle ends once the avalanche of the dig before it
+has run, however loaded the machine); on the direct rig they are divided by its
 speedup. :func:`durably` runs a store write so that a cancellation cannot cut it short.
 
 Fault checking: every wait and motion first raises the first fault any device latched
@@ -31,6 +34,7 @@ from drivers.faults import DeviceFault
 if TYPE_CHECKING:
     from drivers.odrive import Excavation, OdriveLeg
     from drivers.realsense import DepthFrame
+    from drivers.sim.clock import SimClock
     from grainctl.perception import Calibration, Observation, PerceptionConfig
     from grainctl.rig import Rig
 
@@ -247,9 +251,12 @@ class RigSteps:
         self.motion_s: dict[str, float] = {}
         self.counts: dict[str, int] = {}  # how often each phase ran
         self.scale = 1.0 / rig.sim.config.speedup if rig.sim is not None else 1.0
+        # the wire-level simulated rig's clock (simulated seconds); None on hardware and
+        # on the direct rig, whose rig seconds are wall seconds / scale
+        self.clock: SimClock | None = getattr(rig.sim, "clock", None)
         self.expected = 0
         self.asides = 0
-        self.last_dig: float | None = None  # monotonic start of the last excavation
+        self.last_dig: float | None = None  # rig_now() at the start of the last excavation
         self.pixel_mask: np.ndarray | None = None  # depth pixels blanked before perception
 
     # --- faults ----------------------------------------------------------------------
@@ -306,20 +313,43 @@ class RigSteps:
             self.check()
         self.phase("wait", t)
 
+    def rig_now(self) -> float:
+        """The rig's time (s): the simulated rig's clock, else the wall clock / scale."""
+        if self.clock is not None:
+            return self.clock.now()
+        return time.monotonic() / self.scale
+
+    async def sleep_rig_until(self, deadline: float) -> None:
+        """Wait until the rig's time :meth:`rig_now` reaches ``deadline``, woken early by
+        a latched fault. On the simulated rig the wait lasts as long as its clock stands
+        still (an avalanche being computed) on top of the wall time at its speedup."""
+        t, start = time.monotonic(), self.rig_now()
+        self.check()
+        while (left := deadline - self.rig_now()) > 0:
+            # a held clock: look again soon rather than sleep its whole speed-up time
+            wall = max(left * self.scale, 0.001)
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(wall):
+                    await self.faults.event.wait()
+            self.check()
+            if self.clock is None:
+                break  # the wall clock does not stand still
+        self.phase("wait", t, None if self.clock is None else self.rig_now() - start)
+
     async def settle(self, settle_s: float) -> None:
         """Wait ``settle_s`` of the rig's seconds."""
-        await self.sleep_until(time.monotonic() + settle_s * self.scale)
+        await self.sleep_rig_until(self.rig_now() + settle_s)
 
     async def pace(self, interval_s: float) -> None:
         """Wait until ``interval_s`` (rig seconds) since the last excavation began."""
         if self.last_dig is not None:
-            await self.sleep_until(self.last_dig + interval_s * self.scale)
+            await self.sleep_rig_until(self.last_dig + interval_s)
 
     async def excavate(self, leg: OdriveLeg, direction: int = 1) -> Excavation:
         """One revolution of ``leg``."""
         self.check()
         t = time.monotonic()
-        self.last_dig = t
+        self.last_dig = self.rig_now()
         result = await leg.excavate(direction)
         self.phase("dig", t)
         return result

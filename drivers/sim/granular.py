@@ -94,6 +94,7 @@ See docs/SIMULATION.md for the calibration against the real release.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
 import time
@@ -484,7 +485,9 @@ _ARM_CM = 9.0  # top of the gantry arm above the prepared surface
 _LEG_THICK_CM = 0.6
 _HUB_CM = 1.5  # half-length along v of the parked leg and its hub
 _STEP_BUDGET_S = 0.003  # avalanche work per turn_leg / render_depth call while one runs
-STILL_FRAMES = 8  # frames of a still scene rendered (each its own noise) before reuse
+# The C is drawn at its angle rounded to this (rev): how a rotation was summed (in how
+# many steps, so with what float rounding) does not change a frame.
+_LEG_ANGLE_QUANTUM_REV = 1e-9
 
 
 @dataclass
@@ -529,10 +532,13 @@ class GranularWorld:
         *,
         reuse_still_frames: bool = False,
     ) -> None:
-        """``reuse_still_frames``: while nothing in the scene changes, :meth:`render_depth`
-        renders :data:`STILL_FRAMES` frames of it and then sends those again in turn (a
-        streaming camera's idle cost; the frames, and so the noise, are no longer drawn
-        anew, so leave it off where frames must follow the seed's draws)."""
+        """A frame's sensor noise is drawn from the trial's seed and the scene it shows
+        (grains, obstacles, the gantry and the leg's angle): the same scene gives the same
+        frame, however many frames were rendered before and when. A trial's frames then
+        depend only on its seed and what was done, not on the camera's timing.
+        ``reuse_still_frames``: while nothing in the scene changes, :meth:`render_depth`
+        sends the frame it rendered of it again instead of rendering the same frame anew
+        (a streaming camera's idle cost)."""
         self.config = config or GranularConfig()
         self.camera = camera or DepthCameraModel()
         cfg = self.config
@@ -567,8 +573,9 @@ class GranularWorld:
         self.digs = 0
         self._reuse_still = reuse_still_frames
         # the still scene's frames: (scene array, its boxes, frames rendered, next sent)
-        self._still: tuple[np.ndarray, list[SceneBox], list[np.ndarray]] | None = None
-        self._still_next = 0
+        self._still: tuple[np.ndarray, list[SceneBox], np.ndarray] | None = None
+        # the digest of the last scene array rendered (the array, its digest)
+        self._digest: tuple[np.ndarray, bytes] | None = None
         self.still_frames_sent = 0  # frames sent again instead of rendered
         self._rng = np.random.default_rng(seed)
         self.reset(seed)
@@ -618,7 +625,6 @@ class GranularWorld:
         self._frozen = None
         self.seed = slope.seed
         self._rng = slope.rng  # goes on from the slope's draws: the obstacles' yaws
-        self._render_rng = np.random.default_rng([self.seed, 1])
         self._phi_stop = slope.phi_stop
         self._phi_start = slope.phi_stop + math.radians(self.config.hysteresis_deg)
         self._relaxer = slope.relaxer
@@ -744,22 +750,23 @@ class GranularWorld:
     def render_depth(self) -> np.ndarray:
         self._advance(_STEP_BUDGET_S)
         scene, boxes = self._visible_scene(), self.scene_boxes()
-        if not self._reuse_still or self._job is not None:
-            self._still = None
-            return self._renderer.render(scene, self._render_rng, boxes)
         still = self._still
         # _compose() returns the same array until something in the scene changes
-        if still is None or still[0] is not scene or still[1] != boxes:
-            still = self._still = (scene, boxes, [])
-            self._still_next = 0
-        frames = still[2]
-        if len(frames) < STILL_FRAMES:
-            frame = self._renderer.render(scene, self._render_rng, boxes)
-            frames.append(frame)
-            return frame.copy()
-        self._still_next = (self._still_next + 1) % STILL_FRAMES
-        self.still_frames_sent += 1
-        return frames[self._still_next].copy()
+        if self._reuse_still and still is not None and still[0] is scene and still[1] == boxes:
+            self.still_frames_sent += 1
+            return still[2].copy()
+        frame = self._renderer.render(scene, self._frame_rng(scene, boxes), boxes)
+        self._still = (scene, boxes, frame) if self._reuse_still else None
+        return frame.copy() if self._reuse_still else frame
+
+    def _frame_rng(self, scene: np.ndarray, boxes: Sequence[SceneBox]) -> np.random.Generator:
+        """The generator of a frame's noise: from the seed and a digest of what it shows."""
+        if self._digest is None or self._digest[0] is not scene:
+            self._digest = (scene, hashlib.blake2b(np.ascontiguousarray(scene)).digest())
+        h = hashlib.blake2b(self._digest[1], digest_size=16)
+        h.update(np.asarray(boxes, dtype=np.float64).tobytes())
+        words = np.frombuffer(h.digest(), dtype=np.uint32)
+        return np.random.default_rng([self.seed, 1, *(int(w) for w in words)])
 
     def exact_depth_mm(self) -> np.ndarray:
         """The frame without sensor effects, settled: float32 mm, ``(height, width)``."""
@@ -1058,7 +1065,8 @@ class GranularWorld:
         out: list[SceneBox] = []
         for leg in self._legs.values():
             # the C: a half circle from the axis (hip) to the tip, in the v-z plane
-            ang = 2.0 * math.pi * leg.rev
+            rev = round(leg.rev / _LEG_ANGLE_QUANTUM_REV) * _LEG_ANGLE_QUANTUM_REV
+            ang = 2.0 * math.pi * rev
             ev, ez = -math.sin(ang), math.cos(ang)  # hip -> tip (v, z)
             qv, qz = ez, -ev  # the side the C bulges to
             sa = np.linspace(0.0, math.pi, 13)

@@ -11,7 +11,10 @@ thread "sim-grbl" plays the board:
   it when the parser takes them, and motion lines are answered ``ok`` when they enter
   the planner (15 blocks), so ``ok`` means planned, not done;
 - motion runs at the commanded feed (G0 at the ``$110`` rate), trapezoidal with
-  ``$120`` acceleration, blending collinear blocks; ``speedup`` scales simulated time;
+  ``$120`` acceleration, blending collinear blocks, in the simulated rig's time
+  (``clock``, a :class:`drivers.sim.clock.SimClock`: wall time x ``speedup``, standing
+  still while the world computes an avalanche), as homing and dwells do; replies,
+  byte time, the boot and the alarm pause keep wall-clock time;
 - states Idle, Run, Hold:0/1, Jog, Alarm, Home, Check, Sleep, Door:0/2; with homing
   enabled it boots in Alarm (``[MSG:'$H'|'$X' to unlock]``) and G-code gets error:9;
 - ``$H`` runs the build's homing cycles (no status replies meanwhile) toward the
@@ -55,6 +58,7 @@ from collections import deque
 from dataclasses import dataclass
 from types import TracebackType
 
+from drivers.sim.clock import SimClock
 from drivers.sim.world import FlatWorld, World
 from firmware_protocol import grbl
 from firmware_protocol.grbl import Realtime
@@ -112,7 +116,7 @@ class _Block:
 
 @dataclass
 class _Homing:
-    """One homing cycle under way (physical positions, mm; times monotonic s)."""
+    """One homing cycle under way (physical positions, mm; times simulated s)."""
 
     axes: str
     later: list[str]  # the cycles still to run after this one
@@ -273,7 +277,10 @@ class GrblEmulator:
         planner_blocks: int = grbl.PLANNER_BLOCKS,
         build: GrblBuild | None = None,
         home_mm: tuple[float, float] | None = None,
+        clock: SimClock | None = None,
     ) -> None:
+        """``clock``: the simulated rig's time the carriage moves in (default: its own,
+        at ``speedup``; given, its speed-up is the one in effect)."""
         if not speedup > 0:
             raise ValueError("speedup must be > 0")
         (x0, x1), (y0, y1) = soft_limits
@@ -288,7 +295,8 @@ class GrblEmulator:
         if not alarm_pause_s >= 0:
             raise ValueError("alarm_pause_s must be >= 0")
         self.world: World = world if world is not None else FlatWorld()
-        self.speedup = float(speedup)
+        self.clock = clock if clock is not None else SimClock(speedup)
+        self.speedup = self.clock.speedup
         self.soft_limits = ((float(x0), float(x1)), (float(y0), float(y1)))
         self.homing_time_s = homing_time_s
         self.alarm_pause_s = alarm_pause_s
@@ -614,6 +622,7 @@ class GrblEmulator:
 
     def _run(self) -> None:
         last = time.monotonic()
+        last_sim = self.clock.at(last)
         while True:
             with self._lock:
                 if self._stop:
@@ -649,7 +658,9 @@ class GrblEmulator:
                     if self._master >= 0 and self._master in readable:
                         self._read(now)
                     self._take_input(now)
-                    self._advance(now - last, now)
+                    sim_now = self.clock.at(now)
+                    self._advance(sim_now - last_sim, now)
+                    last_sim = max(last_sim, sim_now)
                     self._step(now)
                     self._flush_output(now)
                 except Exception:
@@ -913,7 +924,7 @@ class GrblEmulator:
                 return
         if self._critical or self._state == "Sleep":
             return
-        if self._dwell_until is not None and now >= self._dwell_until:
+        if self._dwell_until is not None and self.clock.at(now) >= self._dwell_until:
             self._dwell_until = None
             self._emit("ok", now)
         if self._homing is None and self._dwell_until is None:
@@ -922,8 +933,9 @@ class GrblEmulator:
             self._status_wanted = False
             self._emit(self._status_report(), now)
 
-    def _advance(self, dt_wall: float, now: float) -> None:
-        dt = max(0.0, dt_wall) * self.speedup
+    def _advance(self, dt_sim: float, now: float) -> None:
+        """Motion over ``dt_sim`` simulated seconds, up to wall time ``now``."""
+        dt = max(0.0, dt_sim)
         if self._homing is not None:
             self._advance_homing(now)
             return
@@ -1057,13 +1069,14 @@ class GrblEmulator:
             duration = self.homing_time_s / len(self.build.homing_cycles)
             for i in idx:
                 end[i] = self._home_physical(i)
-        t1 = now + duration / self.speedup
-        self._homing = _Homing(axes, cycles, now, t1, phys, (end[0], end[1], end[2]), fails)
+        t0 = self.clock.at(now)
+        self._homing = _Homing(axes, cycles, t0, t0 + duration, phys, (end[0], end[1], end[2]), fails)
 
     def _advance_homing(self, now: float) -> None:
         h = self._homing
         assert h is not None
-        frac = 1.0 if h.t1 <= h.t0 else min(1.0, (now - h.t0) / (h.t1 - h.t0))
+        t = self.clock.at(now)
+        frac = 1.0 if h.t1 <= h.t0 else min(1.0, max(0.0, t - h.t0) / (h.t1 - h.t0))
         for i in range(3):
             self._pos[i] = h.start[i] + (h.end[i] - h.start[i]) * frac - self._offset[i]
         self._report_position()
@@ -1387,7 +1400,7 @@ class GrblEmulator:
         if self._check_mode:
             return
         if dwell:
-            self._dwell_until = now + words["P"] / self.speedup
+            self._dwell_until = self.clock.at(now) + words["P"]  # simulated s
             raise _Deferred()
         if target is None or motion is None:
             return

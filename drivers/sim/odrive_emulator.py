@@ -4,8 +4,10 @@
 (python-can's ``virtual`` interface by default) and one simulated axis per node
 id, each behaving as a single-axis board. Per axis it sends the heartbeat every
 100 ms and the encoder estimates every 10 ms (wall clock), answers RTR requests,
-and integrates the commanded motion with time scaled by ``speedup`` (a late thread
-pauses the boards rather than jumping them ahead: see ``_max_step_s``):
+and integrates the commanded motion over the simulated rig's time (``clock``, a
+:class:`drivers.sim.clock.SimClock`: wall time x ``speedup``, standing still while the
+world computes an avalanche; a late thread pauses the boards rather than jumping them
+ahead: see ``_max_step_s``):
 
 - velocity control follows ``input_vel`` through the velocity ramp (VEL_RAMP) or
   directly (PASSTHROUGH), limited by ``vel_limit``;
@@ -56,6 +58,7 @@ from typing import Self
 import can
 
 from drivers.odrive import wire_time
+from drivers.sim.clock import SimClock
 from drivers.sim.world import FlatWorld, World
 from firmware_protocol import cansimple as cs
 
@@ -185,7 +188,10 @@ class OdriveEmulator:
         watchdog_in_idle: bool = True,
         power_up_pos_rev: float = 0.0,
         firmware: str = "0.5.6",
+        clock: SimClock | None = None,
     ) -> None:
+        """``clock``: the simulated rig's time the legs move in (default: its own, at
+        ``speedup``; given, its speed-up is the one in effect)."""
         if not node_ids or len(set(node_ids)) != len(node_ids):
             raise ValueError("node_ids must be distinct and non-empty")
         for n in node_ids:
@@ -217,7 +223,8 @@ class OdriveEmulator:
         self.channel = channel
         self.interface = interface
         self.world: World = world if world is not None else FlatWorld()
-        self.speedup = float(speedup)
+        self.clock = clock if clock is not None else SimClock(speedup)
+        self.speedup = self.clock.speedup
         self.watchdog_timeout_s = watchdog_timeout_s
         self.vel_ramp_rev_s2 = vel_ramp_rev_s2
         self.heartbeat_period_s = heartbeat_period_s
@@ -238,7 +245,8 @@ class OdriveEmulator:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._bus: can.BusABC | None = None
-        self._last_t = now
+        self._last_t = now  # wall (monotonic) time of the last step
+        self._last_sim = self.clock.now()  # and its simulated time
         self.bad_frames = 0
 
     @classmethod
@@ -260,6 +268,7 @@ class OdriveEmulator:
         now = time.monotonic()
         with self._lock:
             self._last_t = now
+            self._last_sim = self.clock.at(now)
             for axis in self._axes.values():
                 axis.last_feed = now
         self._thread = threading.Thread(target=self._run, name="sim-odrive", daemon=True)
@@ -425,11 +434,14 @@ class OdriveEmulator:
         )
 
     def _advance(self, now: float) -> None:
-        dt_wall = now - self._last_t
-        if dt_wall <= 0:
+        """Step to wall time ``now``: the watchdog on the wall clock, motion over the
+        simulated seconds the clock advanced since the last step (none while it is held)."""
+        if now - self._last_t <= 0:
             return
         self._last_t = now
-        dt = min(dt_wall * self.speedup, self._max_step_s)
+        sim_now = self.clock.at(now)
+        dt = min(max(0.0, sim_now - self._last_sim), self._max_step_s)
+        self._last_sim = max(self._last_sim, sim_now)
         for a in self._axes.values():
             idle = a.state is cs.AxisState.IDLE
             if (
@@ -452,6 +464,8 @@ class OdriveEmulator:
             if a.state is not cs.AxisState.CLOSED_LOOP_CONTROL:
                 a.vel = 0.0
                 continue
+            if dt <= 0.0:
+                continue  # the clock stands still: so does the leg (its speed as it was)
             p0 = a.pos
             self._integrate(a, dt)
             delta = a.pos - p0

@@ -6,7 +6,10 @@ Module") with one z16 video stream carrying the world camera's intrinsics
 read-only ``depth_units`` option. A thread "sim-camera" renders
 ``world.render_depth()`` at the stream rate (wall clock) and pushes each image as a
 ``software_video_frame`` with a device timestamp (ms since :meth:`start`,
-``hardware_clock`` domain) and a frame number. Whoever opens the sensor and starts it
+``hardware_clock`` domain) and a frame number; each frame shows the world at its
+simulated time, read off the rig's clock (``clock``) under the world's lock as the frame
+is rendered (:meth:`sim_time_of`: while an avalanche is computed that time stands still
+and the frames show the slope as it was at the dig). Whoever opens the sensor and starts it
 into a frame queue receives the frames exactly as from a camera; frames pushed while
 nobody streams are dropped by the library.
 
@@ -38,6 +41,7 @@ from typing import Any
 import numpy as np
 import pyrealsense2 as rs
 
+from drivers.sim.clock import SimClock
 from drivers.sim.world import DepthCameraModel, FlatWorld, World
 
 logger = logging.getLogger(__name__)
@@ -45,6 +49,7 @@ logger = logging.getLogger(__name__)
 D435_MAX_RANGE_M = 10.0
 _Z16_MAX = 0xFFFF
 _KEEP_BUFFERS = 8
+_SIM_TIMES = 256  # frames whose simulated time is kept
 
 
 class RealSenseTwin:
@@ -56,10 +61,14 @@ class RealSenseTwin:
         camera: DepthCameraModel | None = None,
         fps: int | None = None,
         serial: str = "SIM-D435",
+        clock: SimClock | None = None,
     ) -> None:
         if world is None:
             world = FlatWorld(camera)
         self.world = world
+        # the rig's clock: the world's (a LockedWorld's) unless given
+        self.clock: SimClock = clock or getattr(world, "clock", None) or SimClock()
+        self._sim_times: collections.OrderedDict[int, float] = collections.OrderedDict()
         self.camera = camera or world.camera
         self.fps = int(fps if fps is not None else self.camera.fps)
         if self.fps <= 0:
@@ -206,6 +215,12 @@ class RealSenseTwin:
             except Exception:
                 logger.exception("camera twin: frame failed")
 
+    def sim_time_of(self, frame_number: int) -> float | None:
+        """The simulated time (s, the rig's clock) of the world frame ``frame_number``
+        shows; None for a frame not among the last few hundred."""
+        with self._lock:
+            return self._sim_times.get(frame_number)
+
     @property
     def frames_numbered(self) -> int:
         """The number of the last frame rendered (sent or not); read under the world's
@@ -228,9 +243,13 @@ class RealSenseTwin:
                 depth = np.full((cam.height, cam.width), self.invalid_counts, dtype=np.uint16)
             else:
                 depth = np.ascontiguousarray(self.world.render_depth(), dtype=np.uint16)
+            sim_t = self.clock.now()
             with self._lock:
                 self._frame_number += 1
                 number = self._frame_number
+                self._sim_times[number] = sim_t
+                if len(self._sim_times) > _SIM_TIMES:
+                    self._sim_times.popitem(last=False)
         if depth.shape != (cam.height, cam.width):
             logger.error(
                 "camera twin: world rendered %s, stream is %dx%d; frame dropped",

@@ -21,6 +21,7 @@ from types import TracebackType
 from drivers.grbl import GrblConfig
 from drivers.odrive import OdriveConfig
 from drivers.realsense import CameraConfig
+from drivers.sim.clock import SimClock
 from drivers.sim.grbl_emulator import GrblBuild, GrblEmulator
 from drivers.sim.odrive_emulator import OdriveEmulator
 from drivers.sim.realsense_twin import RealSenseTwin
@@ -34,7 +35,9 @@ _channels = itertools.count()
 @dataclass(frozen=True)
 class SimConfig:
     """The simulated rig. ``speedup`` makes simulated motion run faster than wall time
-    (periodic traffic such as heartbeats and status keeps wall-clock rates)."""
+    (periodic traffic such as heartbeats and status keeps wall-clock rates): the rig's
+    :class:`drivers.sim.clock.SimClock` runs at wall time x ``speedup`` and stands still
+    while the world computes an avalanche."""
 
     speedup: float = 1.0
     seed: int = 0
@@ -109,7 +112,11 @@ class SimRig:
         self._legs_cfg = legs
         self._camera_cfg = camera
         model = DepthCameraModel(width=camera.width, height=camera.height, fps=camera.fps)
-        self.world = LockedWorld(world if world is not None else FlatWorld(model), deferred=True)
+        # the rig's time: the world holds it while it computes, every emulator reads it
+        self.clock = SimClock(sim.speedup)
+        self.world = LockedWorld(
+            world if world is not None else FlatWorld(model), deferred=True, clock=self.clock
+        )
         self.grbl: GrblEmulator | None = None
         self.odrive: OdriveEmulator | None = None
         self.camera: RealSenseTwin | None = None
@@ -145,6 +152,7 @@ class SimRig:
                     build=self.config.grbl_build(),
                     home_mm=g.home_mm,
                     start_position_mm=g.home_mm,
+                    clock=self.clock,
                 )
                 self._tty = self.grbl.start()
             legs = self._legs_cfg
@@ -159,8 +167,9 @@ class SimRig:
                 encoder_period_s=legs.encoder_period_s,
                 boards=legs.boards,
                 power_up_pos_rev=self.config.odrive_power_up_pos_rev,
+                clock=self.clock,
             ).start()
-            self.camera = RealSenseTwin(self.world, camera=self.world.camera)
+            self.camera = RealSenseTwin(self.world, camera=self.world.camera, clock=self.clock)
             self.camera.start()
         except BaseException:
             self.close()

@@ -9,18 +9,27 @@ Frames: gantry coordinates are millimetres of the two linear axes, origin at the
 homed corner. Depth frames are ``(height, width)`` ``uint16`` in the camera's depth
 units (1 mm by default, as a D435 ships), 0 meaning "no depth".
 
-Emulators run in their own threads; :class:`LockedWorld` serialises their calls.
+Emulators run in their own threads; :class:`LockedWorld` serialises their calls and
+owns the simulated rig's clock (:class:`drivers.sim.clock.SimClock`), which it holds
+while the world has an avalanche pending.
 """
 
 from __future__ import annotations
 
 import queue
 import threading
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
+
+from drivers.sim.clock import SimClock
+
+# Avalanche work per hold of the world's lock by the "sim-world" thread (CPU seconds);
+# between two slices the camera and whoever queries the world may take the lock.
+PHYSICS_SLICE_S = 0.005
 
 
 @dataclass(frozen=True)
@@ -79,11 +88,23 @@ class LockedWorld:
     waits on a dig or an avalanche. Whoever takes :attr:`lock` or renders sees every
     report made before, because both apply the queue first. Call :meth:`start` and
     :meth:`close` in that mode.
+
+    ``clock`` (default: a :class:`SimClock` at speed-up 1) is the simulated rig's time.
+    From the moment a dig's avalanche is pending (a ``turn_leg`` report crossed the
+    bottom of a revolution) until it has run, the clock is held: the avalanche is
+    complete at the simulated time of its dig, whatever the CPU. In deferred mode the
+    "sim-world" thread computes it, :data:`PHYSICS_SLICE_S` at a time with the lock let
+    go between slices (the camera streams the slope as it was before the dig
+    meanwhile); any query that needs the settled world finishes it first.
     """
 
-    def __init__(self, world: World, *, deferred: bool = False) -> None:
+    def __init__(
+        self, world: World, *, deferred: bool = False, clock: SimClock | None = None
+    ) -> None:
         self.inner = world
         self.camera = world.camera
+        self.clock = clock if clock is not None else SimClock()
+        self._holding = False  # this world holds self.clock (an avalanche is pending)
         self._rlock = threading.RLock()
         self.lock = _ApplyingLock(self)
         self._deferred = deferred
@@ -133,6 +154,21 @@ class LockedWorld:
             self.inner.set_gantry(a, b)
         else:
             self.inner.turn_leg(int(a), b)
+        self._sync_clock()
+
+    def _pending(self) -> bool:
+        return bool(getattr(self.inner, "avalanche_pending", False))
+
+    def _sync_clock(self) -> None:
+        """Hold the clock while the world has physics pending, release it once done.
+        Called with the lock held, after anything that may start or finish an avalanche."""
+        pending = self._pending()
+        if pending and not self._holding:
+            self.clock.hold()
+            self._holding = True
+        elif not pending and self._holding:
+            self.clock.release()
+            self._holding = False
 
     def _apply_pending(self) -> None:
         # Called with the lock held.
@@ -145,6 +181,15 @@ class LockedWorld:
 
     def _run(self) -> None:
         while not self._stop.is_set():
+            if self._pending():
+                with self._rlock:
+                    self._apply_pending()
+                    advance = getattr(self.inner, "advance_avalanche", None)
+                    if advance is not None:
+                        advance(PHYSICS_SLICE_S)
+                    self._sync_clock()
+                time.sleep(0.0005)  # a lock is not handed over: let a waiting camera take it
+                continue
             try:
                 item = self._queue.get(timeout=0.05)
             except queue.Empty:
@@ -170,4 +215,7 @@ class _ApplyingLock:
         return self
 
     def __exit__(self, *exc: object) -> None:
-        self._world._rlock.release()
+        try:
+            self._world._sync_clock()  # a query may have finished the avalanche
+        finally:
+            self._world._rlock.release()
