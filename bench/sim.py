@@ -8,7 +8,9 @@
 - calibration: the paper's data-collection protocol run on the world directly
   (ground-truth obstacle poses, no devices): 36 trials at one excavation location
   with varied obstacle starts, 30 with one start and varied locations, 34 varying
-  both, 10 excavations each, at the 15 locations of the release's 5x3 grid; the
+  both, 10 excavations each, at the 15 locations of the release's 5x3 grid, the gantry
+  moving as in trials (parked at home while the slope is reset, then carrying the leg
+  to each excavation, where the leg stops the obstacles that reach it); the
   per-excavation obstacle displacement (magnitude and direction) is compared with the
   one measured from the release labels (consecutive steps of one trial, one
   normalised unit = 40 cm; the ``#`` separator row and the failed detection with
@@ -114,10 +116,20 @@ def action_locations(world: GranularWorld) -> list[tuple[float, float]]:
     return out
 
 
+def gantry_mm_at(config: GranularConfig, u_cm: float, v_cm: float) -> tuple[float, float]:
+    """The gantry position (mm) that stands the carriage's leg at slope ``(u, v)`` cm."""
+    ou, ov = config.gantry_origin_cm
+    return ((u_cm - ou) * 10.0, (v_cm - ov) * 10.0)
+
+
 def simulate_protocol(
     config: GranularConfig, trials: tuple[int, int, int] = TRIALS, seed: int = 0
 ) -> dict[str, np.ndarray]:
-    """The paper's collection protocol in simulation; per-excavation displacements (cm)."""
+    """The paper's collection protocol in simulation; per-excavation displacements (cm).
+
+    The gantry moves as in a trial: home (0, 0) mm, off the placement, while the slope
+    is reset; then to each excavation before it, so the leg digs where it stands and
+    its avalanche runs with the leg there (obstacles come to rest against it)."""
     world = GranularWorld(config, seed=seed)
     locs = action_locations(world)
     centre = locs[7]
@@ -139,9 +151,11 @@ def simulate_protocol(
             else:
                 loc_seq = [locs[int(rng.integers(0, 15))] for _ in range(EXCAVATIONS)]
                 start = _random_start(rng, centre)
+            world.set_gantry(0.0, 0.0)  # home: the leg stands off the placement
             world.reset(seed * 100_003 + trial, [("hemisphere", start[0], start[1])])
             prev = world.obstacle_poses()[0]
             for u, v in loc_seq:
+                world.set_gantry(*gantry_mm_at(config, u, v))
                 world.excavate_at(u, v)
                 cur = world.obstacle_poses()[0]
                 du.append(cur.u_cm - prev.u_cm)
@@ -167,7 +181,7 @@ def speed(config: GranularConfig, excavations: int, seed: int = 0) -> tuple[floa
     t0 = time.perf_counter()
     for k in range(excavations):
         u, v = locs[k % 15]
-        world.set_gantry(u * 10.0, v * 10.0)
+        world.set_gantry(*gantry_mm_at(config, u, v))
         world.excavate_at(u, v)
         world.render_depth()
     dt = time.perf_counter() - t0

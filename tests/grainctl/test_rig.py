@@ -56,27 +56,26 @@ async def test_quadruped_has_two_legs_and_no_gantry() -> None:
 def test_the_streamed_world_sends_a_still_scene_again_instead_of_rendering_it() -> None:
     import numpy as np
 
-    from drivers.sim.granular import STILL_FRAMES, GranularWorld
+    from drivers.sim.granular import GranularWorld
     from grainctl.rig import build_world
 
     settings = parse_settings({})
     world = build_world(settings, streamed=True)
     assert isinstance(world, GranularWorld)
-    first = [world.render_depth() for _ in range(STILL_FRAMES)]
-    assert world.still_frames_sent == 0
-    again = [world.render_depth() for _ in range(STILL_FRAMES)]
-    assert world.still_frames_sent == STILL_FRAMES
-    assert all(any(np.array_equal(a, f) for f in first) for a in again)
-    # a frame that differs from the previous one: each has its own noise
-    assert not np.array_equal(again[0], again[1])
-    # the gantry moved: the scene is rendered anew, then its frames are sent again
+    first = world.render_depth()
+    again = [world.render_depth() for _ in range(5)]
+    assert world.still_frames_sent == 5
+    assert all(np.array_equal(a, first) for a in again)
+    # the gantry moved: the scene is rendered anew, then its frame is sent again
     world.set_gantry(200.0, 100.0)
     moved = world.render_depth()
-    assert world.still_frames_sent == STILL_FRAMES
-    assert not any(np.array_equal(moved, f) for f in first)
-    # the trials' and evaluations' worlds draw every frame
+    assert world.still_frames_sent == 5
+    assert not np.array_equal(moved, first)
+    assert np.array_equal(world.render_depth(), moved) and world.still_frames_sent == 6
+    # the trials' and evaluations' worlds render every frame: the same scene, the same
+    # frame (its noise is drawn from the seed and the scene), as the streamed one sent
     plain = build_world(settings)
     assert isinstance(plain, GranularWorld)
-    for _ in range(STILL_FRAMES + 2):
-        plain.render_depth()
+    frames = [plain.render_depth() for _ in range(3)]
     assert plain.still_frames_sent == 0
+    assert all(np.array_equal(f, first) for f in frames)

@@ -408,3 +408,28 @@ def test_byte_time_at_115200_baud() -> None:
             assert time.monotonic() - t0 >= 300 * 10 / 115200
         finally:
             host.close()
+
+
+def test_a_held_clock_stops_the_carriage_while_the_board_answers() -> None:
+    from drivers.sim.clock import SimClock
+
+    clock = SimClock(10.0)
+    with GrblEmulator(clock=clock, homing=False) as emu:
+        host = Client(emu.path)
+        try:
+            host.send(b"\x18")
+            host.until(lambda ms: Banner("1.1h") in ms)
+            assert host.ask(b"G1 X20 F600\n") == [Ok()]  # 10 mm/s: 0.2 s wall at 10x
+            host.wait_status(lambda st: st.state == "Run" and st.mpos[0] > 0.0)
+            clock.hold()
+            host.status()  # the board steps up to the moment the clock stood still
+            held = emu.position_mm[0]
+            for _ in range(5):  # status replies keep coming, the carriage stays put
+                st = host.status()
+                assert st.state == "Run" and emu.position_mm[0] == held
+            host.pump(0.1)
+            assert emu.position_mm[0] == held < 20.0
+            clock.release()
+            assert host.wait_status(lambda st: st.state == "Idle").mpos[0] == pytest.approx(20.0)
+        finally:
+            host.close()

@@ -461,3 +461,36 @@ def test_firmware_0_6_answers_get_version_and_0_5_6_does_not(
         assert isinstance(hb, cs.Heartbeat)
         assert int(hb.axis_error) == cs.OdriveError06.ESTOP_REQUESTED
         assert emu.axis(0).state is cs.AxisState.IDLE
+
+
+def test_a_held_clock_stops_the_leg_while_its_traffic_keeps_wall_clock_rates(
+    channel: str, host: can.BusABC
+) -> None:
+    from drivers.sim.clock import SimClock
+
+    clock = SimClock(20.0)
+    world = TurnsWorld()
+    with OdriveEmulator(channel=channel, world=world, clock=clock, watchdog_timeout_s=0.0) as emu:
+        assert emu.speedup == 20.0  # the clock's
+        send(
+            host, 0, cs.SetControllerMode(cs.ControlMode.VELOCITY_CONTROL, cs.InputMode.PASSTHROUGH)
+        )
+        send(host, 0, cs.SetAxisState(cs.AxisState.CLOSED_LOOP_CONTROL))
+        send(host, 0, cs.SetInputVel(0.5))
+        recv_until(host, lambda n, m: isinstance(m, cs.GetEncoderEstimates) and m.vel_rev_s > 0)
+        clock.hold()  # the world computes an avalanche
+        for _ in range(2):  # the board steps up to the moment the clock stood still
+            recv_until(host, lambda n, m: isinstance(m, cs.GetEncoderEstimates))
+        held = emu.axis(0).pos_rev
+        turns = len(world.turns)
+        # heartbeats and estimates go on while the clock stands still, the leg does not
+        for _ in range(3):
+            recv_until(host, heartbeat_of(0))
+        _, _, est = recv_until(host, lambda n, m: isinstance(m, cs.GetEncoderEstimates))
+        assert isinstance(est, cs.GetEncoderEstimates) and est.pos_rev == pytest.approx(held)
+        assert emu.axis(0).pos_rev == held and len(world.turns) == turns
+        clock.release()
+        recv_until(
+            host,
+            lambda n, m: isinstance(m, cs.GetEncoderEstimates) and m.pos_rev > held,
+        )

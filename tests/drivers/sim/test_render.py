@@ -151,3 +151,30 @@ def test_world_protocol_and_speed() -> None:
         full.render_depth()
     per_frame = (time.perf_counter() - t0) / 10
     assert per_frame < 0.05  # a few ms when the machine is idle; 15 fps needs < 67 ms
+
+
+def test_a_frame_follows_the_seed_and_the_scene_not_the_frames_before_it() -> None:
+    """The noise of a frame is drawn from the trial's seed and what the frame shows: two
+    worlds that did the same things give the same frames, however many frames each
+    rendered meanwhile (a streaming camera renders as many as wall time allows)."""
+    u, v = 30.0, 34.0
+    a, b, other = (GranularWorld(seed=s) for s in (21, 21, 22))
+    for w in (a, b, other):
+        w.reset(w.seed, [("hemisphere", u, v - 10.0)])
+    for _ in range(4):
+        a.render_depth()
+    first = b.render_depth()
+    assert np.array_equal(a.render_depth(), first)
+    assert not np.array_equal(other.render_depth(), first)  # another seed, other noise
+    for w in (a, b):
+        w.set_gantry(u * 10.0, v * 10.0)
+        for k in range(50 if w is a else 2):  # one revolution, in steps of its own
+            w.turn_leg(0, 1.0 / (50 if w is a else 2))
+            if w is a:
+                w.render_depth()
+    assert a.obstacle_poses() == b.obstacle_poses()
+    after = b.render_depth()
+    assert np.array_equal(a.render_depth(), after)
+    # the scene changed: so did the noise, also where the slope is as it was
+    far = (slice(400, 470), slice(500, 620))
+    assert not np.array_equal(after[far], first[far])
