@@ -1070,7 +1070,8 @@ class GrblEmulator:
             for i in idx:
                 end[i] = self._home_physical(i)
         t0 = self.clock.at(now)
-        self._homing = _Homing(axes, cycles, t0, t0 + duration, phys, (end[0], end[1], end[2]), fails)
+        end3 = (end[0], end[1], end[2])
+        self._homing = _Homing(axes, cycles, t0, t0 + duration, phys, end3, fails)
 
     def _advance_homing(self, now: float) -> None:
         h = self._homing

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import threading
 import time
 
@@ -69,7 +70,7 @@ def test_the_clock_never_goes_back_across_threads() -> None:
     for t in threads:
         t.join()
     for s in seen:
-        assert all(b >= a for a, b in zip(s, s[1:], strict=False))
+        assert all(b >= a for a, b in itertools.pairwise(s))
 
 
 LEG = (30.0, 34.0)

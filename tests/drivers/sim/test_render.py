@@ -168,7 +168,7 @@ def test_a_frame_follows_the_seed_and_the_scene_not_the_frames_before_it() -> No
     assert not np.array_equal(other.render_depth(), first)  # another seed, other noise
     for w in (a, b):
         w.set_gantry(u * 10.0, v * 10.0)
-        for k in range(50 if w is a else 2):  # one revolution, in steps of its own
+        for _ in range(50 if w is a else 2):  # one revolution, in steps of its own
             w.turn_leg(0, 1.0 / (50 if w is a else 2))
             if w is a:
                 w.render_depth()
