@@ -116,3 +116,26 @@ async def test_rig_seconds_count_motion_at_the_rigs_pace(tmp_path: Path) -> None
         assert 2.5 < ops.motion_s["dig"] < 6.0
         wall = sum(ops.phase_s.values()) + 0.1
         assert ops.rig_seconds(wall) == pytest.approx(0.1 + sum(ops.motion_s.values()))
+
+
+async def test_a_settle_on_the_simulated_rig_lasts_while_its_clock_stands_still() -> None:
+    """The world holds the rig's clock while it computes an avalanche: a trial's settle
+    after a dig cannot end before the avalanche has run, however slow the machine."""
+    from types import SimpleNamespace
+
+    from drivers.sim.clock import SimClock
+
+    clock = SimClock(10.0)
+    sim = SimpleNamespace(config=SimpleNamespace(speedup=10.0), clock=clock)
+    rig: Any = SimpleNamespace(sim=sim, gantry=None, legs=None, camera=None)
+    ops = RigSteps(rig, calib=None)  # type: ignore[arg-type]
+    assert ops.clock is clock
+    clock.hold()  # an avalanche being computed
+    start = ops.rig_now()
+    settle = asyncio.ensure_future(ops.settle(0.5))  # 50 ms of wall time at 10x
+    await asyncio.sleep(0.3)
+    assert not settle.done() and ops.rig_now() == start
+    clock.release()
+    await asyncio.wait_for(settle, timeout=30.0)
+    assert ops.rig_now() - start >= 0.5
+    assert ops.motion_s["wait"] >= 0.5  # the rig's seconds of the wait, off its clock
