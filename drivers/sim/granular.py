@@ -141,7 +141,7 @@ class GranularConfig:
     throw_spread_cm: float = 1.5
     throw_jitter: float = 0.3  # relative per-dig randomness of the throw distance
     flow_depth_cm: float = 0.6  # flowing layer that carries obstacles
-    carry_threshold_cm2: float = 0.8  # grain transport an obstacle resists before moving
+    carry_threshold_cm2: float = 0.5  # grain transport an obstacle resists before moving
     mass_exponent: float = 0.7  # obstacle mobility = mass_rel ** -mass_exponent
     obstacle_friction_deg: float = 26.0  # PLA on BBs
     sink_cm: float = 0.1  # hemisphere's sinking into the bed, scaled by its mass
@@ -744,6 +744,14 @@ class GranularWorld:
         crossings = math.floor(leg.rev - 0.5) - math.floor(before - 0.5)
         for _ in range(abs(crossings)):
             self._finish()
+            logger.debug(
+                "leg %d digs at (%.2f, %.2f) cm, direction %+d, at %.4f rev",
+                node_id,
+                leg.u,
+                leg.v,
+                1 if crossings > 0 else -1,
+                leg.rev,
+            )
             self._start_job(leg.u, leg.v, 1 if crossings > 0 else -1)
         self._advance(_STEP_BUDGET_S)
 
