@@ -42,8 +42,8 @@ def freeze_heap() -> None:
 
 def build_world(settings: Settings, *, streamed: bool = False) -> World:
     """The simulated scene named by ``sim.world``, seen by a camera matching ``camera``.
-    ``streamed``: for the camera twin's stream, which sends a still scene's first frames
-    again instead of rendering it anew 15 times a second (an idle rig's CPU)."""
+    ``streamed``: for the camera twin's stream, which sends a still scene's frame again
+    instead of rendering the same frame anew 15 times a second (an idle rig's CPU)."""
     cam = settings.camera
     model = DepthCameraModel(width=cam.width, height=cam.height, fps=cam.fps)
     if settings.sim.world == "flat":

@@ -43,8 +43,19 @@ def _steps(store_dir: Path) -> list[list[tuple[Any, ...]]]:
 async def test_two_full_stack_evaluations_of_a_seed_record_the_same_trials(
     tmp_path: Path,
 ) -> None:
+    # Speed-up 20, not the evaluation's 50: what still varies between runs is the host's
+    # own latency, which the speed-up magnifies. A leg runs at its excavation speed until
+    # the driver hands it over to the hold on an encoder estimate; a host stall of 30 ms
+    # there carries it 0.5 rev past its end at 50x (into the next dig and back), 75 ms at
+    # 20x. docs/TRIALS.md has the measurements.
     cfg = EvaluateConfig(
-        tasks=("single",), methods=("grain",), trials=2, seed=7, max_steps=3, plots=False
+        tasks=("single",),
+        methods=("grain",),
+        trials=2,
+        seed=7,
+        max_steps=3,
+        plots=False,
+        speedup=20.0,
     )
     assert not cfg.fast  # the wire-level rig: GRBL on a pty, ODrive on CAN, the camera twin
     settings = load_settings()
