@@ -6,7 +6,9 @@ an order drawn from the seed (a list holding every method ``trials`` times, shuf
 as the paper draws the method per trial), each with its own placement drawn from its
 trial seed (:mod:`grainctl.trials.tasks`). Every trial goes to the trial store in
 ``out/store``; the report goes to ``out/report.md`` and ``out/report.json`` and one
-trajectory plot per trial to ``out/plots/``.
+trajectory plot per trial to ``out/plots/``. Each trial starts with the gantry home
+(``RunnerOptions.start_home``), so that it does not depend on where the one before it
+ended.
 
 Measures per task and method (paper Table 1):
 
@@ -558,7 +560,7 @@ async def _evaluate_task(
     from grainctl.rig import DIRECT_SPEEDUP, DirectRig, Rig
     from grainctl.stepping import FaultLatch
     from grainctl.trials.profiles import quadruped_settings, trial_sim_settings
-    from grainctl.trials.runner import TrialRunner, calibrate_on_rig
+    from grainctl.trials.runner import RunnerOptions, TrialRunner, calibrate_on_rig
 
     store_dir = out / "store"
     s = trial_sim_settings(settings, DIRECT_SPEEDUP if config.fast else config.speedup)
@@ -575,7 +577,13 @@ async def _evaluate_task(
             policies = await asyncio.to_thread(
                 build_policies, config, calib, settings.rig.model_dtype, rig
             )
-            runner = TrialRunner(rig, store, calib, policies[config.methods[0]], faults=faults)
+            # Every trial starts with the gantry home: where the one before ended does
+            # not enter the next trial (its first frame, the tracks' order), so a trial
+            # depends only on its seed and its own commands.
+            options = RunnerOptions(start_home=True)
+            runner = TrialRunner(
+                rig, store, calib, policies[config.methods[0]], options=options, faults=faults
+            )
             while i < len(todo):
                 method, trial_seed = todo[i]
                 runner.policy = policies[method]
