@@ -45,6 +45,7 @@ AT_MM = 0.05  # the gantry counts as at a target this close to it
 GANTRY_ACCEL_MM_S2 = 500.0  # GRBL's $120/$121 on the rig (and the emulator's default)
 MOTION_PHASES = ("move", "dig", "wait")
 _SETTLE_SLICE_S = 0.05  # avalanche work per hold of the simulated world's lock
+_CURRENT_WAIT_S = 2.0  # wall seconds, at most, for the emulators to catch up with the clock
 _T = TypeVar("_T")
 
 # A leg standing on the slope seen from above, relative to its axis (u0, u1, v0, v1 cm),
@@ -349,9 +350,11 @@ class RigSteps:
         """One revolution of ``leg``."""
         self.check()
         t = time.monotonic()
-        self.last_dig = self.rig_now()
+        self.last_dig = start = self.rig_now()
         result = await leg.excavate(direction)
-        self.phase("dig", t)
+        # on the simulated rig its clock's seconds: it stands still while the dig's
+        # avalanche is computed, which the wall time / speedup would count
+        self.phase("dig", t, None if self.clock is None else self.rig_now() - start)
         return result
 
     # --- the simulated world ---------------------------------------------------------
@@ -393,6 +396,18 @@ class RigSteps:
     def _truth_and_frame_count(self) -> tuple[list[Any], int]:
         assert self.rig.sim is not None and self.rig.sim.camera is not None
         world = self.rig.sim.world
+        # The emulators report their motion up to now first (a thread the OS has not run
+        # may not have reported a leg's last steps yet): the truth and every frame after
+        # it show the world as it is at this simulated time.
+        wait_current = getattr(world, "wait_current", None)
+        clock = getattr(world, "clock", None)
+        behind = (
+            wait_current is not None
+            and clock is not None
+            and not wait_current(clock.now(), _CURRENT_WAIT_S)
+        )
+        if behind:
+            logger.warning("the simulated rig's emulators are behind its clock")
         # An avalanche still running settles in slices with the lock let go between them,
         # so the camera goes on streaming (it can take seconds on a loaded machine, past
         # the camera's timeout); those frames are numbered below the count read below.

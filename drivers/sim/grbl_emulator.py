@@ -386,6 +386,7 @@ class GrblEmulator:
             self._wake()
         if thread is not None and thread is not threading.current_thread():
             thread.join(timeout=5.0)
+        self._report_current(math.inf)
         with self._lock:
             self._thread = None
             for name in ("_master", "_slave", "_wake_r", "_wake_w"):
@@ -661,11 +662,20 @@ class GrblEmulator:
                     sim_now = self.clock.at(now)
                     self._advance(sim_now - last_sim, now)
                     last_sim = max(last_sim, sim_now)
+                    self._report_current(last_sim)
                     self._step(now)
                     self._flush_output(now)
                 except Exception:
                     logger.exception("GRBL emulator step failed")
                 last = now
+
+    def _report_current(self, sim_t: float) -> None:
+        """Tell the world how far the carriage's motion is reported (see
+        ``LockedWorld.report_current``): up to ``sim_t`` while it moves, for good while it
+        stands (it moves only on a command)."""
+        report = getattr(self.world, "report_current", None)
+        if report is not None:
+            report(f"grbl-{id(self)}", sim_t if self._moving() else math.inf)
 
     def _do_unplug(self) -> None:
         self._unplug_requested = False

@@ -247,6 +247,7 @@ class OdriveEmulator:
         self._bus: can.BusABC | None = None
         self._last_t = now  # wall (monotonic) time of the last step
         self._last_sim = self.clock.now()  # and its simulated time
+        self._current_name = f"odrive-{channel}"
         self.bad_frames = 0
 
     @classmethod
@@ -281,6 +282,9 @@ class OdriveEmulator:
         thread, self._thread = self._thread, None
         if thread is not None:
             thread.join(timeout=2.0)
+        report = getattr(self.world, "report_current", None)
+        if report is not None:
+            report(self._current_name, math.inf)  # stopped: nothing of it to wait for
         bus, self._bus = self._bus, None
         if bus is not None:
             bus.shutdown()
@@ -383,6 +387,7 @@ class OdriveEmulator:
                     self._advance(t)
                     self._receive(m, t, out)
                 self._advance(now)
+                self._report_current()
                 if now >= next_enc:
                     out.extend(
                         (a.node_id, cs.GetEncoderEstimates(*a.estimates()))
@@ -416,6 +421,16 @@ class OdriveEmulator:
                     if self._stop.is_set():
                         break
                     log.warning("odrive emulator: send failed: %s", exc)
+
+    def _report_current(self) -> None:
+        """Tell the world how far this board's motion is reported (see
+        ``LockedWorld.report_current``): up to the last step while an axis is in closed
+        loop, for good while none is (nothing moves until a new command)."""
+        report = getattr(self.world, "report_current", None)
+        if report is None:
+            return
+        moving = any(a.state is cs.AxisState.CLOSED_LOOP_CONTROL for a in self._axes.values())
+        report(self._current_name, self._last_sim if moving else math.inf)
 
     @property
     def _watchdog_bit(self) -> cs.AxisError:

@@ -50,6 +50,9 @@ D435_MAX_RANGE_M = 10.0
 _Z16_MAX = 0xFFFF
 _KEEP_BUFFERS = 8
 _SIM_TIMES = 256  # frames whose simulated time is kept
+# Wall seconds a frame waits for the emulators to report their motion up to its
+# simulated time (a thread the OS did not run); then it is rendered as the world is.
+_CURRENT_WAIT_S = 0.05
 
 
 class RealSenseTwin:
@@ -75,6 +78,7 @@ class RealSenseTwin:
             raise ValueError("fps must be > 0")
         self.serial = serial
         self.frames_sent = 0
+        self.frames_behind = 0  # rendered before every emulator had caught up with them
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -234,6 +238,13 @@ class RealSenseTwin:
                 return
             zero, invalid = self._zero, self._invalid
         cam = self.camera
+        # The frame shows the world at the simulated time of its exposure: first the
+        # emulators report their motion up to it (a leg's last step, say), then the world
+        # is rendered with those reports applied.
+        sim_t = self.clock.now()
+        wait_current = getattr(self.world, "wait_current", None)
+        if wait_current is not None and not wait_current(sim_t, _CURRENT_WAIT_S):
+            self.frames_behind += 1
         # Rendered and numbered under the world's lock (a LockedWorld's): whoever reads
         # frames_numbered under that lock knows every later number shows a later world.
         with getattr(self.world, "lock", None) or contextlib.nullcontext():
@@ -243,7 +254,6 @@ class RealSenseTwin:
                 depth = np.full((cam.height, cam.width), self.invalid_counts, dtype=np.uint16)
             else:
                 depth = np.ascontiguousarray(self.world.render_depth(), dtype=np.uint16)
-            sim_t = self.clock.now()
             with self._lock:
                 self._frame_number += 1
                 number = self._frame_number

@@ -16,6 +16,7 @@ while the world has an avalanche pending.
 
 from __future__ import annotations
 
+import math
 import queue
 import threading
 import time
@@ -105,6 +106,10 @@ class LockedWorld:
         self.camera = world.camera
         self.clock = clock if clock is not None else SimClock()
         self._holding = False  # this world holds self.clock (an avalanche is pending)
+        # per emulator: the simulated time its reports are complete up to (inf: it moves
+        # nothing now); see report_current / wait_current
+        self._current: dict[str, float] = {}
+        self._current_cv = threading.Condition()
         self._rlock = threading.RLock()
         self.lock = _ApplyingLock(self)
         self._deferred = deferred
@@ -132,6 +137,29 @@ class LockedWorld:
     def render_depth(self) -> np.ndarray:
         with self.lock:
             return self.inner.render_depth()
+
+    # --- the world at a simulated time -------------------------------------------------
+    #
+    # Each emulator integrates its motion in its own thread, so at a given simulated time
+    # one may not have reported its motion up to it yet (a thread the OS did not run). A
+    # frame rendered then would show a leg where it was some milliseconds of wall time
+    # (simulated seconds at speed-up) before. The emulators say how far their reports go;
+    # the camera waits for them before it renders a frame of a simulated time.
+
+    def report_current(self, name: str, sim_t: float) -> None:
+        """Emulator ``name`` has reported every motion up to simulated time ``sim_t``
+        (``math.inf``: it moves nothing until a new command, or it has stopped)."""
+        with self._current_cv:
+            self._current[name] = sim_t
+            self._current_cv.notify_all()
+
+    def wait_current(self, sim_t: float, timeout_s: float) -> bool:
+        """Wait (at most ``timeout_s`` wall seconds) until every emulator has reported its
+        motion up to simulated time ``sim_t``; False when one has not by then."""
+        with self._current_cv:
+            return self._current_cv.wait_for(
+                lambda: min(self._current.values(), default=math.inf) >= sim_t, timeout_s
+            )
 
     def reset(self, seed: int, obstacles: Sequence[tuple[str, float, float]]) -> None:
         """Reset the granular slope (``GranularWorld.reset``); its slope is relaxed before

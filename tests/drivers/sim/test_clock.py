@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import math
 import threading
 import time
 
@@ -121,3 +122,21 @@ def test_the_sim_world_thread_computes_a_pending_avalanche_on_its_own() -> None:
     ref.set_gantry(u * 10.0, v * 10.0)
     ref.excavate_at(u, v)
     assert inner.obstacle_poses() == ref.obstacle_poses()
+
+
+def test_the_world_waits_for_the_emulators_to_report_up_to_a_simulated_time() -> None:
+    world = LockedWorld(GranularWorld(GranularConfig(), seed=33))
+    assert world.wait_current(1e9, 0.0)  # no emulator: nothing to wait for
+    world.report_current("odrive", 5.0)
+    world.report_current("grbl", math.inf)  # the carriage stands: never waited for
+    assert world.wait_current(5.0, 0.0)
+    assert not world.wait_current(6.0, 0.01)  # the leg's reports end at 5 s
+
+    def later() -> None:
+        time.sleep(0.05)
+        world.report_current("odrive", 6.5)
+
+    t = threading.Thread(target=later)
+    t.start()
+    assert world.wait_current(6.0, 30.0)  # woken by the report, not by the timeout
+    t.join()
