@@ -485,9 +485,11 @@ _ARM_CM = 9.0  # top of the gantry arm above the prepared surface
 _LEG_THICK_CM = 0.6
 _HUB_CM = 1.5  # half-length along v of the parked leg and its hub
 _STEP_BUDGET_S = 0.003  # avalanche work per turn_leg / render_depth call while one runs
-# The C is drawn at its angle rounded to this (rev): how a rotation was summed (in how
-# many steps, so with what float rounding) does not change a frame.
-_LEG_ANGLE_QUANTUM_REV = 1e-9
+# The C is drawn at its angle within the turn, rounded to 1 / this of a revolution: how a
+# rotation was summed (in how many steps, so with what float rounding) and how many whole
+# turns the leg made before (sin and cos of 2 pi n differ in the last bits) do not change
+# a frame.
+_LEG_ANGLE_STEPS = 1_000_000_000
 
 
 @dataclass
@@ -1073,8 +1075,8 @@ class GranularWorld:
         out: list[SceneBox] = []
         for leg in self._legs.values():
             # the C: a half circle from the axis (hip) to the tip, in the v-z plane
-            rev = round(leg.rev / _LEG_ANGLE_QUANTUM_REV) * _LEG_ANGLE_QUANTUM_REV
-            ang = 2.0 * math.pi * rev
+            turn = round(leg.rev * _LEG_ANGLE_STEPS) % _LEG_ANGLE_STEPS  # integer steps
+            ang = 2.0 * math.pi * (turn / _LEG_ANGLE_STEPS)
             ev, ez = -math.sin(ang), math.cos(ang)  # hip -> tip (v, z)
             qv, qz = ez, -ev  # the side the C bulges to
             sa = np.linspace(0.0, math.pi, 13)

@@ -178,3 +178,15 @@ def test_a_frame_follows_the_seed_and_the_scene_not_the_frames_before_it() -> No
     # the scene changed: so did the noise, also where the slope is as it was
     far = (slice(400, 470), slice(500, 620))
     assert not np.array_equal(after[far], first[far])
+
+
+def test_the_leg_is_drawn_at_its_angle_within_the_turn() -> None:
+    """A leg parked after 17 turns or after 3 looks the same: the frame (and its noise)
+    does not depend on how many excavations came before, nor on how the turns were summed."""
+    a, b = GranularWorld(seed=23), GranularWorld(seed=23)
+    a._legs[0].rev = 17.0 + 3e-15  # float rounding of a sum of many small steps
+    b._legs[0].rev = 3.0
+    assert a.scene_boxes() == b.scene_boxes()
+    assert np.array_equal(a.render_depth(), b.render_depth())
+    b._legs[0].rev = 3.25  # a quarter turn on: the C is drawn elsewhere
+    assert a.scene_boxes() != b.scene_boxes()
