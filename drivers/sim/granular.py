@@ -772,7 +772,8 @@ class GranularWorld:
     def _frame_rng(self, scene: np.ndarray, boxes: Sequence[SceneBox]) -> np.random.Generator:
         """The generator of a frame's noise: from the seed and a digest of what it shows."""
         if self._digest is None or self._digest[0] is not scene:
-            self._digest = (scene, hashlib.blake2b(np.ascontiguousarray(scene)).digest())
+            data = np.ascontiguousarray(scene).data  # the array's bytes, not copied
+            self._digest = (scene, hashlib.blake2b(data).digest())
         h = hashlib.blake2b(self._digest[1], digest_size=16)
         h.update(np.asarray(boxes, dtype=np.float64).tobytes())
         words = np.frombuffer(h.digest(), dtype=np.uint32)
