@@ -25,6 +25,7 @@ answer at a time. Requests ``{"op": ..., ...}``; answers ``{"ok": true, ...}`` o
 from __future__ import annotations
 
 import dataclasses
+import logging
 import time
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
@@ -34,7 +35,10 @@ from drivers.sim.obstacles import ObstaclePose
 if TYPE_CHECKING:
     from drivers.sim.rig import SimRig
 
+logger = logging.getLogger(__name__)
+
 SETTLE_SLICE_S = 0.05  # avalanche work per hold of the simulated world's lock
+CURRENT_WAIT_S = 2.0  # wall seconds, at most, for the emulators to catch up with the clock
 
 
 class WorldOps:
@@ -61,6 +65,11 @@ class WorldOps:
         rendered: every frame numbered above it was rendered after the poses."""
         world, camera = self.rig.world, self.rig.camera
         assert camera is not None
+        # The emulators report their motion up to now first (a thread the OS has not run
+        # may not have reported a leg's last steps yet): the truth and every frame after
+        # it show the world as it is at this simulated time.
+        if not world.wait_current(world.clock.now(), CURRENT_WAIT_S):
+            logger.warning("the simulated rig's emulators are behind its clock")
         # An avalanche still running settles in slices with the lock let go between them,
         # so the camera goes on streaming (it can take seconds on a loaded machine, past
         # the camera's timeout); those frames are numbered below the count read below.

@@ -94,6 +94,7 @@ See docs/SIMULATION.md for the calibration against the real release.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
 import time
@@ -140,7 +141,7 @@ class GranularConfig:
     throw_spread_cm: float = 1.5
     throw_jitter: float = 0.3  # relative per-dig randomness of the throw distance
     flow_depth_cm: float = 0.6  # flowing layer that carries obstacles
-    carry_threshold_cm2: float = 0.8  # grain transport an obstacle resists before moving
+    carry_threshold_cm2: float = 0.5  # grain transport an obstacle resists before moving
     mass_exponent: float = 0.7  # obstacle mobility = mass_rel ** -mass_exponent
     obstacle_friction_deg: float = 26.0  # PLA on BBs
     sink_cm: float = 0.1  # hemisphere's sinking into the bed, scaled by its mass
@@ -484,7 +485,11 @@ _ARM_CM = 9.0  # top of the gantry arm above the prepared surface
 _LEG_THICK_CM = 0.6
 _HUB_CM = 1.5  # half-length along v of the parked leg and its hub
 _STEP_BUDGET_S = 0.003  # avalanche work per turn_leg / render_depth call while one runs
-STILL_FRAMES = 8  # frames of a still scene rendered (each its own noise) before reuse
+# The C is drawn at its angle within the turn, rounded to 1 / this of a revolution: how a
+# rotation was summed (in how many steps, so with what float rounding) and how many whole
+# turns the leg made before (sin and cos of 2 pi n differ in the last bits) do not change
+# a frame.
+_LEG_ANGLE_STEPS = 1_000_000_000
 
 
 @dataclass
@@ -529,10 +534,13 @@ class GranularWorld:
         *,
         reuse_still_frames: bool = False,
     ) -> None:
-        """``reuse_still_frames``: while nothing in the scene changes, :meth:`render_depth`
-        renders :data:`STILL_FRAMES` frames of it and then sends those again in turn (a
-        streaming camera's idle cost; the frames, and so the noise, are no longer drawn
-        anew, so leave it off where frames must follow the seed's draws)."""
+        """A frame's sensor noise is drawn from the trial's seed and the scene it shows
+        (grains, obstacles, the gantry and the leg's angle): the same scene gives the same
+        frame, however many frames were rendered before and when. A trial's frames then
+        depend only on its seed and what was done, not on the camera's timing.
+        ``reuse_still_frames``: while nothing in the scene changes, :meth:`render_depth`
+        sends the frame it rendered of it again instead of rendering the same frame anew
+        (a streaming camera's idle cost)."""
         self.config = config or GranularConfig()
         self.camera = camera or DepthCameraModel()
         cfg = self.config
@@ -567,8 +575,9 @@ class GranularWorld:
         self.digs = 0
         self._reuse_still = reuse_still_frames
         # the still scene's frames: (scene array, its boxes, frames rendered, next sent)
-        self._still: tuple[np.ndarray, list[SceneBox], list[np.ndarray]] | None = None
-        self._still_next = 0
+        self._still: tuple[np.ndarray, list[SceneBox], np.ndarray] | None = None
+        # the digest of the last scene array rendered (the array, its digest)
+        self._digest: tuple[np.ndarray, bytes] | None = None
         self.still_frames_sent = 0  # frames sent again instead of rendered
         self._rng = np.random.default_rng(seed)
         self.reset(seed)
@@ -618,7 +627,6 @@ class GranularWorld:
         self._frozen = None
         self.seed = slope.seed
         self._rng = slope.rng  # goes on from the slope's draws: the obstacles' yaws
-        self._render_rng = np.random.default_rng([self.seed, 1])
         self._phi_stop = slope.phi_stop
         self._phi_start = slope.phi_stop + math.radians(self.config.hysteresis_deg)
         self._relaxer = slope.relaxer
@@ -738,28 +746,38 @@ class GranularWorld:
         crossings = math.floor(leg.rev - 0.5) - math.floor(before - 0.5)
         for _ in range(abs(crossings)):
             self._finish()
+            logger.debug(
+                "leg %d digs at (%.2f, %.2f) cm, direction %+d, at %.4f rev",
+                node_id,
+                leg.u,
+                leg.v,
+                1 if crossings > 0 else -1,
+                leg.rev,
+            )
             self._start_job(leg.u, leg.v, 1 if crossings > 0 else -1)
         self._advance(_STEP_BUDGET_S)
 
     def render_depth(self) -> np.ndarray:
         self._advance(_STEP_BUDGET_S)
         scene, boxes = self._visible_scene(), self.scene_boxes()
-        if not self._reuse_still or self._job is not None:
-            self._still = None
-            return self._renderer.render(scene, self._render_rng, boxes)
         still = self._still
         # _compose() returns the same array until something in the scene changes
-        if still is None or still[0] is not scene or still[1] != boxes:
-            still = self._still = (scene, boxes, [])
-            self._still_next = 0
-        frames = still[2]
-        if len(frames) < STILL_FRAMES:
-            frame = self._renderer.render(scene, self._render_rng, boxes)
-            frames.append(frame)
-            return frame.copy()
-        self._still_next = (self._still_next + 1) % STILL_FRAMES
-        self.still_frames_sent += 1
-        return frames[self._still_next].copy()
+        if self._reuse_still and still is not None and still[0] is scene and still[1] == boxes:
+            self.still_frames_sent += 1
+            return still[2].copy()
+        frame = self._renderer.render(scene, self._frame_rng(scene, boxes), boxes)
+        self._still = (scene, boxes, frame) if self._reuse_still else None
+        return frame.copy() if self._reuse_still else frame
+
+    def _frame_rng(self, scene: np.ndarray, boxes: Sequence[SceneBox]) -> np.random.Generator:
+        """The generator of a frame's noise: from the seed and a digest of what it shows."""
+        if self._digest is None or self._digest[0] is not scene:
+            data = np.ascontiguousarray(scene).data  # the array's bytes, not copied
+            self._digest = (scene, hashlib.blake2b(data).digest())
+        h = hashlib.blake2b(self._digest[1], digest_size=16)
+        h.update(np.asarray(boxes, dtype=np.float64).tobytes())
+        words = np.frombuffer(h.digest(), dtype=np.uint32)
+        return np.random.default_rng([self.seed, 1, *(int(w) for w in words)])
 
     def exact_depth_mm(self) -> np.ndarray:
         """The frame without sensor effects, settled: float32 mm, ``(height, width)``."""
@@ -1058,7 +1076,8 @@ class GranularWorld:
         out: list[SceneBox] = []
         for leg in self._legs.values():
             # the C: a half circle from the axis (hip) to the tip, in the v-z plane
-            ang = 2.0 * math.pi * leg.rev
+            turn = round(leg.rev * _LEG_ANGLE_STEPS) % _LEG_ANGLE_STEPS  # integer steps
+            ang = 2.0 * math.pi * (turn / _LEG_ANGLE_STEPS)
             ev, ez = -math.sin(ang), math.cos(ang)  # hip -> tip (v, z)
             qv, qz = ez, -ev  # the side the C bulges to
             sa = np.linspace(0.0, math.pi, 13)

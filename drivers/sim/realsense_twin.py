@@ -6,7 +6,10 @@ Module") with one z16 video stream carrying the world camera's intrinsics
 read-only ``depth_units`` option. A thread "sim-camera" renders
 ``world.render_depth()`` at the stream rate (wall clock) and pushes each image as a
 ``software_video_frame`` with a device timestamp (ms since :meth:`start`,
-``hardware_clock`` domain) and a frame number. Whoever opens the sensor and starts it
+``hardware_clock`` domain) and a frame number; each frame shows the world at its
+simulated time, read off the rig's clock (``clock``) under the world's lock as the frame
+is rendered (:meth:`sim_time_of`: while an avalanche is computed that time stands still
+and the frames show the slope as it was at the dig). Whoever opens the sensor and starts it
 into a frame queue receives the frames exactly as from a camera; frames pushed while
 nobody streams are dropped by the library.
 
@@ -38,6 +41,7 @@ from typing import Any
 import numpy as np
 import pyrealsense2 as rs
 
+from drivers.sim.clock import SimClock
 from drivers.sim.world import DepthCameraModel, FlatWorld, World
 
 logger = logging.getLogger(__name__)
@@ -45,6 +49,10 @@ logger = logging.getLogger(__name__)
 D435_MAX_RANGE_M = 10.0
 _Z16_MAX = 0xFFFF
 _KEEP_BUFFERS = 8
+_SIM_TIMES = 256  # frames whose simulated time is kept
+# Wall seconds a frame waits for the emulators to report their motion up to its
+# simulated time (a thread the OS did not run); then it is rendered as the world is.
+_CURRENT_WAIT_S = 0.05
 
 
 class RealSenseTwin:
@@ -56,16 +64,21 @@ class RealSenseTwin:
         camera: DepthCameraModel | None = None,
         fps: int | None = None,
         serial: str = "SIM-D435",
+        clock: SimClock | None = None,
     ) -> None:
         if world is None:
             world = FlatWorld(camera)
         self.world = world
+        # the rig's clock: the world's (a LockedWorld's) unless given
+        self.clock: SimClock = clock or getattr(world, "clock", None) or SimClock()
+        self._sim_times: collections.OrderedDict[int, float] = collections.OrderedDict()
         self.camera = camera or world.camera
         self.fps = int(fps if fps is not None else self.camera.fps)
         if self.fps <= 0:
             raise ValueError("fps must be > 0")
         self.serial = serial
         self.frames_sent = 0
+        self.frames_behind = 0  # rendered before every emulator had caught up with them
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -206,6 +219,12 @@ class RealSenseTwin:
             except Exception:
                 logger.exception("camera twin: frame failed")
 
+    def sim_time_of(self, frame_number: int) -> float | None:
+        """The simulated time (s, the rig's clock) of the world frame ``frame_number``
+        shows; None for a frame not among the last few hundred."""
+        with self._lock:
+            return self._sim_times.get(frame_number)
+
     @property
     def frames_numbered(self) -> int:
         """The number of the last frame rendered (sent or not); read under the world's
@@ -219,6 +238,13 @@ class RealSenseTwin:
                 return
             zero, invalid = self._zero, self._invalid
         cam = self.camera
+        # The frame shows the world at the simulated time of its exposure: first the
+        # emulators report their motion up to it (a leg's last step, say), then the world
+        # is rendered with those reports applied.
+        sim_t = self.clock.now()
+        wait_current = getattr(self.world, "wait_current", None)
+        if wait_current is not None and not wait_current(sim_t, _CURRENT_WAIT_S):
+            self.frames_behind += 1
         # Rendered and numbered under the world's lock (a LockedWorld's): whoever reads
         # frames_numbered under that lock knows every later number shows a later world.
         with getattr(self.world, "lock", None) or contextlib.nullcontext():
@@ -231,6 +257,9 @@ class RealSenseTwin:
             with self._lock:
                 self._frame_number += 1
                 number = self._frame_number
+                self._sim_times[number] = sim_t
+                if len(self._sim_times) > _SIM_TIMES:
+                    self._sim_times.popitem(last=False)
         if depth.shape != (cam.height, cam.width):
             logger.error(
                 "camera twin: world rendered %s, stream is %dx%d; frame dropped",

@@ -9,18 +9,28 @@ Frames: gantry coordinates are millimetres of the two linear axes, origin at the
 homed corner. Depth frames are ``(height, width)`` ``uint16`` in the camera's depth
 units (1 mm by default, as a D435 ships), 0 meaning "no depth".
 
-Emulators run in their own threads; :class:`LockedWorld` serialises their calls.
+Emulators run in their own threads; :class:`LockedWorld` serialises their calls and
+owns the simulated rig's clock (:class:`drivers.sim.clock.SimClock`), which it holds
+while the world has an avalanche pending.
 """
 
 from __future__ import annotations
 
+import math
 import queue
 import threading
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
+
+from drivers.sim.clock import SimClock
+
+# Avalanche work per hold of the world's lock by the "sim-world" thread (CPU seconds);
+# between two slices the camera and whoever queries the world may take the lock.
+PHYSICS_SLICE_S = 0.005
 
 
 @dataclass(frozen=True)
@@ -79,11 +89,27 @@ class LockedWorld:
     waits on a dig or an avalanche. Whoever takes :attr:`lock` or renders sees every
     report made before, because both apply the queue first. Call :meth:`start` and
     :meth:`close` in that mode.
+
+    ``clock`` (default: a :class:`SimClock` at speed-up 1) is the simulated rig's time.
+    From the moment a dig's avalanche is pending (a ``turn_leg`` report crossed the
+    bottom of a revolution) until it has run, the clock is held: the avalanche is
+    complete at the simulated time of its dig, whatever the CPU. In deferred mode the
+    "sim-world" thread computes it, :data:`PHYSICS_SLICE_S` at a time with the lock let
+    go between slices (the camera streams the slope as it was before the dig
+    meanwhile); any query that needs the settled world finishes it first.
     """
 
-    def __init__(self, world: World, *, deferred: bool = False) -> None:
+    def __init__(
+        self, world: World, *, deferred: bool = False, clock: SimClock | None = None
+    ) -> None:
         self.inner = world
         self.camera = world.camera
+        self.clock = clock if clock is not None else SimClock()
+        self._holding = False  # this world holds self.clock (an avalanche is pending)
+        # per emulator: the simulated time its reports are complete up to (inf: it moves
+        # nothing now); see report_current / wait_current
+        self._current: dict[str, float] = {}
+        self._current_cv = threading.Condition()
         self._rlock = threading.RLock()
         self.lock = _ApplyingLock(self)
         self._deferred = deferred
@@ -112,6 +138,29 @@ class LockedWorld:
         with self.lock:
             return self.inner.render_depth()
 
+    # --- the world at a simulated time -------------------------------------------------
+    #
+    # Each emulator integrates its motion in its own thread, so at a given simulated time
+    # one may not have reported its motion up to it yet (a thread the OS did not run). A
+    # frame rendered then would show a leg where it was some milliseconds of wall time
+    # (simulated seconds at speed-up) before. The emulators say how far their reports go;
+    # the camera waits for them before it renders a frame of a simulated time.
+
+    def report_current(self, name: str, sim_t: float) -> None:
+        """Emulator ``name`` has reported every motion up to simulated time ``sim_t``
+        (``math.inf``: it moves nothing until a new command, or it has stopped)."""
+        with self._current_cv:
+            self._current[name] = sim_t
+            self._current_cv.notify_all()
+
+    def wait_current(self, sim_t: float, timeout_s: float) -> bool:
+        """Wait (at most ``timeout_s`` wall seconds) until every emulator has reported its
+        motion up to simulated time ``sim_t``; False when one has not by then."""
+        with self._current_cv:
+            return self._current_cv.wait_for(
+                lambda: min(self._current.values(), default=math.inf) >= sim_t, timeout_s
+            )
+
     def reset(self, seed: int, obstacles: Sequence[tuple[str, float, float]]) -> None:
         """Reset the granular slope (``GranularWorld.reset``); its slope is relaxed before
         the lock is taken, so the camera goes on rendering meanwhile."""
@@ -133,6 +182,21 @@ class LockedWorld:
             self.inner.set_gantry(a, b)
         else:
             self.inner.turn_leg(int(a), b)
+        self._sync_clock()
+
+    def _pending(self) -> bool:
+        return bool(getattr(self.inner, "avalanche_pending", False))
+
+    def _sync_clock(self) -> None:
+        """Hold the clock while the world has physics pending, release it once done.
+        Called with the lock held, after anything that may start or finish an avalanche."""
+        pending = self._pending()
+        if pending and not self._holding:
+            self.clock.hold()
+            self._holding = True
+        elif not pending and self._holding:
+            self.clock.release()
+            self._holding = False
 
     def _apply_pending(self) -> None:
         # Called with the lock held.
@@ -145,6 +209,15 @@ class LockedWorld:
 
     def _run(self) -> None:
         while not self._stop.is_set():
+            if self._pending():
+                with self._rlock:
+                    self._apply_pending()
+                    advance = getattr(self.inner, "advance_avalanche", None)
+                    if advance is not None:
+                        advance(PHYSICS_SLICE_S)
+                    self._sync_clock()
+                time.sleep(0.0005)  # a lock is not handed over: let a waiting camera take it
+                continue
             try:
                 item = self._queue.get(timeout=0.05)
             except queue.Empty:
@@ -170,4 +243,7 @@ class _ApplyingLock:
         return self
 
     def __exit__(self, *exc: object) -> None:
-        self._world._rlock.release()
+        try:
+            self._world._sync_clock()  # a query may have finished the avalanche
+        finally:
+            self._world._rlock.release()
