@@ -126,8 +126,13 @@ async def test_a_settle_on_the_simulated_rig_lasts_while_its_clock_stands_still(
     from drivers.sim.clock import SimClock
 
     clock = SimClock(10.0)
-    sim = SimpleNamespace(config=SimpleNamespace(speedup=10.0), clock=clock)
-    rig: Any = SimpleNamespace(sim=sim, gantry=None, legs=None, camera=None)
+    rig: Any = SimpleNamespace(
+        sim=SimpleNamespace(clock=clock),
+        simulator=SimpleNamespace(speedup=10.0),
+        gantry=None,
+        legs=None,
+        camera=None,
+    )
     ops = RigSteps(rig, calib=None)  # type: ignore[arg-type]
     assert ops.clock is clock
     clock.hold()  # an avalanche being computed
