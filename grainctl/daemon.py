@@ -609,7 +609,7 @@ class Daemon:
             if self.notifier.enabled:
                 for trial_id in self.store.recovered:
                     record = await asyncio.to_thread(self.store.get_trial, trial_id)
-                    self.notifier.send("trial.interrupted", {"trial": _trial_summary(record)})
+                    self.notifier.send("trial.interrupted", {"trial": trial_summary(record)})
         self.rig = Rig(self.settings, on_fault=self._on_device_fault, data_dir=self.data_dir)
         try:
             await self.rig.open()
@@ -863,7 +863,7 @@ class Daemon:
             trial, steps = await asyncio.to_thread(read)
         except TrialNotFound:
             raise NotFound(f"trial {trial_id} not found") from None
-        out = _trial_summary(trial)
+        out = trial_summary(trial)
         out["config"] = trial.config
         out["excavations"] = sum(s.action_index is not None for s in steps)
         out["steps"] = [_step_json(s) for s in steps]
@@ -1526,7 +1526,7 @@ def _trials_page(
     trials = store.list_trials(offset=offset, limit=limit, filters=filters)
     dug = store.excavations([t.id for t in trials])
     doc: dict[str, Any] = {
-        "trials": [{**_trial_summary(t), "excavations": dug.get(t.id, 0)} for t in trials],
+        "trials": [{**trial_summary(t), "excavations": dug.get(t.id, 0)} for t in trials],
         "total": store.count_trials(filters=filters),
         "limit": limit,
         "offset": offset,
@@ -1541,7 +1541,7 @@ def encode_json(doc: Any) -> bytes:
     return json.dumps(doc, allow_nan=False, separators=(",", ":")).encode()
 
 
-def _trial_summary(t: TrialRecord) -> dict[str, Any]:
+def trial_summary(t: TrialRecord) -> dict[str, Any]:
     return {
         "id": t.id,
         "kind": t.kind,

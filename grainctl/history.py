@@ -30,7 +30,7 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
-from grainctl.daemon import Conflict, Daemon, NotFound, Unavailable, _trial_summary
+from grainctl.daemon import Conflict, Daemon, NotFound, Unavailable, trial_summary
 from grainctl.store import (
     ExportConfig,
     StepRecord,
@@ -121,7 +121,7 @@ def trial_rows(store: TrialStore, filters: TrialFilter | None = None) -> list[di
         last.update(store.last_steps(batch))
     return [
         {
-            **_trial_summary(t),
+            **trial_summary(t),
             "excavations": dug.get(t.id, 0),
             "final_error_cm": final_error_cm(t, last.get(t.id)),
         }
