@@ -53,7 +53,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Self
+from typing import Any, Self
 
 import can
 
@@ -66,6 +66,7 @@ from drivers.faults import (
     LegStateLost,
     LegTransportLost,
 )
+from drivers.slcan import ChunkedSlcanBus
 from firmware_protocol import cansimple as cs
 
 log = logging.getLogger(__name__)
@@ -857,6 +858,12 @@ class OdriveLeg:
                     w.set_exception(fault)
 
 
+def _open_bus(**kwargs: Any) -> can.BusABC:
+    if kwargs["interface"] == "slcan":
+        return ChunkedSlcanBus(**{k: v for k, v in kwargs.items() if k != "interface"})
+    return can.Bus(**kwargs)
+
+
 def _fileno(bus: can.BusABC) -> int:
     """The bus's file descriptor, -1 when it has none."""
     try:
@@ -947,7 +954,7 @@ class OdriveBus:
             try:
                 # off the loop: opening blocks (slcan waits 2 s for a serial adapter to boot)
                 self._bus = await asyncio.to_thread(
-                    can.Bus,
+                    _open_bus,
                     interface=cfg.interface,
                     channel=cfg.channel,
                     bitrate=cfg.bitrate,
@@ -1198,17 +1205,23 @@ class OdriveBus:
 
     def _on_readable(self, fd: int) -> None:
         bus = self._bus
-        if bus is None:
-            return
-        try:
-            msg = bus.recv(0)
-        except (can.CanError, OSError) as exc:
-            # the transport is gone (a serial adapter unplugged, its pty hung up): read no
-            # more, latch the fault once
-            self._stop_reader()
-            self._on_receive_error(exc)
-            return
-        if msg is not None:
+        # one frame per readiness, or every whole frame a chunked serial adapter holds
+        chunked = bus if isinstance(bus, ChunkedSlcanBus) else None
+        first = True
+        while bus is not None and self._bus is bus:
+            try:
+                if not first and not (chunked is not None and chunked.pending()):
+                    return
+                first = False
+                msg = bus.recv(0)
+            except (can.CanError, OSError) as exc:
+                # the transport is gone (a serial adapter unplugged, its pty hung up): read
+                # no more, latch the fault once
+                self._stop_reader()
+                self._on_receive_error(exc)
+                return
+            if msg is None:
+                return
             self._on_frame(msg)
 
     def _stop_reader(self) -> None:
