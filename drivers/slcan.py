@@ -2,7 +2,7 @@
 
 python-can 4.6's ``slcanBus._read`` takes one byte per ``Serial.read`` call, a ``select``
 and a ``read`` system call for each of a frame's ~25 characters; at the legs' idle traffic
-(two boards' encoder estimates at 100 Hz and heartbeats at 10 Hz) that alone is a few
+(a board's encoder estimates at 100 Hz and its heartbeat at 10 Hz) that alone is a few
 percent of a core. :class:`ChunkedSlcanBus` reads what the port holds in one call and
 hands out one LAWICEL line (ended by CR, or BEL for an error reply) at a time, so a
 reader woken by the port's descriptor takes every complete frame with :meth:`pending`.
@@ -14,35 +14,41 @@ from __future__ import annotations
 import can.interfaces.slcan as _slcan
 import serial
 
-_TERMINATORS = (0x0D, 0x07)  # CR ends a frame or an OK, BEL an error reply
-
 
 class ChunkedSlcanBus(_slcan.slcanBus):
-    def _line_end(self) -> int:
-        """Index of the first terminator in the buffer, -1 when there is no whole line."""
-        ends = [i for i in (self._buffer.find(t) for t in _TERMINATORS) if i >= 0]
-        return min(ends) if ends else -1
+    def _take_line(self) -> str | None:
+        """The first whole line in the buffer (CR ends a frame or an OK, BEL an error
+        reply), taken out of it; None when there is none."""
+        buf = self._buffer
+        end = buf.find(b"\r")
+        bel = buf.find(b"\a")
+        if bel >= 0 and (end < 0 or bel < end):
+            end = bel
+        if end < 0:
+            return None
+        line = buf[: end + 1].decode()
+        del buf[: end + 1]
+        return line
 
     def pending(self) -> bool:
         """A whole line is buffered, or bytes wait in the port: ``recv(0)`` would not be idle."""
-        return self._line_end() >= 0 or self.serialPortOrig.in_waiting > 0
+        buf = self._buffer
+        return b"\r" in buf or b"\a" in buf or self.serialPortOrig.in_waiting > 0
 
     def _read(self, timeout: float | None) -> str | None:
+        line = self._take_line()
+        if line is not None:
+            return line
         deadline = serial.Timeout(timeout)
         port = self.serialPortOrig
         with _slcan.error_check("Could not read from serial device"):
             while True:
-                end = self._line_end()
-                if end >= 0:
-                    line = self._buffer[: end + 1].decode()
-                    del self._buffer[: end + 1]
-                    return line
                 # at least one byte: a port that is readable but gives nothing (a serial
                 # adapter unplugged, a pty whose other end closed) raises here
-                chunk = port.read(max(1, port.in_waiting))
-                self._buffer.extend(chunk)
-                if deadline.expired() and self._line_end() < 0:
-                    return None
+                self._buffer.extend(port.read(max(1, port.in_waiting)))
+                line = self._take_line()
+                if line is not None or deadline.expired():
+                    return line
 
 
 __all__ = ["ChunkedSlcanBus"]
