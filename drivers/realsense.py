@@ -294,6 +294,10 @@ def _info(device: Any, key: Any) -> str:
         return ""
 
 
+def _any_within(pixels: np.ndarray, lo: int, hi: int) -> bool:
+    return bool(np.any((pixels >= lo) & (pixels <= hi)))
+
+
 class RealSenseCamera:
     """Async depth camera: ``async with RealSenseCamera(cfg) as cam: f = await cam.next_frame()``.
 
@@ -721,11 +725,14 @@ class RealSenseCamera:
         pixels = pixels.reshape(h, w)
         pixels.setflags(write=False)
         scale = float(depth.get_units())
-        if not pixels.any():
+        # every 8th pixel of every 8th row first: a whole frame is checked only when that
+        # finds no depth (at 15-30 fps the full checks were most of the reader's time)
+        sparse = pixels[::8, ::8]
+        if not (sparse.any() or pixels.any()):
             return _BadFrame("all pixels zero (no depth)", number, received)
         lo = math.ceil(cfg.min_depth_m / scale)
         hi = min(math.floor(cfg.max_depth_m / scale), _Z16_MAX)
-        if not np.any((pixels >= lo) & (pixels <= hi)):
+        if not (_any_within(sparse, lo, hi) or _any_within(pixels, lo, hi)):
             return _BadFrame(
                 f"no pixel within {cfg.min_depth_m}-{cfg.max_depth_m} m", number, received
             )
