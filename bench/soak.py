@@ -21,7 +21,7 @@ manipulation trials (method ``baseline``) run back to back for the given time. P
 - ``camera_max_gap_s``: the longest time without a depth frame reaching the daemon, s
   (a gap over the camera's 2 s timeout is a ``CameraSilent`` fault during a trial)
 - ``control_loop_stalls``: supervision ticks of the legs' bus late by more than a
-  watchdog feed period (``OdriveBus.host_stalls``)
+  watchdog feed period (``OdriveBus.late_ticks``)
 - ``status_p99_ms``: the 99th percentile of ``GET /api/status`` latency under the load
 - ``trials_run``, ``trials_faulted``, ``steps_recorded``, ``poll_errors``, ``seconds``
 """
@@ -248,7 +248,7 @@ def run(
                 rss_end = vm_rss_mb()
                 rig = app.state.daemon.rig
                 camera_gap = rig.camera.stats.max_gap_s if rig.camera is not None else None
-                stalls = rig.legs.host_stalls if rig.legs is not None else None
+                stalls = rig.legs.late_ticks if rig.legs is not None else None
                 recorded: set[tuple[int, int]] = set()
                 for t in trials:
                     full = client.get(f"/api/trials/{t['id']}").json()

@@ -138,9 +138,6 @@ class GrblConfig:
     homing_timeout_s: float = 60.0
     max_queued_motion_s: float = 1.0
     device: str = "gantry"
-    # Machine seconds per wall second: 1 for a real board; the simulated rig's speedup,
-    # so that the poll (and the motion released on it) keeps its rate in machine time.
-    time_scale: float = 1.0
 
     def __post_init__(self) -> None:
         if not self.port:
@@ -157,8 +154,6 @@ class GrblConfig:
             raise ValueError("home_mm must be (x, y), finite")
         if not (math.isfinite(self.boot_timeout_s) and 0 <= self.boot_timeout_s <= 10):
             raise ValueError("boot_timeout_s must be in [0, 10]")
-        if not (math.isfinite(self.time_scale) and 1.0 <= self.time_scale <= 1000.0):
-            raise ValueError("time_scale must be in [1, 1000]")
         if not 0 < self.status_poll_hz <= _MAX_POLL_HZ:
             raise ValueError(f"status_poll_hz must be in (0, {_MAX_POLL_HZ}]")
         for name in ("silence_timeout_s", "reply_timeout_s", "homing_timeout_s"):
@@ -1036,8 +1031,7 @@ class GrblGantry:
         )
 
     async def _poll_loop(self) -> None:
-        # status_poll_hz is in machine time; at most 100 polls per wall second
-        period = max(0.01, 1.0 / (self.config.status_poll_hz * self.config.time_scale))
+        period = 1.0 / self.config.status_poll_hz
         while True:
             await asyncio.sleep(period)
             if not self._transport_ok:

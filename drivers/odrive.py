@@ -272,20 +272,20 @@ class OdriveLeg:
         self.name = f"{self._cfg.device_prefix}{node_id}"
         self._mode = _Mode.OPENING
         self._heartbeat: cs.Heartbeat | None = None
+        # when the last heartbeat arrived (monotonic; the bus's own receive stamp where it
+        # gives one): a board's silence is judged by its frames' arrival, not by when
+        # the host got round to reading them
         self._last_heartbeat: float | None = None
         self._heartbeat_sent = 0.0  # when the last heartbeat was on the wire (monotonic)
         self._pos: float | None = None  # None until an estimate after closed loop (A4)
         self._pos_valid = False  # a heartbeat in closed loop was seen
         self._vel = 0.0
-        self._last_estimate: float | None = None
+        self._last_estimate: float | None = None  # arrival, as _last_heartbeat
         self._version: cs.Version06 | None = None  # a 0.6 board answered Get_Version
         self._state_cmd: cs.AxisState | None = None  # the last state requested ...
         self._state_cmd_sent = 0.0  # ... and when (monotonic); an e-stop counts as IDLE
         self._vel_ramp: float | None = None  # measured at an excavation's start, rev/s^2
         self._ramp_warned = False
-        # host stall time (s) since the last heartbeat / estimate: see OdriveBus._tick_loop
-        self._hb_stall_s = 0.0
-        self._est_stall_s = 0.0
         self._setpoint: cs.CanFrame | None = None  # resent to feed the watchdog
         self._last_sent = 0.0
         self._hold_target: float | None = None
@@ -764,8 +764,7 @@ class OdriveLeg:
             self._on_heartbeat(message, now, sent)
             return
         if isinstance(message, cs.GetEncoderEstimates):
-            self._last_estimate = now
-            self._est_stall_s = 0.0
+            self._last_estimate = sent
             if self._pos_valid:  # 0.0 until the first closed loop after power-up
                 self._pos = message.pos_rev
                 self._vel = message.vel_rev_s
@@ -784,9 +783,8 @@ class OdriveLeg:
         if hb.axis_state is cs.AxisState.CLOSED_LOOP_CONTROL:
             self._pos_valid = True  # estimates after this heartbeat were sent in closed loop
         self._heartbeat = hb
-        self._last_heartbeat = now
+        self._last_heartbeat = sent
         self._heartbeat_sent = sent
-        self._hb_stall_s = 0.0
         for wanted, refused_by, fut in list(self._hb_watchers):
             if fut.done():
                 continue
@@ -812,20 +810,18 @@ class OdriveLeg:
                     LegAxisError(self.name, int(hb.axis_error), _describe(unexpected))
                 )
 
-    def _on_tick(self, now: float, stall_s: float) -> None:
+    def _on_tick(self, now: float) -> None:
         cfg = self._cfg
         if self._mode in (_Mode.OPENING, _Mode.CLOSED):
             return
-        self._hb_stall_s += stall_s
-        self._est_stall_s += stall_s
         if self._last_heartbeat is not None:
             age = now - self._last_heartbeat
-            if age - self._hb_stall_s > cfg.stale_after_s:
+            if age > cfg.stale_after_s:
                 self._owner._latch(LegSilent(self.name, f"last heartbeat {age * 1000:.0f} ms ago"))
                 return
         if self._motion is not None and self._last_estimate is not None:
             age = now - self._last_estimate
-            if age - self._est_stall_s > cfg.encoder_timeout_s:
+            if age > cfg.encoder_timeout_s:
                 self._owner._latch(
                     LegSilent(self.name, f"last encoder estimate {age * 1000:.0f} ms ago")
                 )
@@ -856,6 +852,9 @@ class OdriveLeg:
             for w in waiters:
                 if not w.done():
                     w.set_exception(fault)
+
+
+_DRAIN_MAX_FRAMES = 1024  # per tick: a bus flooded faster than this is read by the loop
 
 
 def _open_bus(**kwargs: Any) -> can.BusABC:
@@ -911,8 +910,8 @@ class OdriveBus:
         self._is_open = False
         self._closed = False
         self.bad_frames = 0
-        self.host_stalls = 0  # supervision ticks late by more than a feed period
-        self.host_stall_s = 0.0  # their total lateness, s
+        self.late_ticks = 0  # supervision ticks late by more than a feed period
+        self.late_tick_s = 0.0  # their total lateness, s
         self.device = f"{self.config.device_prefix}bus"
 
     # --- public -----------------------------------------------------------------------
@@ -1230,14 +1229,40 @@ class OdriveBus:
                 asyncio.get_running_loop().remove_reader(self._reader_fd)
             self._reader_fd = -1
 
+    def _drain(self) -> None:
+        """Read every frame the bus already holds (a tick judges silence after them).
+
+        After the loop was held up, frames that arrived meanwhile wait unread; each
+        carries its arrival (socketcan: the kernel's receive stamp; slcan: when its line
+        was read, which is now), so reading them first keeps a late loop from being taken
+        for a silent board while a board that really fell silent still shows its last
+        frame's age. A Notifier thread (no descriptor) has queued its frames on the loop
+        already, ahead of this tick."""
+        bus = self._bus
+        if self._reader_fd < 0 or bus is None:
+            return
+        chunked = bus if isinstance(bus, ChunkedSlcanBus) else None
+        for _ in range(_DRAIN_MAX_FRAMES):
+            if self._bus is not bus or self._reader_fd < 0:
+                return
+            try:
+                if chunked is not None and not chunked.pending():
+                    return
+                msg = bus.recv(0)
+            except (can.CanError, OSError) as exc:
+                self._stop_reader()
+                self._on_receive_error(exc)
+                return
+            if msg is None:
+                return
+            self._on_frame(msg)
+
     async def _tick_loop(self) -> None:
-        # A tick later than its period by more than a feed period means the host did not
-        # run the loop (the scheduler, another thread holding the interpreter): frames may
-        # be waiting unread. That stall is the host's silence, not a leg's, and is left
-        # out of the heartbeat and encoder ages (so a deadline is one of the host's
-        # running time); each is counted, and logged.
         # A leg in motion is supervised every 10 ms; otherwise a tick every half feed
         # period is enough (an armed leg then gets a frame every 1-1.5 feed periods).
+        # A tick later than its period by more than a feed period is counted and logged:
+        # the host did not run the loop (the scheduler, another thread holding the
+        # interpreter), and the board's watchdog may have seen that silence.
         busy_period = min(0.01, self.config.feed_period_s / 4.0)
         quiet_period = self.config.feed_period_s / 2.0
         watchdog = self.config.watchdog_timeout_s
@@ -1248,22 +1273,22 @@ class OdriveBus:
             now = time.monotonic()
             late = now - last - period
             last = now
-            stall_s = 0.0
             if late > self.config.feed_period_s:
-                stall_s = late
-                self.host_stalls += 1
-                self.host_stall_s += late
-                # a warning once the stall eats half the watchdog's margin
+                self.late_ticks += 1
+                self.late_tick_s += late
+                # a warning once the lateness eats half the watchdog's margin
                 level = logging.WARNING if late > watchdog / 2 else logging.DEBUG
                 log.log(
                     level,
-                    "%s: control loop stalled %.0f ms (watchdog %.0f ms)",
+                    "%s: control loop ran %.0f ms late (watchdog %.0f ms)",
                     self.device,
                     late * 1000,
                     watchdog * 1000,
                 )
+            self._drain()
+            now = time.monotonic()
             for leg in self._legs.values():
-                leg._on_tick(now, stall_s)
+                leg._on_tick(now)
 
 
 __all__ = ["Excavation", "OdriveBus", "OdriveConfig", "OdriveLeg"]

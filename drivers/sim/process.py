@@ -231,5 +231,5 @@ class SimHost:
             # the open's watchdog check judges the board's expiry by when the host's last
             # frame left and the first heartbeat came back: here both cross the adapter's
             # thread in another process, each way a scheduling delay on a busy machine
-            watchdog_check_s=legs.watchdog_check_s + SLCAN_CHECK_MARGIN_S,
+            watchdog_check_s=legs.check_silence_s + SLCAN_CHECK_MARGIN_S,
         )

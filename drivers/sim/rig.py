@@ -43,12 +43,6 @@ class SimConfig:
     seed: int = 0
     world: str = "granular"  # "granular": the avalanche model; "flat": an inert plane
     homing_time_s: float = 2.0  # simulated seconds a $H cycle takes
-    # The emulators share the host's interpreter and CPU: a pause of the whole process
-    # (the OS preempting it on a loaded machine) silences both ends of the CAN bus at
-    # once, which separate boards never see. The legs' silence deadlines (the emulated
-    # board's watchdog, the host's heartbeat and encoder timeouts) are multiplied by
-    # this; 1 keeps the board's real deadlines (the fault tests use 1).
-    deadline_slack: float = 1.0
     # The emulated GRBL board: stock 1.1h (negative machine space, the 500 ms alarm
     # pause, 115200 baud, a DTR reset when the port opens and its boot banner) except
     # for the X|Y homing cycle a 2-axis gantry needs (stock homes Z first: ALARM:9).
@@ -69,8 +63,6 @@ class SimConfig:
             raise ValueError("world must be 'granular' or 'flat'")
         if not self.homing_time_s >= 0:
             raise ValueError("homing_time_s must be >= 0")
-        if not (math.isfinite(self.deadline_slack) and 1.0 <= self.deadline_slack <= 10.0):
-            raise ValueError("deadline_slack must be in [1, 10]")
         if not (math.isfinite(self.grbl_boot_s) and 0 <= self.grbl_boot_s <= 2.0):
             raise ValueError("grbl_boot_s must be in [0, 2]")
         if not 1200 <= self.grbl_baudrate <= 2_000_000:
@@ -161,7 +153,7 @@ class SimRig:
                 node_ids=legs.node_ids,
                 world=self.world,
                 speedup=speedup,
-                watchdog_timeout_s=legs.watchdog_timeout_s * self.config.deadline_slack,
+                watchdog_timeout_s=legs.watchdog_timeout_s,
                 vel_ramp_rev_s2=legs.vel_ramp_rev_s2,
                 heartbeat_period_s=legs.heartbeat_period_s,
                 encoder_period_s=legs.encoder_period_s,
@@ -200,22 +192,20 @@ class SimRig:
     def gantry_config(self) -> GrblConfig | None:
         if self._gantry_cfg is None:
             return None
+        g = self._gantry_cfg
+        # The emulated board moves ``speedup`` times faster than wall time while the
+        # driver polls it at the board's wall-clock rate (5 Hz): the same wall time of
+        # motion queued ahead is ``speedup`` times the board's seconds of it, else a move
+        # would be released a poll at a time, ``speedup`` times slower than it runs.
         return dataclasses.replace(
-            self._gantry_cfg, port=self._tty, time_scale=max(1.0, self.config.speedup)
+            g,
+            port=self._tty,
+            max_queued_motion_s=g.max_queued_motion_s * max(1.0, self.config.speedup),
         )
 
     @property
     def legs_config(self) -> OdriveConfig:
-        legs, slack = self._legs_cfg, self.config.deadline_slack
-        return dataclasses.replace(
-            legs,
-            interface="virtual",
-            channel=self._channel,
-            heartbeat_timeout_s=legs.heartbeat_timeout_s * slack,
-            encoder_timeout_s=legs.encoder_timeout_s * slack,
-            # the emulated board's watchdog is stretched by the slack: so is the check's silence
-            watchdog_check_s=max(legs.check_silence_s, legs.watchdog_timeout_s * slack + 0.02),
-        )
+        return dataclasses.replace(self._legs_cfg, interface="virtual", channel=self._channel)
 
     @property
     def can_channel(self) -> str:

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import ctypes
 import itertools
 import os
 import statistics
@@ -114,7 +113,7 @@ async def moving(*legs: OdriveLeg, by_rev: float = 0.02) -> None:
 @contextlib.asynccontextmanager
 async def loop_stalls(over_s: float = 0.02) -> AsyncIterator[list[float]]:
     """Stalls of this event loop while inside (s each, those over ``over_s``), seen by
-    a 5 ms ticker: a deadline is the host's running time, and a loaded CI box pauses."""
+    a 5 ms ticker: a fault is latched by the driver's tick, which a loaded CI box delays."""
     stalls: list[float] = []
 
     async def watch() -> None:
@@ -330,26 +329,45 @@ async def test_watchdog_trips_when_the_control_path_freezes(make_rig: Callable[.
             await leg.excavate()
 
 
-def pause_the_process(seconds: float) -> None:
-    """Stop every thread of the interpreter, as the scheduler descheduling the host would:
-    a foreign call made with the interpreter lock held (``ctypes.PyDLL``)."""
-    ctypes.PyDLL(None).usleep(int(seconds * 1e6))
-
-
-async def test_a_host_pause_is_not_a_silent_leg(make_rig: Callable[..., Rig]) -> None:
+async def test_a_late_control_loop_is_not_a_silent_leg(make_rig: Callable[..., Rig]) -> None:
+    # A board's silence is judged by when its frames arrived: heartbeats that came while
+    # the loop was held up, read after it, show a board that was not silent.
     rig = make_rig(speedup=10.0)
     async with OdriveBus(rig.config) as bus:
         leg = bus.leg(0)
-        await leg.stop()  # idle: the board's watchdog is not armed, only the host pauses
+        await leg.stop()  # idle: the board's watchdog is not armed, only the host is late
         await asyncio.sleep(0.05)
-        pause_the_process(2.0 * rig.config.stale_after_s)
+        late_before = bus.late_ticks
+        freeze_event_loop(2.0 * rig.config.stale_after_s)
         await asyncio.sleep(3.0 * rig.config.heartbeat_period_s)  # heartbeats come again
         assert bus.fault is None, bus.fault
-        assert bus.host_stalls >= 1  # counted (and logged)
+        assert bus.late_ticks > late_before  # counted (and logged)
         # the leg is still supervised: heartbeats that really stop are a silent leg
         rig.emu.stop_heartbeats(0)
         await until(lambda: bus.fault is not None, 2.0 * rig.config.stale_after_s, "LegSilent")
         assert isinstance(bus.fault, LegSilent)
+
+
+async def test_a_board_silent_while_the_loop_was_late_is_found_after_it(
+    make_rig: Callable[..., Rig],
+) -> None:
+    # The loop's lateness is not left out of a board's silence: a board that stopped
+    # while the loop was held up is a silent leg at the first tick after, not a whole
+    # heartbeat timeout later.
+    rig = make_rig(speedup=10.0)
+    emu = rig.emu
+    faults: list[float] = []
+    async with OdriveBus(rig.config, on_fault=lambda f: faults.append(time.monotonic())) as bus:
+        leg = bus.leg(0)
+        await leg.stop()
+        await asyncio.sleep(0.05)
+        emu.stop_heartbeats(0)
+        freeze_event_loop(2.0 * rig.config.stale_after_s)
+        resumed = time.monotonic()
+        await until(lambda: bus.fault is not None, 2.0 * rig.config.stale_after_s, "LegSilent")
+        assert isinstance(bus.fault, LegSilent)
+        # within a fraction of the timeout that a discounted lateness would have added
+        assert faults[0] - resumed < rig.config.stale_after_s / 2, faults[0] - resumed
 
 
 async def test_a_cancel_that_comes_with_the_reply_is_not_lost(

@@ -48,7 +48,7 @@ ROOT = Path(__file__).resolve().parents[2]
 # encoder deadline is relaxed from 0.1 s: the emulators share this 2-core machine with
 # whatever else runs, and a stalled thread would fail the trial with LegSilent.
 SIM: dict[str, Any] = {
-    "sim": {"speedup": 100.0, "deadline_slack": 3.0},
+    "sim": {"speedup": 100.0},
     "gantry": {"feed_mm_min": 6000.0},
     "legs": {"encoder_timeout_s": 0.3},
 }

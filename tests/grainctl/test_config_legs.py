@@ -43,13 +43,12 @@ def test_bad_leg_keys_name_the_key(legs: dict[str, object], says: str) -> None:
     assert says in str(err.value)
 
 
-def test_the_simulated_rig_checks_the_watchdog_it_stretched() -> None:
-    # sim.deadline_slack stretches the emulated board's watchdog; the check at open must
-    # wait that long, and the boards are emulated as the config says
+def test_the_simulated_rig_keeps_the_boards_real_deadlines() -> None:
+    # the emulated boards are reached with the config's own deadlines, and emulated as
+    # the config says
     s = parse_settings({"legs": {"node_ids": [0, 1], "boards": [[0, 1]]}})
-    rig = SimRig(SimConfig(deadline_slack=3.0), gantry=None, legs=s.legs, camera=s.camera)
-    legs = rig.legs_config
-    assert legs.check_silence_s >= 3.0 * s.legs.watchdog_timeout_s
+    legs = SimRig(SimConfig(), gantry=None, legs=s.legs, camera=s.camera).legs_config
     assert legs.boards == ((0, 1),)
-    plain = SimRig(SimConfig(), gantry=None, legs=s.legs, camera=s.camera).legs_config
-    assert plain.check_silence_s == pytest.approx(s.legs.watchdog_timeout_s + 0.02)
+    assert legs.heartbeat_timeout_s == s.legs.heartbeat_timeout_s
+    assert legs.encoder_timeout_s == s.legs.encoder_timeout_s
+    assert legs.check_silence_s == pytest.approx(s.legs.watchdog_timeout_s + 0.02)

@@ -17,10 +17,7 @@ from tests.grainctl.served import Served
 
 TOKEN = "crash-test-token"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
-CONFIG = (
-    "[sim]\nspeedup = 20.0\ndeadline_slack = 3.0\n"
-    "[gantry]\nfeed_mm_min = 6000.0\n[legs]\nencoder_timeout_s = 0.3\n"
-)
+CONFIG = "[sim]\nspeedup = 20.0\n[gantry]\nfeed_mm_min = 6000.0\n[legs]\nencoder_timeout_s = 0.3\n"
 
 
 @pytest.fixture

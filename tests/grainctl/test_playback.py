@@ -15,7 +15,7 @@ from tests.grainctl.served import ROOT, Served
 
 TOKEN = "playback-test-token"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
-SIM = "[sim]\nspeedup = 20.0\ndeadline_slack = 3.0\n[gantry]\nfeed_mm_min = 6000.0\n"
+SIM = "[sim]\nspeedup = 20.0\n[gantry]\nfeed_mm_min = 6000.0\n"
 OBSTACLE = (30.0, 25.0)  # cm on the slope
 TARGET = (30.0, 37.5)
 

@@ -3,10 +3,8 @@
 Each case starts a daemon behind its API on the simulated rig, starts a trial through
 ``POST /api/trials``, injects one fault into an emulator (or the trial store) once a
 step is recorded, and checks the whole reaction: the daemon latches ``fault`` within
-the fault's deadline (DESIGN.md section 8; a leg's silence with the emulated boards at
-their real deadlines, ``deadline_slack`` 1, any other fault at ``LEGS_SLACK``: the slack
-scales only the legs' silence deadlines, which a pause of this shared host can reach
-while the fault under test is elsewhere), every actuator was commanded to stop, the
+the fault's deadline (DESIGN.md section 8; the emulated boards at their real
+deadlines), every actuator was commanded to stop, the
 trial is recorded ``fault`` with the reason, its steps are intact and readable, the API
 keeps answering, and after ``POST /api/reset`` a new trial runs in the same daemon.
 """
@@ -134,20 +132,10 @@ def _steps_intact(lab: Lab, trial_id: int) -> int:
 PARAMS = [pytest.param(f, id=f.id) for f in FAULTS]
 
 
-LEGS_SLACK = 3.0  # the legs' silence deadlines where the fault under test is not one
-
-
-def _slack(fault: Fault) -> float:
-    # silence (heartbeats, the board's watchdog after failed sends) at the real deadlines
-    return 1.0 if "heartbeats-stop" in fault.id or "-send-" in fault.id else LEGS_SLACK
-
-
 @pytest.mark.timeout(90)
 @pytest.mark.parametrize("fault", PARAMS)
 def test_fault_stops_everything_and_the_daemon_recovers(tmp_path: Path, fault: Fault) -> None:
-    with lab(
-        tmp_path, quadruped=fault.quadruped, sim={"deadline_slack": _slack(fault)}, **fault.settings
-    ) as rig:
+    with lab(tmp_path, quadruped=fault.quadruped, **fault.settings) as rig:
         body = QUADRUPED_TRIAL if fault.quadruped else GANTRY_TRIAL
         trial_id = rig.start_trial(body)
         rig.wait(f"/api/trials/{trial_id}", lambda t: t["n_steps"] >= 1)
@@ -209,7 +197,7 @@ def test_fault_stops_everything_and_the_daemon_recovers(tmp_path: Path, fault: F
 def test_store_fault_ends_the_trial_keeps_its_steps_and_the_daemon_serves(
     tmp_path: Path, kind: str
 ) -> None:
-    with lab(tmp_path, sim={"deadline_slack": LEGS_SLACK}) as rig:
+    with lab(tmp_path) as rig:
         trial_id = rig.start_trial(GANTRY_TRIAL)
         rig.wait(f"/api/trials/{trial_id}", lambda t: t["n_steps"] >= 1)
         n_before = len(rig.store.steps(trial_id))
@@ -248,7 +236,7 @@ TOLERATED: dict[str, Callable[[Lab], None]] = {
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("fault", list(TOLERATED))
 def test_bad_gantry_lines_are_counted_and_the_trial_goes_on(tmp_path: Path, fault: str) -> None:
-    with lab(tmp_path, sim={"deadline_slack": LEGS_SLACK}) as rig:
+    with lab(tmp_path) as rig:
         gantry = rig.daemon.rig.gantry  # type: ignore[union-attr]
         assert gantry is not None
         before = gantry.counters.garbled_lines
@@ -269,7 +257,7 @@ def test_bad_gantry_lines_are_counted_and_the_trial_goes_on(tmp_path: Path, faul
 def test_corrupt_checkpoint_refuses_the_trial_and_nothing_moves(tmp_path: Path) -> None:
     bad = tmp_path / "corrupt.pt"
     bad.write_bytes(b"PK\x03\x04" + b"\x00garbage" * 64)
-    with lab(tmp_path / "data", sim={"deadline_slack": LEGS_SLACK}) as rig:
+    with lab(tmp_path / "data") as rig:
         rig.daemon.checkpoint = bad
         lines = len(rig.grbl.received_lines())
         at = rig.grbl.position_mm
@@ -317,7 +305,7 @@ def _freeze_loop_when(rig: Lab, cond: Callable[[], bool], timeout: float = 20.0)
 
 @pytest.mark.timeout(60)
 def test_frozen_control_loop_trips_the_legs_watchdog(tmp_path: Path) -> None:
-    with lab(tmp_path, sim={"deadline_slack": 1.0}) as rig:
+    with lab(tmp_path) as rig:
         trial_id = rig.start_trial(GANTRY_TRIAL)
         odrive = rig.odrive
         watchdog_s = odrive.watchdog_timeout_s
@@ -345,7 +333,7 @@ def test_frozen_control_loop_trips_the_legs_watchdog(tmp_path: Path) -> None:
 
 @pytest.mark.timeout(60)
 def test_frozen_control_loop_lets_the_gantry_run_at_most_its_short_queue(tmp_path: Path) -> None:
-    with lab(tmp_path, sim={"deadline_slack": LEGS_SLACK}) as rig:
+    with lab(tmp_path) as rig:
         grbl = rig.grbl
         feed_mm_s = rig.daemon.settings.gantry.feed_mm_min / 60.0
         queue_s = rig.daemon.settings.gantry.max_queued_motion_s

@@ -24,7 +24,7 @@ from grainctl.stepping import (
 )
 
 SIM: dict[str, Any] = {
-    "sim": {"speedup": 100.0, "deadline_slack": 3.0},
+    "sim": {"speedup": 100.0},
     "gantry": {"feed_mm_min": 6000.0},
     "legs": {"encoder_timeout_s": 0.3},
 }
@@ -100,7 +100,7 @@ def test_fixed_legs_are_blanked_out_of_the_frame() -> None:
 async def test_rig_seconds_count_motion_at_the_rigs_pace(tmp_path: Path) -> None:
     # 10x: a dig is 0.3 s of wall time, so a pause of the host (0.1 s is seen on a loaded
     # machine) cannot pass for the leg's pace
-    settings = parse_settings({**SIM, "sim": {"speedup": 10.0, "deadline_slack": 3.0}})
+    settings = parse_settings({**SIM, "sim": {"speedup": 10.0}})
     async with Rig(settings) as rig:
         assert rig.gantry is not None
         frame = await rig.camera.next_frame()  # type: ignore[union-attr]

@@ -18,7 +18,7 @@ TERMINAL = ("completed", "aborted", "fault", "estopped", "interrupted")
 # The granular slope, time 100x, the gantry's maximum feed, the legs' silence deadlines
 # relaxed (the emulators share this small machine with whatever else runs).
 SIM: dict[str, Any] = {
-    "sim": {"speedup": 100.0, "deadline_slack": 3.0},
+    "sim": {"speedup": 100.0},
     "gantry": {"feed_mm_min": 6000.0},
     "legs": {"encoder_timeout_s": 0.3},
 }

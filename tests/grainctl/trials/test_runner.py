@@ -32,7 +32,7 @@ from grainctl.trials.runner import (
 # Fast simulated rig, as in the collection's tests: time runs 100x, the gantry at its
 # fastest feed, the legs' encoder deadline relaxed for a busy 2-core machine.
 SIM: dict[str, Any] = {
-    "sim": {"speedup": 100.0, "deadline_slack": 3.0},
+    "sim": {"speedup": 100.0},
     "gantry": {"feed_mm_min": 6000.0},
     "legs": {"encoder_timeout_s": 0.3},
 }
