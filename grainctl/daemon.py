@@ -40,7 +40,6 @@ import functools
 import json
 import logging
 import math
-import sys
 import time
 from collections.abc import Awaitable, Callable, Mapping
 from dataclasses import dataclass, field
@@ -128,7 +127,6 @@ MAX_OBSTACLES = 4  # K: obstacles in one trial
 # its side: the paper's success distance)
 OBSTACLE_RADIUS_CM = 2.5
 TARGET_HALF_CM = 2.5
-SWITCH_INTERVAL_S = 0.001  # the interpreter's GIL switch interval while the daemon runs
 _IDLE_OBSERVE_S = 1.0  # at most one idle observation (for the depth view) this often
 _TRIALS_PAGES_KEPT = 8  # trial-history pages (limit, offset, filters) kept encoded
 _PageKey = tuple[int, int, TrialFilter | None]
@@ -572,7 +570,6 @@ class Daemon:
         self._idle_observed_at = -math.inf
         self._background: set[asyncio.Task[None]] = set()
         self._shutdown_done = False
-        self._switch_interval: float | None = None
         self.queue: QueueRunner | None = None  # the trial queue, from start()
 
     # --- start ------------------------------------------------------------------------
@@ -596,12 +593,6 @@ class Daemon:
         await asyncio.to_thread(code_version)  # once per process (git), before any trial
         if self.preload_model:
             self.inference = await asyncio.to_thread(_preload_model, self.settings.rig.model_dtype)
-        # The event loop shares the interpreter with the emulators' and workers' threads;
-        # a thread that wants the GIL waits up to the switch interval for it, at every
-        # wake-up of the loop. Shorter than the default 5 ms, so that the loop (the legs'
-        # watchdog feed, the HTTP requests) waits less behind number crunching.
-        self._switch_interval = sys.getswitchinterval()
-        sys.setswitchinterval(SWITCH_INTERVAL_S)
         if self.store.recovered:
             logger.warning(
                 "trials %s were left unfinished: now interrupted", list(self.store.recovered)
@@ -819,8 +810,6 @@ class Daemon:
         await self.notifier.close()
         if self.store is not None:
             await asyncio.to_thread(self.store.close)
-        if self._switch_interval is not None:
-            sys.setswitchinterval(self._switch_interval)
 
     # --- queries ----------------------------------------------------------------------
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 from typing import Any
 
@@ -11,6 +12,7 @@ from uvicorn.protocols.http.httptools_impl import STATUS_LINE, HttpToolsProtocol
 from grainctl.api import create_app
 from grainctl.config import DEFAULT_CONFIG, Settings
 from grainctl.notify import require_secret
+from grainctl.runtime import InterpreterTuning
 
 # A request's line and headers, bytes: h11's default bound (httptools has none)
 MAX_HEAD_BYTES = 16 * 1024
@@ -112,7 +114,13 @@ def serve(
             timeout_graceful_shutdown=2,
         )
     )
+    # the learned policies' code (torch) imported before the heap is frozen, so that the
+    # collector's full passes leave it out (the lifespan's preload then finds it loaded)
+    # (without torch the lifespan logs that the learned policies are unavailable)
+    with contextlib.suppress(ImportError):
+        import grainctl.policy.predictor  # noqa: F401
     # uvicorn turns SIGINT/SIGTERM into a graceful exit, which runs the lifespan's
     # shutdown: every device is stopped and closed once.
-    server.run()
+    with InterpreterTuning():
+        server.run()
     return 0

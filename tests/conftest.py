@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import gc
 import sys
 import threading
 import time
@@ -73,13 +72,16 @@ def shared_dir() -> Path:
     return SHARED
 
 
-def pytest_collection_finish(session: pytest.Session) -> None:
-    """Every test module is imported: keep those objects out of the collector's full
-    passes, whose pauses (0.1-0.3 s with torch loaded) would otherwise land inside the
-    timing-sensitive device tests, as :func:`grainctl.rig.freeze_heap` does for the
-    daemon."""
-    gc.collect()
-    gc.freeze()
+@pytest.fixture(autouse=True, scope="session")
+def tuned_interpreter() -> Iterator[None]:
+    """The test process is the entry point of the daemons and rigs it opens: the
+    interpreter set up as ``grainctl serve`` sets it (:mod:`grainctl.runtime`), once
+    every test module is imported, so that the collector's full passes (0.1-0.3 s with
+    torch loaded) leave those objects out of the timing-sensitive device tests."""
+    from grainctl.runtime import InterpreterTuning
+
+    with InterpreterTuning():
+        yield
 
 
 @pytest.fixture

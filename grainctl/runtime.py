@@ -1,0 +1,54 @@
+"""The interpreter set up for device control, by the process's entry point only.
+
+Two process-wide settings serve the loops that feed the legs' watchdog and answer the
+API while other threads compute (the model, the emulators of "sim-in-process"):
+
+- the heap frozen (``gc.freeze``): a full collection walks every tracked object with
+  the interpreter stopped; with torch loaded that is 0.1-0.3 s, longer than the legs'
+  0.2 s watchdog. What exists at :meth:`InterpreterTuning.__enter__` (imported modules,
+  torch) is left out of the collector's passes; what is created later is still
+  collected;
+- the GIL switch interval at 1 ms (the default is 5 ms): a thread that wants the
+  interpreter waits up to this for it, the event loop at every wake-up.
+
+:class:`InterpreterTuning` sets both and undoes both on exit. ``grainctl serve`` and
+``grainctl sim`` enter it around their whole run; nothing else changes them.
+"""
+
+from __future__ import annotations
+
+import gc
+import sys
+from types import TracebackType
+
+SWITCH_INTERVAL_S = 0.001
+
+
+class InterpreterTuning:
+    """``with InterpreterTuning():`` the heap frozen and the switch interval short."""
+
+    def __init__(self, switch_interval_s: float = SWITCH_INTERVAL_S) -> None:
+        if not switch_interval_s > 0:
+            raise ValueError("switch_interval_s must be > 0")
+        self.switch_interval_s = switch_interval_s
+        self._previous: float | None = None
+
+    def __enter__(self) -> InterpreterTuning:
+        if self._previous is not None:
+            raise RuntimeError("InterpreterTuning is not reentrant")
+        self._previous = sys.getswitchinterval()
+        sys.setswitchinterval(self.switch_interval_s)
+        gc.collect()
+        gc.freeze()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        gc.unfreeze()
+        if self._previous is not None:
+            sys.setswitchinterval(self._previous)
+        self._previous = None
