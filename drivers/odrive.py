@@ -102,8 +102,12 @@ class OdriveConfig:
     boards: tuple[tuple[int, ...], ...] = ()
     # Host silence toward each node at open before its idle heartbeat must show the
     # watchdog's 0x800, s; 0: watchdog_timeout_s + 20 ms (the bus and the board's clock).
-    # Longer only where the board's timeout is (the simulated rig stretches it).
+    # Longer where the way to the board adds latency each way (a serial CAN adapter).
     watchdog_check_s: float = 0.0
+    # slcan only: the wait after opening the serial CAN adapter, s. An adapter that resets
+    # when its port opens (Arduino-type boards) needs python-can's 2 s; 0 for one that
+    # does not (CANable-type USB adapters, a pty).
+    adapter_boot_s: float = 2.0
 
     def __post_init__(self) -> None:
         if not self.interface:
@@ -160,6 +164,8 @@ class OdriveConfig:
                 if n in seen:
                     raise ValueError(f"boards: node {n} is on two boards")
                 seen.add(n)
+        if not (math.isfinite(self.adapter_boot_s) and 0 <= self.adapter_boot_s <= 10):
+            raise ValueError("adapter_boot_s must be in [0, 10]")
         if self.watchdog_check_s and not (
             math.isfinite(self.watchdog_check_s)
             and self.watchdog_timeout_s <= self.watchdog_check_s <= 3.0
@@ -951,13 +957,17 @@ class OdriveBus:
             self._bus = self._given_bus
         else:
             try:
-                # off the loop: opening blocks (slcan waits 2 s for a serial adapter to boot)
+                # off the loop: opening blocks (slcan: adapter_boot_s for the adapter to boot)
+                extra: dict[str, Any] = (
+                    {"sleep_after_open": cfg.adapter_boot_s} if cfg.interface == "slcan" else {}
+                )
                 self._bus = await asyncio.to_thread(
                     _open_bus,
                     interface=cfg.interface,
                     channel=cfg.channel,
                     bitrate=cfg.bitrate,
                     can_filters=filters,
+                    **extra,
                 )
             except (can.CanError, OSError, ImportError, ValueError) as exc:
                 self._closed = True

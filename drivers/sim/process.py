@@ -228,6 +228,7 @@ class SimHost:
             # call and the write's return (pyserial 3.5 Serial.write): 10 ms is a false
             # LegTransportLost on a busy machine, for a USB adapter as for this one
             send_timeout_s=max(legs.send_timeout_s, SLCAN_SEND_TIMEOUT_S),
+            adapter_boot_s=0.0,  # the adapter's pty does not reset when it is opened
             # the open's watchdog check judges the board's expiry by when the host's last
             # frame left and the first heartbeat came back: here both cross the adapter's
             # thread in another process, each way a scheduling delay on a busy machine

@@ -157,6 +157,7 @@ def freeze_event_loop(seconds: float) -> None:
         ({"node_ids": (0, 1, 2), "boards": ((0, 1), (1, 2))}, "boards"),
         ({"node_ids": (0, 1, 2), "boards": ((0, 1, 2),)}, "boards"),
         ({"watchdog_check_s": 0.1}, "watchdog_check_s"),
+        ({"adapter_boot_s": -1.0}, "adapter_boot_s"),
     ],
 )
 def test_config_rejects_bad_values_naming_the_field(kwargs: dict[str, Any], field: str) -> None:

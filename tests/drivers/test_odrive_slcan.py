@@ -37,7 +37,7 @@ def slcan_rig() -> Iterator[SlcanRig]:
     emulator = OdriveEmulator(channel=channel, node_ids=(0,), world=world, speedup=10.0).start()
     adapter = SlcanPty(can.Bus(interface="virtual", channel=channel))
     path = adapter.start()
-    config = OdriveConfig(interface="slcan", channel=path, node_ids=(0,))
+    config = OdriveConfig(interface="slcan", channel=path, node_ids=(0,), adapter_boot_s=0.0)
     try:
         yield SlcanRig(config, emulator, adapter, world)
     finally:
