@@ -138,8 +138,10 @@ async def _arm_faults(rig: Rig, n: int) -> tuple[list[float], list[float]]:
 
 async def _run(quick: bool) -> dict[str, Any]:
     flat = {"world": "flat"}
+    # the emulators in this interpreter: the figures read their wire logs
+    inproc = {"backend": "sim-in-process"}
     result: dict[str, Any] = {}
-    async with Rig(parse_settings({"sim": {**flat, "speedup": 1.0}})) as rig:
+    async with Rig(parse_settings({"rig": inproc, "sim": {**flat, "speedup": 1.0}})) as rig:
         gantry_ms, can_ms = await _round_trips(rig, 20 if quick else 100)
         digs = [await rig.leg().excavate() for _ in range(1 if quick else 3)]
         refused_ms, not_cleared_ms = await _arm_faults(rig, 3 if quick else 10)
@@ -155,7 +157,7 @@ async def _run(quick: bool) -> dict[str, Any]:
     result["clear_refused_ms_p50"] = statistics.median(not_cleared_ms)
     result["clear_refused_ms_max"] = max(not_cleared_ms)
     # Fast simulated motion so that re-homing between e-stops takes little time.
-    async with Rig(parse_settings({"sim": {**flat, "speedup": 20.0}})) as rig:
+    async with Rig(parse_settings({"rig": inproc, "sim": {**flat, "speedup": 20.0}})) as rig:
         estop_ms = await _estop_latencies(rig, 10 if quick else 60)
     result["estop_to_wire_ms_p50"] = statistics.median(estop_ms)
     result["estop_to_wire_ms_p99"] = _pct(estop_ms, 99)

@@ -699,7 +699,7 @@ def sim_settings(settings: Settings, speedup: float | None = None) -> Settings:
     :data:`COLLECT_SIM_ENCODER_TIMEOUT_S`: the emulated ODrive computes each dig of the
     simulated slope in its own thread, which on a busy machine can pause its encoder
     stream past 0.1 s and fail a trial that no real ODrive would."""
-    if settings.rig.backend != "sim":
+    if not settings.rig.on_simulator:
         return settings
     x = COLLECT_SIM_SPEEDUP if speedup is None else float(speedup)
     update: dict[str, Any] = {"sim": dataclasses.replace(settings.sim, speedup=x)}
@@ -783,7 +783,7 @@ async def collect(
                 progress.skip(len(done))
         else:
             faults = FaultLatch()
-            if fast and settings.rig.backend != "sim":
+            if fast and not settings.rig.on_simulator:
                 raise CollectError("--fast collects on the simulated rig (rig.backend = 'sim')")
             async with (DirectRig if fast else Rig)(settings, on_fault=faults) as rig:
                 if calib is None:
@@ -901,7 +901,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
     if args.fast and args.speedup is not None:
         raise CollectError("--fast excavates the world directly: --speedup does not apply")
     settings = sim_settings(settings, DIRECT_SPEEDUP if args.fast else args.speedup)
-    if args.speedup is not None and settings.rig.backend != "sim":
+    if args.speedup is not None and not settings.rig.on_simulator:
         raise CollectError("--speedup applies to the simulated rig only")
     try:
         plan_config = PlanConfig(

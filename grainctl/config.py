@@ -57,11 +57,13 @@ else:
 
 class RigSettings(BaseModel):
     model_config = _STRICT
-    # "sim": every device is an emulator speaking the real wire protocol, in the daemon's
-    # interpreter; "sim-process": the same emulators in a child process (`grainctl sim`),
-    # reached as the hardware's devices are (pty, slcan, the camera's frames in shared
-    # memory); "hardware": the rig.
-    backend: Literal["sim", "sim-process", "hardware"] = "sim"
+    # "sim": every device is an emulator speaking the real wire protocol, in a child
+    # process (`grainctl sim`) reached as the hardware's devices are (pty, slcan, the
+    # camera's frames in shared memory); "hardware": the rig. "sim-in-process": the same
+    # emulators in this interpreter, for what needs their objects or the world's clock
+    # here (fault-injection tests, `bench devices`, the full-stack `evaluate`); the
+    # daemon is served on "sim".
+    backend: Literal["sim", "sim-in-process", "hardware"] = "sim"
     # On "hardware": the control socket of a running `grainctl sim` (its printed config
     # sets it). The camera is then that process's depth frames, read from shared memory
     # into a software_device, and the simulated world's commands (reset, placing
@@ -78,6 +80,11 @@ class RigSettings(BaseModel):
     # the model's number format: "auto" takes bf16 where the CPU multiplies it natively
     # (AMX, AVX512-BF16, ARM BF16) and fp32 elsewhere; "bf16" or "fp32" forces one
     model_dtype: Literal["auto", "bf16", "fp32"] = "auto"
+
+    @property
+    def on_simulator(self) -> bool:
+        """One of the simulated backends: the world and its devices are this config's."""
+        return self.backend in ("sim", "sim-in-process")
 
     @property
     def simulated(self) -> bool:

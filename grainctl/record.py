@@ -99,10 +99,10 @@ async def record(
     from drivers.realsense import RealSenseCamera
 
     check_arguments(settings, out, seconds)
-    if obstacles and settings.rig.backend != "sim":
+    if obstacles and not settings.rig.on_simulator:
         raise RecordError("--obstacle places obstacles on the simulated slope only")
     twin = None
-    if settings.rig.backend == "sim":
+    if settings.rig.on_simulator:
         twin = await asyncio.to_thread(_start_twin, settings, obstacles)
     try:
         async with RealSenseCamera(settings.camera, source=twin, record_to=out) as cam:

@@ -1,21 +1,24 @@
 """The rig as the application sees it: every device opened in order from settings,
 stopped together, and closed by one shutdown path.
 
-On the simulated backend the :class:`drivers.sim.rig.SimRig` is started first and the
-same drivers are pointed at its emulators; on "sim-process" the simulator is a child
-process (``grainctl sim``) reached over a pty, an slcan pty and a shared-memory frame
-ring, as a hardware config with ``rig.sim_socket`` reaches one started by hand. The
-world's own operations are :attr:`Rig.simulator` in every form. With ``camera.playback``
-the camera plays a recording instead: the scene is the recorded one, so the rig is seen
-as a real one (``sim`` and ``simulator`` are None; the gantry's and legs' emulators
-still run, in ``emulators``).
+On the simulated backend ("sim") the simulator is a child process (``grainctl sim``)
+reached over a pty, an slcan pty and a shared-memory frame ring, as a hardware config
+with ``rig.sim_socket`` reaches one started by hand: the drivers run exactly the
+hardware's code path. "sim-in-process" starts a :class:`drivers.sim.rig.SimRig` in this
+interpreter instead and points the same drivers at its emulators; it exists for what
+needs the emulator objects themselves (tests that inject faults into an emulator and
+read its wire log, ``bench devices``) or the world and its clock in this interpreter
+(the oracle and the simulated clock of the full-stack ``evaluate``). The world's own
+operations are :attr:`Rig.simulator` in every form. With ``camera.playback`` the camera
+plays a recording instead: the scene is the recorded one, so the rig is seen as a real
+one (``sim`` and ``simulator`` are None; on "sim-in-process" the gantry's and legs'
+emulators still run, in ``emulators``).
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
-import gc
 import logging
 from collections.abc import Callable
 from pathlib import Path
@@ -43,19 +46,6 @@ if TYPE_CHECKING:
     from drivers.sim.shm_frames import ShmDepthTwin
 
 logger = logging.getLogger(__name__)
-
-
-def freeze_heap() -> None:
-    """Exclude everything allocated so far (imported modules, torch, the model) from
-    the garbage collector's full passes.
-
-    A full collection walks every tracked object with the interpreter stopped: with
-    torch loaded that is 0.1-0.3 s, longer than the legs' 0.2 s watchdog, so the feed
-    would stop and the board would trip. Called before the devices open; what is
-    created later is still collected.
-    """
-    gc.collect()
-    gc.freeze()
 
 
 def build_world(settings: Settings, *, streamed: bool = False) -> World:
@@ -94,7 +84,7 @@ class Rig:
         self.sim: SimRig | None = None
         self.emulators: SimRig | None = None  # the simulated rig's devices, even in playback
         # the simulated world's operations, whether the simulator is in this process
-        # (``sim``) or in another one (``rig.backend = "sim-process"``, ``rig.sim_socket``)
+        # (``sim``) or in another one (``rig.backend = "sim"``, ``rig.sim_socket``)
         self.simulator: SimControl | None = None
         self.sim_child: SimChild | None = None  # the simulator process this rig started
         self._twin: ShmDepthTwin | None = None
@@ -130,12 +120,11 @@ class Rig:
         """Start the simulator (if configured), open the camera and legs, home the gantry.
         Raises the first :class:`DeviceFault`; whatever was opened is closed again."""
         s = self.settings
-        freeze_heap()
         gantry_cfg = s.gantry if self.has_gantry else None
         legs_cfg = s.legs
         source = None
         try:
-            if s.rig.backend == "sim":
+            if s.rig.backend == "sim-in-process":
                 world = self._world if self._world is not None else build_world(s, streamed=True)
                 self.emulators = SimRig(
                     s.sim, gantry=gantry_cfg, legs=legs_cfg, camera=s.camera, world=world
@@ -147,7 +136,7 @@ class Rig:
                     self.sim = self.emulators
                     self.simulator = LocalSimControl(self.emulators)
                     source = self.emulators.camera_source
-            elif s.rig.backend == "sim-process":
+            elif s.rig.backend == "sim":
                 # the simulator as a child process, reached as `grainctl sim` + `serve
                 # --config <its config>` reach it: nothing but transports in between
                 data_dir = self._data_dir if self._data_dir is not None else s.data_dir()
@@ -274,7 +263,7 @@ class DirectRig(Rig):
         )
 
         s = self.settings
-        if s.rig.backend != "sim":
+        if not s.rig.simulated or s.rig.sim_socket:
             raise ValueError("a direct rig is simulated: rig.backend must be 'sim'")
         sim = DirectSim(self._world if self._world is not None else build_world(s), s.sim)
         self.sim = sim  # type: ignore[assignment]

@@ -12,7 +12,7 @@ world's own operations (the devices are reached by their drivers, as on a real r
 hardware-backend config that points at it: ``gantry.port`` its GRBL pty,
 ``legs.interface = "slcan"`` with ``legs.channel`` its CAN adapter's pty, and
 ``rig.sim_socket`` its control socket, through which the daemon finds the depth ring
-its camera twin reads. ``rig.backend = "sim-process"`` makes the daemon start that
+its camera twin reads. ``rig.backend = "sim"`` (the default) makes the daemon start that
 process itself (:class:`SimChild`) and connect to it the same way.
 """
 
@@ -39,6 +39,7 @@ from drivers.sim.control import WorldOps, poses_from_json
 from drivers.sim.obstacles import ObstaclePose
 from grainctl.config import Settings, parse_settings
 from grainctl.errors import GrainctlError
+from grainctl.runtime import InterpreterTuning
 
 if TYPE_CHECKING:
     from drivers.sim.rig import SimRig
@@ -266,10 +267,6 @@ def run_sim(
     from grainctl.rig import build_world
 
     s = settings
-    # This process's entry point: its emulator threads (the GRBL board, the ODrive boards,
-    # the CAN adapter, the camera) get the interpreter within 1 ms of becoming ready, as
-    # the embedded rig's do in the daemon.
-    sys.setswitchinterval(0.001)
     control.parent.mkdir(parents=True, exist_ok=True)
     gantry = s.gantry if s.rig.mode == "gantry" else None
     world = build_world(s, streamed=True)
@@ -280,9 +277,14 @@ def run_sim(
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    with SimHost(
-        s.sim, gantry=gantry, legs=s.legs, camera=s.camera, world=world, control=control
-    ) as host:
+    # This process's entry point: its emulator threads (the GRBL board, the ODrive boards,
+    # the CAN adapter, the camera) get the interpreter within 1 ms of becoming ready.
+    with (
+        InterpreterTuning(),
+        SimHost(
+            s.sim, gantry=gantry, legs=s.legs, camera=s.camera, world=world, control=control
+        ) as host,
+    ):
         hello = sim_host_hello(host)
         # the ODrive emulator's channel name is of this process only
         hw = hardware_settings(s, hello, control)
@@ -319,7 +321,7 @@ def run_sim(
 
 
 class SimChild:
-    """``grainctl sim`` as this process's child (``rig.backend = "sim-process"``): the
+    """``grainctl sim`` as this process's child (``rig.backend = "sim"``): the
     settings go on its stdin, whose end tells it to stop (also when this process dies);
     its ready line gives its ports, depth ring and control socket."""
 

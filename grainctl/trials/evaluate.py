@@ -534,7 +534,7 @@ async def evaluate(
     from grainctl.store import TrialStore
     from grainctl.trials.feasible import Feasibility
 
-    if settings.rig.backend != "sim":
+    if not settings.rig.on_simulator:
         raise EvaluateError("evaluate runs on the simulated rig (rig.backend = 'sim')")
     check_checkpoints(config)  # before anything opens: a missing model is named at once
     if any(m not in ("baseline", *EVAL_ONLY_METHODS) for m in config.methods):
@@ -579,6 +579,12 @@ async def _evaluate_task(
 
     store_dir = out / "store"
     s = trial_sim_settings(settings, DIRECT_SPEEDUP if config.fast else config.speedup)
+    if not config.fast:
+        # The full-stack evaluation keeps the emulators in this interpreter: the oracle
+        # reads the world itself and the runner waits on the simulator's clock (which
+        # stands still while an avalanche is computed), neither of which crosses to a
+        # simulator process yet. Its devices are still reached over their wire protocols.
+        s = s.model_copy(update={"rig": s.rig.model_copy(update={"backend": "sim-in-process"})})
     if SPECS[task].quadruped:
         s = quadruped_settings(s)
     if progress is not None:

@@ -66,7 +66,7 @@ def trial_sim_settings(settings: Settings, speedup: float | None = None) -> Sett
     """The trials' settings for the simulated rig (others are returned as given): time
     runs ``speedup`` (default :data:`TRIAL_SIM_SPEEDUP`) times faster, and a legs' encoder
     deadline left at the driver's default is relaxed as for the collection."""
-    if settings.rig.backend != "sim":
+    if not settings.rig.on_simulator:
         return settings
     from drivers.odrive import OdriveConfig
 

@@ -116,7 +116,10 @@ class Lab:
 def lab(data_dir: Path, *, quadruped: bool = False, **sections: dict[str, Any]) -> Iterator[Lab]:
     """A started app (its lifespan opens the daemon and the simulated rig); ``quadruped``:
     the two-legged rig without gantry."""
-    settings = sim_settings(**sections)
+    # the emulators in this interpreter: the faults are injected into them and their wire
+    # logs read
+    rig = {"backend": "sim-in-process", **sections.pop("rig", {})}
+    settings = sim_settings(shared=False, rig=rig, **sections)
     if quadruped:
         settings = quadruped_settings(settings)
     app = create_app(settings, token=TOKEN, data_dir=data_dir, preload_model=False)

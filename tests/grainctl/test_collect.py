@@ -317,7 +317,11 @@ async def test_device_fault_ends_the_trial_fault_and_stops(tmp_path: Path, devic
     # vary_both trials: the gantry moves at every step
     plan = build_plan(PlanConfig(trials=1, steps=4, seed=2, group_weights=(0, 0, 1)))
     latch = FaultLatch()
-    async with Rig(_settings(), on_fault=latch) as rig:
+    # the emulators in this interpreter, to inject the fault
+    inproc = _settings().model_copy(
+        update={"rig": _settings().rig.model_copy(update={"backend": "sim-in-process"})}
+    )
+    async with Rig(inproc, on_fault=latch) as rig:
         assert rig.sim is not None and rig.sim.odrive is not None and rig.sim.grbl is not None
         calib = await _calibrated(rig)
         sim = rig.sim

@@ -84,7 +84,20 @@ async def test_start_recovers_the_store_and_reads_the_calibration_file(tmp_path:
         assert store.get_trial(left.id).status is TrialStatus.INTERRUPTED
 
 
-async def test_device_fault_ends_the_trial_fault_and_latches(daemon: Daemon) -> None:
+@pytest.fixture
+async def daemon_in_process(tmp_path: Path) -> AsyncIterator[Daemon]:
+    """A daemon whose emulators are in this interpreter, for a test that injects faults."""
+    settings = sim_settings(shared=False, rig={"backend": "sim-in-process"})
+    d = Daemon(settings, data_dir=tmp_path, preload_model=False)
+    await d.start()
+    try:
+        yield d
+    finally:
+        await d.shutdown()
+
+
+async def test_device_fault_ends_the_trial_fault_and_latches(daemon_in_process: Daemon) -> None:
+    daemon = daemon_in_process
     rig = daemon.rig
     assert rig is not None and rig.sim is not None and rig.sim.odrive is not None
     async with daemon.events.subscribe() as sub:

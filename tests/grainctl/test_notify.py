@@ -325,7 +325,9 @@ async def test_the_daemon_sends_a_signed_trial_completed_and_is_not_held_by_dead
 async def test_the_daemon_sends_a_device_fault(tmp_path: Path) -> None:
     async with Receiver() as rx:
         notify = {"urls": [rx.url], "secret": SECRET, "events": ["fault", "trial.fault"]}
-        d = Daemon(sim_settings(notify=notify), data_dir=tmp_path, preload_model=False)
+        # the emulators in this interpreter, to inject the fault
+        settings = sim_settings(shared=False, notify=notify, rig={"backend": "sim-in-process"})
+        d = Daemon(settings, data_dir=tmp_path, preload_model=False)
         await d.start()
         try:
             rig = d.rig

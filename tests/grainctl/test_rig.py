@@ -9,6 +9,8 @@ from grainctl.rig import Rig
 
 
 def _settings(**rig: str) -> object:
+    # the emulators in this interpreter: the tests read the world they move
+    rig = {"backend": "sim-in-process", **rig}
     return parse_settings({"rig": rig, "sim": {"world": "flat", "speedup": 20.0}})
 
 
@@ -39,7 +41,7 @@ async def test_sim_rig_moves_digs_and_sees() -> None:
 async def test_quadruped_has_two_legs_and_no_gantry() -> None:
     s = parse_settings(
         {
-            "rig": {"mode": "quadruped"},
+            "rig": {"mode": "quadruped", "backend": "sim-in-process"},
             "legs": {"node_ids": [1, 2]},
             "sim": {"world": "flat", "speedup": 20.0},
         }

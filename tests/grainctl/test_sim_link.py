@@ -44,7 +44,10 @@ def host() -> Iterator[SimHost]:
 
 
 def test_the_backends_and_sim_socket_in_the_config() -> None:
-    assert parse_settings({"rig": {"backend": "sim-process"}}).rig.simulated
+    assert parse_settings({}).rig.backend == "sim"  # the simulator as a child process
+    assert parse_settings({"rig": {"backend": "sim-in-process"}}).rig.simulated
+    with pytest.raises(ConfigError, match=r"rig\.backend"):
+        parse_settings({"rig": {"backend": "sim-process"}})  # one name per backend
     assert parse_settings({"rig": {"sim_socket": "/run/sim.sock"}}).rig.simulated
     assert not parse_settings({"rig": {"backend": "hardware"}}).rig.simulated
     with pytest.raises(ConfigError, match=r"rig\.backend"):
@@ -52,14 +55,15 @@ def test_the_backends_and_sim_socket_in_the_config() -> None:
 
 
 def test_hardware_config_reaches_the_host_and_reads_back(host: SimHost) -> None:
-    settings = parse_settings({"sim": {"speedup": 10.0, "deadline_slack": 3.0}})
+    settings = parse_settings({"sim": {"speedup": 10.0}})
     hello = sim_host_hello(host)
     hw = hardware_settings(settings, hello, host.control_path)
     assert hw.rig.backend == "hardware" and hw.rig.sim_socket == str(host.control_path)
     assert hw.legs.interface == "slcan" and hw.legs.channel == host.slcan.path  # type: ignore[union-attr]
     assert hw.legs.send_timeout_s >= SLCAN_SEND_TIMEOUT_S
     assert hw.gantry.port == host.gantry_config.port  # type: ignore[union-attr]
-    assert hw.gantry.time_scale == 10.0
+    # the board's queue holds the same wall time of motion as at speed-up 1
+    assert hw.gantry.max_queued_motion_s == 10.0 * settings.gantry.max_queued_motion_s  # type: ignore[union-attr]
     text = settings_toml(hw, exclude=("sim", "world"))
     doc = tomllib.loads(text)
     assert "sim" not in doc and "world" not in doc

@@ -1,5 +1,5 @@
 """The simulated rig as its own process: ``grainctl sim`` + ``grainctl serve --config
-<its config>`` (the hardware backend's code path), and ``rig.backend = "sim-process"``
+<its config>`` (the hardware backend's code path), and ``rig.backend = "sim"``
 (the daemon starts the simulator as its child)."""
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from tests.grainctl.served import Served, SimProcess, sim_children_of
 
 TOKEN = "sim-process-token"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
-SIM = "[sim]\nspeedup = 20.0\ndeadline_slack = 3.0\n"
+SIM = "[sim]\nspeedup = 20.0\n"
 DEVICES = "[gantry]\nfeed_mm_min = 6000.0\n[legs]\nencoder_timeout_s = 0.3\n"
 TRIAL = {
     "kind": "manipulate",
@@ -88,7 +88,7 @@ def test_the_child_simulator_ends_with_the_daemon_and_its_crash_is_a_device_faul
     tmp_path: Path, serve: Callable[[Path], Served]
 ) -> None:
     config = tmp_path / "config.toml"
-    config.write_text('[rig]\nbackend = "sim-process"\n' + SIM + DEVICES)
+    config.write_text('[rig]\nbackend = "sim"\n' + SIM + DEVICES)
     daemon = serve(config)
     children = sim_children_of(daemon.proc.pid)
     assert len(children) == 1, children

@@ -130,7 +130,11 @@ def _leg_idle(status: dict[str, Any]) -> bool:
     return bool(status["devices"]["leg0"]["state"] == "idle")
 
 
-def test_collect_trial_waits_for_the_reset_until_continued(client: TestClient) -> None:
+def test_collect_trial_waits_for_the_reset_until_continued(
+    make_client: Callable[..., TestClient],
+) -> None:
+    # the emulators in this interpreter: the leg's board and its frames are read
+    client = make_client(sim_settings(shared=False, rig={"backend": "sim-in-process"}))
     body = {
         **C,
         "max_steps": 1,
