@@ -64,6 +64,19 @@ async def no_leaked_tasks() -> None:
     assert not leaked, f"test leaked tasks: {leaked}"
 
 
+@pytest.fixture(autouse=True, scope="module")
+def shared_sims() -> Iterator[None]:
+    """The module's simulator processes (:mod:`tests.sim_pool`), started on demand by
+    :func:`tests.sim_pool.shared_sim` and stopped at the module's end."""
+    from tests.sim_pool import close_pool, open_pool
+
+    open_pool()
+    try:
+        yield
+    finally:
+        close_pool()
+
+
 @pytest.fixture
 def shared_dir() -> Path:
     """The read-only shared folder beside the project (paper, data, reference)."""

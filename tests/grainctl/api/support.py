@@ -11,12 +11,13 @@ from fastapi.testclient import TestClient
 
 from bench.api import ServerThread
 from grainctl.config import Settings, parse_settings
+from tests.sim_pool import shared_sim
 
 TOKEN = "test-token"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 TERMINAL = ("completed", "aborted", "fault", "estopped", "interrupted")
-# The granular slope, time 100x, the gantry's maximum feed, the legs' silence deadlines
-# relaxed (the emulators share this small machine with whatever else runs).
+# The granular slope, time 100x, the gantry's maximum feed, the legs' encoder deadline
+# relaxed as for the trials on the simulator (grainctl.trials.profiles).
 SIM: dict[str, Any] = {
     "sim": {"speedup": 100.0},
     "gantry": {"feed_mm_min": 6000.0},
@@ -24,11 +25,15 @@ SIM: dict[str, Any] = {
 }
 
 
-def sim_settings(**sections: dict[str, Any]) -> Settings:
+def sim_settings(*, shared: bool = True, **sections: dict[str, Any]) -> Settings:
+    """The fast simulated rig with ``sections`` added; ``shared``: reached in the module's
+    shared simulator process (:func:`tests.sim_pool.shared_sim`), else as configured
+    (``rig.backend = "sim"`` starts a simulator child of its own)."""
     data = {k: dict(v) for k, v in SIM.items()}
     for key, value in sections.items():
         data.setdefault(key, {}).update(value)
-    return parse_settings(data)
+    settings = parse_settings(data)
+    return shared_sim(settings) if shared else settings
 
 
 def wait_for(

@@ -15,11 +15,6 @@ import pytest
 from tests.grainctl.api.browser import launch, needs_chromium, sync_api
 from tests.grainctl.api.support import TOKEN, live_server, sim_settings
 
-# A leg's watchdog starved by a busy machine (the feed is due every 50 ms): not the
-# dashboard's doing. The page clears it (Clear fault) and runs its scenario again.
-STARVED = ("WATCHDOG_TIMER_EXPIRED", "last heartbeat")
-ATTEMPTS = 3
-
 pytestmark = needs_chromium
 
 logger = logging.getLogger(__name__)
@@ -53,13 +48,6 @@ def _placed(page: Any) -> list[tuple[str, float, float]]:
         assert m, text
         out.append((m.group(1), float(m.group(3)), float(m.group(4))))
     return out
-
-
-def _starved(http: httpx.Client) -> str | None:
-    st = http.get("/api/status").json()
-    if st["state"] == "fault" and any(s in st["reason"] for s in STARVED):
-        return str(st["reason"])
-    return None
 
 
 def _explain(err: Exception, page: Any, http: httpx.Client) -> AssertionError:
@@ -105,20 +93,11 @@ def test_dashboard_places_a_target_runs_a_trial_and_estops(tmp_path: Path) -> No
 def _scenario(
     page: Any, http: httpx.Client, url: str
 ) -> tuple[int, dict[str, Any], tuple[float, float]]:
-    """:func:`_drive`, again after a starved watchdog (see :data:`STARVED`)."""
-    for attempt in range(1, ATTEMPTS + 1):
-        try:
-            return _drive(page, http, url)
-        except (AssertionError, sync_api.Error) as err:  # expect's, a click's
-            reason = _starved(http)
-            if reason is None or attempt == ATTEMPTS:
-                raise _explain(err, page, http) from None
-        logger.warning("attempt %d: %s; clearing it from the page", attempt, reason)
-        page.fill("#token", TOKEN)
-        page.click("#token-form button[type=submit]")
-        page.click("#reset")
-        sync_api.expect(page.locator("#state")).to_have_text("idle")
-    raise AssertionError("unreachable")
+    """:func:`_drive`, what the daemon and the page said when an expectation failed."""
+    try:
+        return _drive(page, http, url)
+    except (AssertionError, sync_api.Error) as err:  # expect's, a click's
+        raise _explain(err, page, http) from None
 
 
 def _drive(

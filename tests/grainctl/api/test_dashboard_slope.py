@@ -15,7 +15,7 @@ import pytest
 
 from tests.grainctl.api.browser import launch, needs_chromium, sync_api
 from tests.grainctl.api.support import TOKEN, live_server, sim_settings
-from tests.grainctl.api.test_dashboard import ATTEMPTS, _explain, _placed, _starved
+from tests.grainctl.api.test_dashboard import _explain, _placed
 
 pytestmark = needs_chromium
 
@@ -57,20 +57,11 @@ def test_the_slope_view_places_targets_and_a_trials_page_shows_its_media(
 
 
 def _scenario(page: Any, http: httpx.Client, url: str) -> tuple[int, tuple[float, float]]:
-    """:func:`_drive`, again after a starved watchdog (see ``test_dashboard.STARVED``)."""
-    for attempt in range(1, ATTEMPTS + 1):
-        try:
-            return _drive(page, http, url)
-        except (AssertionError, sync_api.Error) as err:
-            reason = _starved(http)
-            if reason is None or attempt == ATTEMPTS:
-                raise _explain(err, page, http) from None
-        logger.warning("attempt %d: %s; clearing it from the page", attempt, reason)
-        page.fill("#token", TOKEN)
-        page.click("#token-form button[type=submit]")
-        page.click("#reset")
-        sync_api.expect(page.locator("#state")).to_have_text("idle")
-    raise AssertionError("unreachable")
+    """:func:`_drive`, what the daemon and the page said when an expectation failed."""
+    try:
+        return _drive(page, http, url)
+    except (AssertionError, sync_api.Error) as err:
+        raise _explain(err, page, http) from None
 
 
 def _drive(page: Any, http: httpx.Client, url: str) -> tuple[int, tuple[float, float]]:

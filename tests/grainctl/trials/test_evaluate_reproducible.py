@@ -15,8 +15,7 @@ from grainctl.trials.evaluate import DEFAULT_CHECKPOINT, EvaluateConfig, evaluat
 
 def _steps(store_dir: Path) -> list[list[tuple[Any, ...]]]:
     """Per completed trial, per step: the action, its position, the frame's digest and the
-    perceived centres before and after (a trial that ended in a device fault is run again
-    by the evaluation; the run that completed is the one compared)."""
+    perceived centres before and after."""
     out = []
     with TrialStore(store_dir) as store:
         for trial in sorted(store.list_trials(), key=lambda t: t.id):
@@ -56,6 +55,7 @@ async def test_two_full_stack_evaluations_of_a_seed_record_the_same_trials(
         max_steps=3,
         plots=False,
         speedup=20.0,
+        max_faults=0,  # a trial that ends in a device fault fails the test, not run again
     )
     assert not cfg.fast  # the wire-level rig: GRBL on a pty, ODrive on CAN, the camera twin
     settings = load_settings()

@@ -28,6 +28,7 @@ from grainctl.trials.runner import (
     calibrate_on_rig,
     outcome_from_store,
 )
+from tests.sim_pool import shared_sim
 
 # Fast simulated rig, as in the collection's tests: time runs 100x, the gantry at its
 # fastest feed, the legs' encoder deadline relaxed for a busy 2-core machine.
@@ -38,17 +39,13 @@ SIM: dict[str, Any] = {
 }
 
 
-def _settings() -> Settings:
-    return parse_settings(SIM)
-
-
-# Faults of a starved emulator (the machine's other load kept a thread from running for
-# more than the watchdog's 0.2 s), not of the code under test: such a trial runs again.
-STARVED = ("WATCHDOG_TIMER_EXPIRED", "last heartbeat")
-
-
-def _starved(reason: str | None) -> bool:
-    return reason is not None and any(s in reason for s in STARVED)
+def _settings(*, quadruped: bool = False, in_process: bool = False) -> Settings:
+    """The fast simulated rig, reached in the module's shared simulator process;
+    ``in_process``: its emulators in this interpreter (a test that injects a fault)."""
+    settings = parse_settings({**SIM, "rig": {"backend": "sim-in-process"}} if in_process else SIM)
+    if quadruped:
+        settings = quadruped_settings(settings)
+    return settings if in_process else shared_sim(settings)
 
 
 @dataclass
@@ -68,21 +65,16 @@ async def _run_trial(
     make: MakeRunner,
     request: TrialRequest,
     settings: Settings | None = None,
-    tries: int = 3,
 ) -> Ran:
-    """Open the rig, calibrate, run ``request`` with ``make(rig, store, calib)``; again on
-    a fresh rig and store when the emulators were starved."""
-    for attempt in range(tries):
-        async with Rig(settings or _settings()) as rig:
-            calib = await calibrate_on_rig(rig)
-            store_dir = tmp / f"store{attempt}"
-            with TrialStore(store_dir) as store:
-                runner = make(rig, store, calib)
-                out = await runner.run(request)
-            estopped = rig.legs is not None and rig.legs.estopped
-        if not (out.status == "fault" and _starved(out.reason)) or attempt == tries - 1:
-            return Ran(out, store_dir, calib, estopped, runner)
-    raise AssertionError("unreachable")
+    """Open the rig, calibrate, run ``request`` with ``make(rig, store, calib)``."""
+    async with Rig(settings or _settings()) as rig:
+        calib = await calibrate_on_rig(rig)
+        store_dir = tmp / "store"
+        with TrialStore(store_dir) as store:
+            runner = make(rig, store, calib)
+            out = await runner.run(request)
+        estopped = rig.legs is not None and rig.legs.estopped
+    return Ran(out, store_dir, calib, estopped, runner)
 
 
 class RestPoint:
@@ -325,7 +317,7 @@ async def test_a_fault_mid_trial_ends_it_fault_with_its_steps(tmp_path: Path) ->
         method="baseline",
         max_steps=6,
     )
-    ran = await _run_trial(tmp_path, make, req)
+    ran = await _run_trial(tmp_path, make, req, _settings(in_process=True))
     out = ran.out
     assert out.status == "fault" and out.success is None
     assert out.reason is not None and "MOTOR_FAILED" in out.reason
@@ -378,8 +370,8 @@ async def test_a_trial_records_the_first_fault_not_what_stopping_made_fail(
     assert "MOTOR_FAILED" in out.reason and "interrupted" not in out.reason
 
 
-async def _cancelled_trial(store_dir: Path) -> bool:
-    """One attempt; False when the emulators were starved before the cancellation."""
+async def test_cancel_ends_the_trial_aborted(tmp_path: Path) -> None:
+    store_dir = tmp_path / "store"
     async with Rig(_settings()) as rig:
         calib = await calibrate_on_rig(rig)
         tasks: list[asyncio.Task[Any]] = []
@@ -397,8 +389,6 @@ async def _cancelled_trial(store_dir: Path) -> bool:
             with contextlib.suppress(asyncio.CancelledError):
                 await tasks[0]
             (trial,) = store.list_trials()
-            if trial.status == TrialStatus.FAULT and _starved(trial.reason):
-                return False
             assert tasks[0].cancelled()
             assert trial.status == TrialStatus.ABORTED and trial.n_steps == 2
             # a request outside the workspace, or for the other rig, records nothing
@@ -407,14 +397,6 @@ async def _cancelled_trial(store_dir: Path) -> bool:
             with pytest.raises(TrialError, match="quadruped"):
                 await runner.run(TrialRequest(task="quadruped", method="grain"))
             assert store.count_trials() == 1
-    return True
-
-
-async def test_cancel_ends_the_trial_aborted(tmp_path: Path) -> None:
-    for attempt in range(3):
-        if await _cancelled_trial(tmp_path / f"store{attempt}"):
-            return
-    raise AssertionError("the emulators were starved in every attempt")
 
 
 class LegUnder:
@@ -440,7 +422,7 @@ async def test_a_quadruped_trial_runs_end_to_end(tmp_path: Path) -> None:
         return TrialRunner(rig, store, calib, LegUnder())
 
     req = TrialRequest(task="quadruped", method="baseline", seed=2, max_steps=6)
-    ran = await _run_trial(tmp_path, make, req, quadruped_settings(_settings()))
+    ran = await _run_trial(tmp_path, make, req, _settings(quadruped=True))
     out = ran.out
     assert [c.index for c in ran.runner.candidates] == [0, 1]
     assert out.status == "completed" and out.steps >= 1
