@@ -1,12 +1,13 @@
 """The idle daemon's CPU: start ``grainctl serve`` (simulated rig, a fresh data folder),
-wait for /api/health and a settling period, then read the process's utime + stime (all
+wait for /api/health and a settling period, then read the processes' utime + stime (all
 threads, /proc/<pid>/stat) over a window. Prints percent of one core.
 
-    .venv/bin/python scripts/idle_cpu.py [--sim-process] [PORT [WINDOW_S [serve options...]]]
+    .venv/bin/python scripts/idle_cpu.py [--in-process] [PORT [WINDOW_S [serve options...]]]
 
-``--sim-process``: the daemon with the simulator as its child (``rig.backend =
-"sim-process"``, through a config written for the run); the daemon and the simulator
-process are reported separately, and their sum.
+On the default backend (``rig.backend = "sim"``) the simulator is the daemon's child: the
+daemon and the simulator process are reported separately, and their sum.
+``--in-process``: the emulators in the daemon's interpreter (``rig.backend =
+"sim-in-process"``, through a config written for the run), one process.
 """
 
 from __future__ import annotations
@@ -45,20 +46,19 @@ def _sim_child(pid: int) -> int | None:
 
 def main() -> None:
     argv = sys.argv[1:]
-    sim_process = "--sim-process" in argv
-    argv = [a for a in argv if a != "--sim-process"]
+    in_process = "--in-process" in argv
+    argv = [a for a in argv if a != "--in-process"]
     port = int(argv[0]) if argv else 8765
     window = float(argv[1]) if len(argv) > 1 else 30.0
     data = tempfile.mkdtemp()
     env = {**os.environ, "GRAINCTL_DATA_DIR": data, "GRAINCTL_API_TOKEN": "x" * 32}
     extra = argv[2:]
-    if sim_process:
-        config = Path(data) / "sim-process.toml"
-        config.write_text(
-            (ROOT / "config.toml")
-            .read_text()
-            .replace('backend = "sim"', 'backend = "sim-process"', 1)
-        )
+    if in_process:
+        config = Path(data) / "sim-in-process.toml"
+        text = (ROOT / "config.toml").read_text()
+        if 'backend = "sim"' not in text:
+            raise SystemExit("config.toml: no 'backend = \"sim\"' line to replace")
+        config.write_text(text.replace('backend = "sim"', 'backend = "sim-in-process"', 1))
         extra = ["--config", str(config), *extra]
     cmd = [sys.executable, "-m", "grainctl.cli", "serve", "--port", str(port), *extra]
     proc = subprocess.Popen(
@@ -75,9 +75,9 @@ def main() -> None:
                     raise SystemExit("the daemon did not start") from None
                 time.sleep(0.5)
         time.sleep(SETTLE_S)
-        sim = _sim_child(proc.pid) if sim_process else None
-        if sim_process and sim is None:
-            raise SystemExit("the daemon has no simulator child")
+        sim = None if in_process else _sim_child(proc.pid)
+        if not in_process and sim is None:
+            raise SystemExit("the daemon has no simulator child (is rig.backend 'sim'?)")
         hz = os.sysconf("SC_CLK_TCK")
         a, ta = _ticks(proc.pid), time.monotonic()
         sa = _ticks(sim) if sim is not None else 0
@@ -87,7 +87,7 @@ def main() -> None:
         span = tb - ta
         pct = 100.0 * (b - a) / hz / span
         if sim is None:
-            print(f"idle CPU: {pct:.1f} % of one core over {span:.0f} s")
+            print(f"idle CPU (emulators in the daemon): {pct:.1f} % of one core over {span:.0f} s")
         else:
             spct = 100.0 * (sb - sa) / hz / span
             print(
