@@ -48,9 +48,6 @@ SUBSCRIBERS = 4
 MIN_LOAD_S = 10.0
 POLL_INTERVAL_S = 0.05  # each poller: 20 requests/s (160/s in all)
 SPEEDUP = 20.0
-# the simulated legs' silence deadlines, relaxed: a busy machine that pauses this process
-# silences both ends of the emulated bus at once (see drivers.sim.rig.SimConfig)
-DEADLINE_SLACK = 3.0
 _TERMINAL = ("completed", "aborted", "fault", "estopped", "interrupted")
 
 
@@ -111,14 +108,11 @@ def _pct(values: list[float], q: float) -> float:
 
 
 def _settings() -> Any:
-    import dataclasses
-
     from grainctl.collect import sim_settings
     from grainctl.config import load_settings
 
-    settings = sim_settings(load_settings(), SPEEDUP)
-    sim = dataclasses.replace(settings.sim, deadline_slack=DEADLINE_SLACK)
-    return settings.model_copy(update={"sim": sim})
+    # the default backend: the simulator as the daemon's child process
+    return sim_settings(load_settings(), SPEEDUP)
 
 
 class _Faulted(Exception):
@@ -424,7 +418,7 @@ def measure(
         "unloaded_s": round(base_s, 2),
         "loaded_s": round(loaded_s, 2),
         "speedup": SPEEDUP,
-        "deadline_slack": DEADLINE_SLACK,
+        "backend": settings.rig.backend,
         "method": "grain",
         # trials run again after a device fault of the simulated rig (a starved emulator
         # or watchdog feed on a busy machine); their steps are not counted
@@ -433,7 +427,10 @@ def measure(
 
 
 def run(quick: bool = False) -> dict[str, Any]:
-    result = measure(min_load_s=3.0 if quick else MIN_LOAD_S)
+    from grainctl.runtime import InterpreterTuning
+
+    with InterpreterTuning():  # the interpreter as `grainctl serve` sets it up
+        result = measure(min_load_s=3.0 if quick else MIN_LOAD_S)
     result["quick"] = quick
     return result
 

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import dataclasses
 import json
 import logging
 import subprocess
@@ -50,7 +49,6 @@ POLLERS = 16
 POLL_HZ = 10.0
 SUBSCRIBERS = 4
 SPEEDUP = 100.0
-DEADLINE_SLACK = 3.0
 MAX_STEPS = 6  # per trial
 WARMUP_TRIALS = 3  # memory growth is counted from the end of these (caches fill)
 _TERMINAL = ("completed", "aborted", "fault", "estopped", "interrupted")
@@ -82,9 +80,7 @@ def _settings() -> Any:
     from grainctl.collect import sim_settings
     from grainctl.config import load_settings
 
-    settings = sim_settings(load_settings(), SPEEDUP)
-    sim = dataclasses.replace(settings.sim, deadline_slack=DEADLINE_SLACK)
-    return settings.model_copy(update={"sim": sim})
+    return sim_settings(load_settings(), SPEEDUP)
 
 
 def _pct(values: list[float], q: float) -> float:

@@ -19,27 +19,40 @@ from __future__ import annotations
 
 import gc
 import sys
+import threading
 from types import TracebackType
 
 SWITCH_INTERVAL_S = 0.001
 
 
 class InterpreterTuning:
-    """``with InterpreterTuning():`` the heap frozen and the switch interval short."""
+    """``with InterpreterTuning():`` the heap frozen and the switch interval short.
+
+    Nested uses (a bench run inside the test session, say) leave both to the outermost,
+    which alone sets them and undoes them."""
+
+    _depth = 0  # entered and not yet left, in this process
+    _lock = threading.Lock()
 
     def __init__(self, switch_interval_s: float = SWITCH_INTERVAL_S) -> None:
         if not switch_interval_s > 0:
             raise ValueError("switch_interval_s must be > 0")
         self.switch_interval_s = switch_interval_s
         self._previous: float | None = None
+        self._entered = False
 
     def __enter__(self) -> InterpreterTuning:
-        if self._previous is not None:
+        if self._entered:
             raise RuntimeError("InterpreterTuning is not reentrant")
-        self._previous = sys.getswitchinterval()
-        sys.setswitchinterval(self.switch_interval_s)
-        gc.collect()
-        gc.freeze()
+        self._entered = True
+        cls = type(self)
+        with cls._lock:
+            cls._depth += 1
+            if cls._depth == 1:
+                self._previous = sys.getswitchinterval()
+                sys.setswitchinterval(self.switch_interval_s)
+                gc.collect()
+                gc.freeze()
         return self
 
     def __exit__(
@@ -48,7 +61,11 @@ class InterpreterTuning:
         exc: BaseException | None,
         tb: TracebackType | None,
     ) -> None:
-        gc.unfreeze()
-        if self._previous is not None:
-            sys.setswitchinterval(self._previous)
+        cls = type(self)
+        with cls._lock:
+            cls._depth -= 1
+            if self._previous is not None:
+                gc.unfreeze()
+                sys.setswitchinterval(self._previous)
         self._previous = None
+        self._entered = False
