@@ -120,6 +120,12 @@ class Rig:
         """Start the simulator (if configured), open the camera and legs, home the gantry.
         Raises the first :class:`DeviceFault`; whatever was opened is closed again."""
         s = self.settings
+        if self._world is not None and s.rig.backend != "sim-in-process":
+            # a world object lives in this interpreter: only these emulators can move it
+            raise ValueError(
+                f"a world is given to the rig's emulators on rig.backend = 'sim-in-process' "
+                f"only (this rig's backend is {s.rig.backend!r})"
+            )
         gantry_cfg = s.gantry if self.has_gantry else None
         legs_cfg = s.legs
         source = None
@@ -263,7 +269,7 @@ class DirectRig(Rig):
         )
 
         s = self.settings
-        if not s.rig.simulated or s.rig.sim_socket:
+        if not s.rig.on_simulator:
             raise ValueError("a direct rig is simulated: rig.backend must be 'sim'")
         sim = DirectSim(self._world if self._world is not None else build_world(s), s.sim)
         self.sim = sim  # type: ignore[assignment]

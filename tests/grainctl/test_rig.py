@@ -81,3 +81,10 @@ def test_the_streamed_world_sends_a_still_scene_again_instead_of_rendering_it() 
     frames = [plain.render_depth() for _ in range(3)]
     assert plain.still_frames_sent == 0
     assert all(np.array_equal(f, first) for f in frames)
+
+
+async def test_a_world_object_is_refused_where_the_simulator_is_another_process() -> None:
+    rig = Rig(parse_settings({"sim": {"world": "flat"}}), world=FlatWorld())
+    with pytest.raises(ValueError, match="sim-in-process"):
+        await rig.open()
+    await rig.close()
