@@ -6,10 +6,23 @@ and a ``read`` system call for each of a frame's ~25 characters; at the legs' id
 percent of a core. :class:`ChunkedSlcanBus` reads what the port holds in one call and
 hands out one LAWICEL line (ended by CR, or BEL for an error reply) at a time, so a
 reader woken by the port's descriptor takes every complete frame with :meth:`pending`.
-Opening, writing, bit rates and the frame parsing are python-can's.
+
+Its writes end when the line is in the kernel's buffer, as a socketcan send ends when
+the frame is queued. python-can writes with pyserial's ``write`` and then ``flush``:
+``flush`` is ``tcdrain``, which waits until the adapter has taken the bytes (the
+caller's event loop held meanwhile by however the adapter is scheduled), and pyserial
+3.5 checks its write timeout after a write that went through, so a host held up for
+longer than the timeout between the call and the write's return reports a frame that
+was sent as failed. Here only bytes still unwritten when the timeout ends fail a send.
+Opening, bit rates and the frame parsing are python-can's.
 """
 
 from __future__ import annotations
+
+import contextlib
+import os
+import select
+import time
 
 import can.interfaces.slcan as _slcan
 import serial
@@ -26,6 +39,28 @@ class ChunkedSlcanBus(_slcan.slcanBus):
     def pending(self) -> bool:
         """A whole line is buffered, or bytes wait in the port: ``recv(0)`` would not be idle."""
         return self._line_end() >= 0 or self.serialPortOrig.in_waiting > 0
+
+    def _write(self, string: str) -> None:
+        port = self.serialPortOrig
+        fd = getattr(port, "fd", None)
+        if not isinstance(fd, int):  # not a POSIX port: pyserial's own write
+            super()._write(string)
+            return
+        timeout = port.write_timeout  # send()'s timeout, s; None: until written
+        deadline = None if timeout is None else time.monotonic() + timeout
+        left = memoryview(string.encode() + self.LINE_TERMINATOR)
+        with _slcan.error_check("Could not write to serial device"):
+            while True:
+                with contextlib.suppress(BlockingIOError):  # pyserial opens it non-blocking
+                    left = left[os.write(fd, left) :]
+                if not left:
+                    return
+                wait = None if deadline is None else deadline - time.monotonic()
+                if wait is not None and wait <= 0:
+                    raise serial.SerialTimeoutException("Write timeout")
+                _, ready, _ = select.select([], [fd], [], wait)
+                if not ready:
+                    raise serial.SerialTimeoutException("Write timeout")
 
     def _read(self, timeout: float | None) -> str | None:
         deadline = serial.Timeout(timeout)
