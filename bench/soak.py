@@ -21,7 +21,7 @@ manipulation trials (method ``baseline``) run back to back for the given time. P
 - ``camera_max_gap_s``: the longest time without a depth frame reaching the daemon, s
   (a gap over the camera's 2 s timeout is a ``CameraSilent`` fault during a trial)
 - ``control_loop_stalls``: supervision ticks of the legs' bus late by more than a
-  watchdog feed period (``OdriveBus.host_stalls``)
+  watchdog feed period (``OdriveBus.late_ticks``)
 - ``status_p99_ms``: the 99th percentile of ``GET /api/status`` latency under the load
 - ``trials_run``, ``trials_faulted``, ``steps_recorded``, ``poll_errors``, ``seconds``
 """
@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import dataclasses
 import json
 import logging
 import subprocess
@@ -50,7 +49,6 @@ POLLERS = 16
 POLL_HZ = 10.0
 SUBSCRIBERS = 4
 SPEEDUP = 100.0
-DEADLINE_SLACK = 3.0
 MAX_STEPS = 6  # per trial
 WARMUP_TRIALS = 3  # memory growth is counted from the end of these (caches fill)
 _TERMINAL = ("completed", "aborted", "fault", "estopped", "interrupted")
@@ -82,9 +80,7 @@ def _settings() -> Any:
     from grainctl.collect import sim_settings
     from grainctl.config import load_settings
 
-    settings = sim_settings(load_settings(), SPEEDUP)
-    sim = dataclasses.replace(settings.sim, deadline_slack=DEADLINE_SLACK)
-    return settings.model_copy(update={"sim": sim})
+    return sim_settings(load_settings(), SPEEDUP)
 
 
 def _pct(values: list[float], q: float) -> float:
@@ -248,7 +244,7 @@ def run(
                 rss_end = vm_rss_mb()
                 rig = app.state.daemon.rig
                 camera_gap = rig.camera.stats.max_gap_s if rig.camera is not None else None
-                stalls = rig.legs.host_stalls if rig.legs is not None else None
+                stalls = rig.legs.late_ticks if rig.legs is not None else None
                 recorded: set[tuple[int, int]] = set()
                 for t in trials:
                     full = client.get(f"/api/trials/{t['id']}").json()

@@ -9,6 +9,8 @@ from grainctl.rig import Rig
 
 
 def _settings(**rig: str) -> object:
+    # the emulators in this interpreter: the tests read the world they move
+    rig = {"backend": "sim-in-process", **rig}
     return parse_settings({"rig": rig, "sim": {"world": "flat", "speedup": 20.0}})
 
 
@@ -39,7 +41,7 @@ async def test_sim_rig_moves_digs_and_sees() -> None:
 async def test_quadruped_has_two_legs_and_no_gantry() -> None:
     s = parse_settings(
         {
-            "rig": {"mode": "quadruped"},
+            "rig": {"mode": "quadruped", "backend": "sim-in-process"},
             "legs": {"node_ids": [1, 2]},
             "sim": {"world": "flat", "speedup": 20.0},
         }
@@ -79,3 +81,10 @@ def test_the_streamed_world_sends_a_still_scene_again_instead_of_rendering_it() 
     frames = [plain.render_depth() for _ in range(3)]
     assert plain.still_frames_sent == 0
     assert all(np.array_equal(f, first) for f in frames)
+
+
+async def test_a_world_object_is_refused_where_the_simulator_is_another_process() -> None:
+    rig = Rig(parse_settings({"sim": {"world": "flat"}}), world=FlatWorld())
+    with pytest.raises(ValueError, match="sim-in-process"):
+        await rig.open()
+    await rig.close()
