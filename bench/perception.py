@@ -44,13 +44,13 @@ from typing import Any
 import numpy as np
 
 from drivers.sim.granular import GranularWorld
-from drivers.sim.obstacles import KINDS, shape_of
 from grainctl.collect import measure_collect_steps_per_s
 from grainctl.perception.calibration import Calibration, calibrate
 from grainctl.perception.config import PerceptionConfig
 from grainctl.perception.observe import Grid, Observation, gantry_mask, observe
 from grainctl.perception.sim import render_frame
 from grainctl.perception.tracking import assign
+from rigspec.obstacles import KINDS, shape_of
 
 logger = logging.getLogger(__name__)
 

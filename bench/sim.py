@@ -45,6 +45,7 @@ import cv2
 import numpy as np
 
 from drivers.sim.granular import GranularConfig, GranularWorld
+from rigspec.tank import slope_to_gantry
 
 logger = logging.getLogger(__name__)
 
@@ -118,8 +119,7 @@ def action_locations(world: GranularWorld) -> list[tuple[float, float]]:
 
 def gantry_mm_at(config: GranularConfig, u_cm: float, v_cm: float) -> tuple[float, float]:
     """The gantry position (mm) that stands the carriage's leg at slope ``(u, v)`` cm."""
-    ou, ov = config.gantry_origin_cm
-    return ((u_cm - ou) * 10.0, (v_cm - ov) * 10.0)
+    return slope_to_gantry(config.gantry_origin_cm, u_cm, v_cm)
 
 
 def simulate_protocol(

@@ -336,7 +336,7 @@ class Collector:
         self.result = CollectResult(plan=plan.identity(), counts=plan.counts())
         self._settings_doc = rig.settings.model_dump(mode="json", exclude={"api"})
         self._calib_doc = calib.to_dict()
-        from drivers.sim.obstacles import shape_of
+        from rigspec.obstacles import shape_of
 
         o = self.options
         self.ops = RigSteps(

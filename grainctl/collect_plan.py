@@ -37,8 +37,9 @@ from typing import Any
 
 import numpy as np
 
-from drivers.sim.obstacles import KINDS, shape_of
 from grainctl.perception.config import PerceptionConfig
+from rigspec.obstacles import KINDS, shape_of
+from rigspec.tank import gantry_to_slope, slope_to_gantry
 
 PLAN_VERSION = 1
 GROUPS = ("same_location", "same_start", "vary_both")
@@ -162,8 +163,7 @@ class Plan:
 
     def gantry_mm(self, u_cm: float, v_cm: float) -> tuple[float, float]:
         """Gantry position (mm) above slope point ``(u, v)`` cm."""
-        ou, ov = self.gantry_origin_cm
-        return (u_cm - ou) * 10.0, (v_cm - ov) * 10.0
+        return slope_to_gantry(self.gantry_origin_cm, u_cm, v_cm)
 
 
 def apportion(total: int, weights: tuple[int, ...]) -> tuple[int, ...]:
@@ -192,8 +192,8 @@ def build_plan(config: PlanConfig, perception: PerceptionConfig | None = None) -
     if any(a >= n_loc for a in config.locations):
         raise ValueError(f"locations must be below the grid's {n_loc} locations")
     ou, ov = pc.gantry_origin_cm
-    us = [ou + x / 10.0 for x, _ in grid]
-    vs = [ov + y / 10.0 for _, y in grid]
+    us = [gantry_to_slope((ou, ov), x, y)[0] for x, y in grid]
+    vs = [gantry_to_slope((ou, ov), x, y)[1] for x, y in grid]
     top_v = min(vs)
     near, far = config.start_upslope_cm
     if config.locations:

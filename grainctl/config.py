@@ -162,6 +162,26 @@ class Settings(BaseModel):
     world: _World = _World()
     perception: _Perception = _Perception()
 
+    @pydantic.model_validator(mode="after")
+    def _shared_facts(self) -> Settings:
+        """Where two sections state one fact of the rig, they must agree: the simulated
+        world (used whenever the rig is simulated) and perception both know the tank's
+        size and where the gantry's origin lies on the slope."""
+        if not self.rig.simulated:
+            return self
+        w, p = self.world, self.perception
+        if p.tank_cm != (w.tank_cm, w.tank_cm):
+            raise ValueError(
+                f"perception.tank_cm {list(p.tank_cm)} and world.tank_cm {w.tank_cm} must "
+                "describe the same tank"
+            )
+        if tuple(p.gantry_origin_cm) != tuple(w.gantry_origin_cm):
+            raise ValueError(
+                f"perception.gantry_origin_cm {list(p.gantry_origin_cm)} and "
+                f"world.gantry_origin_cm {list(w.gantry_origin_cm)} must be the same point"
+            )
+        return self
+
     def data_dir(self, base: Path | None = None) -> Path:
         """The data directory: ``$GRAINCTL_DATA_DIR`` if set, else ``rig.data_dir``
         (relative paths are relative to ``base``, the config file's folder)."""

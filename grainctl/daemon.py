@@ -53,7 +53,6 @@ import numpy as np
 # Everything a request or a trial may need is imported here, at start: an import on the
 # event loop (compiling a module, say) could hold it past the legs' watchdog.
 from drivers.faults import CameraPlaybackEnded, DeviceFault
-from drivers.sim.obstacles import KINDS, shape_of
 from grainctl.collect import (
     CollectError,
     CollectOptions,
@@ -94,6 +93,7 @@ from grainctl.store.records import jsonable
 from grainctl.trial_media import Media, MediaError, build_media, plot_png
 from grainctl.trials.runner import TrialError, TrialRunner, leg_positions
 from grainctl.trials.tasks import TASKS, gantry_workspace, quadruped_workspace, spec_of
+from rigspec.obstacles import KINDS, shape_of
 
 if TYPE_CHECKING:
     from drivers.realsense import DepthFrame

@@ -55,7 +55,7 @@ class RecordResult:
 
 def parse_obstacle(text: str) -> tuple[str, float, float]:
     """``KIND:U:V`` (slope cm) -> ``(kind, u, v)``."""
-    from drivers.sim.obstacles import KINDS
+    from rigspec.obstacles import KINDS
 
     parts = text.split(":")
     if len(parts) != 3:

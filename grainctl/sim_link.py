@@ -36,9 +36,9 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 from drivers.faults import TransportLost
 from drivers.sim.control import WorldOps, poses_from_json
-from drivers.sim.obstacles import ObstaclePose
 from grainctl.config import Settings, parse_settings
 from grainctl.errors import GrainctlError
+from rigspec.obstacles import ObstaclePose
 
 if TYPE_CHECKING:
     from drivers.sim.rig import SimRig

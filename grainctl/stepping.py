@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING, Any, TypeVar
 import numpy as np
 
 from drivers.faults import DeviceFault
+from rigspec.tank import gantry_to_slope
 
 if TYPE_CHECKING:
     from drivers.odrive import Excavation, OdriveLeg
@@ -134,8 +135,7 @@ def footprint_clear(
 ) -> bool:
     """Whether the gantry's footprint (``config.gantry_mask_cm`` around the leg) with the
     gantry at ``at_mm`` stays ``reach_cm`` away from every obstacle centre ``(u, v)``."""
-    ou, ov = config.gantry_origin_cm
-    lu, lv = ou + at_mm[0] / 10.0, ov + at_mm[1] / 10.0
+    lu, lv = gantry_to_slope(config.gantry_origin_cm, *at_mm)
     b = config.gantry_mask_cm
     for u, v in obstacles_cm:
         for i in range(0, len(b), 4):

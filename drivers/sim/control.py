@@ -30,7 +30,7 @@ import time
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
-from drivers.sim.obstacles import ObstaclePose
+from rigspec.obstacles import ObstaclePose
 
 if TYPE_CHECKING:
     from drivers.sim.rig import SimRig

@@ -68,7 +68,7 @@ physics as ``excavate_at``.
 Obstacles
 ---------
 Rigid bodies resting on the grains (kinds and sizes in
-:mod:`drivers.sim.obstacles`). During an avalanche the net grain flux through every
+:mod:`rigspec.obstacles`). During an avalanche the net grain flux through every
 cell is accumulated on every grid; an obstacle resists the flow under its footprint
 up to ``carry_threshold_cm2`` of transported volume per unit width (static friction
 on the bed), and beyond it moves with the surface grains, by the excess divided by
@@ -105,9 +105,12 @@ from typing import TypeVar
 import cv2
 import numpy as np
 
-from drivers.sim.obstacles import KINDS, Obstacle, ObstaclePose, resolve_contacts, shape_of
+from drivers.sim.obstacles import Obstacle, resolve_contacts
 from drivers.sim.render import DepthRenderer, RenderConfig, SceneBox
 from drivers.sim.world import DepthCameraModel
+from rigspec.legs import GANTRY_LEG_NODES, check_placement
+from rigspec.obstacles import KINDS, ObstaclePose, shape_of
+from rigspec.tank import GANTRY_ORIGIN_CM, TANK_CM, gantry_to_slope
 
 logger = logging.getLogger(__name__)
 
@@ -122,7 +125,7 @@ class GranularConfig:
     """Every physical parameter of the simulated slope (lengths in cm, angles in degrees)."""
 
     tilt_deg: float = 18.0
-    tank_cm: float = 60.0  # square tank side
+    tank_cm: float = TANK_CM  # square tank side
     cell_cm: float = 0.25  # height-field resolution
     bed_depth_cm: float = 15.0  # grains under the prepared surface
     bulk_density_g_cm3: float = 0.72  # 6 mm plastic BBs, random packing
@@ -145,8 +148,10 @@ class GranularConfig:
     mass_exponent: float = 0.7  # obstacle mobility = mass_rel ** -mass_exponent
     obstacle_friction_deg: float = 26.0  # PLA on BBs
     sink_cm: float = 0.1  # hemisphere's sinking into the bed, scaled by its mass
-    gantry_origin_cm: tuple[float, float] = (0.0, 0.0)  # slope (u, v) of gantry (0, 0) mm
-    gantry_leg_nodes: tuple[int, ...] = (0,)  # CAN node ids of legs on the carriage
+    gantry_origin_cm: tuple[float, float] = GANTRY_ORIGIN_CM  # slope (u, v) of gantry (0, 0) mm
+    # where the legs stand (rigspec.legs): CAN node ids on the carriage, and fixed legs'
+    # node ids with their slope (u, v) cm (the quadruped)
+    gantry_leg_nodes: tuple[int, ...] = GANTRY_LEG_NODES
     fixed_leg_nodes: tuple[int, ...] = ()  # legs at fixed slope positions (quadruped)
     fixed_leg_u_cm: tuple[float, ...] = ()
     fixed_leg_v_cm: tuple[float, ...] = ()
@@ -216,16 +221,13 @@ class GranularConfig:
             raise ValueError("obstacle_friction_deg must be within 0-80")
         if not 0.0 <= self.sink_cm <= 2.0:
             raise ValueError("sink_cm must be within 0-2")
-        if not len(self.fixed_leg_nodes) == len(self.fixed_leg_u_cm) == len(self.fixed_leg_v_cm):
-            raise ValueError("fixed_leg_nodes, fixed_leg_u_cm and fixed_leg_v_cm must pair up")
-        nodes = list(self.gantry_leg_nodes) + list(self.fixed_leg_nodes)
-        if len(set(nodes)) != len(nodes):
-            raise ValueError("gantry_leg_nodes and fixed_leg_nodes must not repeat a node id")
-        if any(not 0 <= n_ <= 63 for n_ in nodes):
-            raise ValueError("gantry_leg_nodes and fixed_leg_nodes must be CAN node ids 0-63")
-        for u, v in zip(self.fixed_leg_u_cm, self.fixed_leg_v_cm, strict=True):
-            if not (0.0 <= u <= self.tank_cm and 0.0 <= v <= self.tank_cm):
-                raise ValueError("fixed_leg_u_cm/fixed_leg_v_cm must lie inside the tank")
+        check_placement(
+            self.gantry_leg_nodes,
+            self.fixed_leg_nodes,
+            self.fixed_leg_u_cm,
+            self.fixed_leg_v_cm,
+            (self.tank_cm, self.tank_cm),
+        )
 
     @property
     def cells(self) -> int:
@@ -730,10 +732,9 @@ class GranularWorld:
         if to == self.gantry_mm:
             return
         self.gantry_mm = to
-        ou, ov = self.config.gantry_origin_cm
         for leg in self._legs.values():
             if leg.on_gantry:
-                leg.u, leg.v = ou + x_mm / 10.0, ov + y_mm / 10.0
+                leg.u, leg.v = gantry_to_slope(self.config.gantry_origin_cm, x_mm, y_mm)
         self._scene = None
 
     def turn_leg(self, node_id: int, delta_rev: float) -> None:

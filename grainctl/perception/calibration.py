@@ -41,6 +41,7 @@ from grainctl.perception.config import PerceptionConfig
 from grainctl.perception.errors import PerceptionError
 from grainctl.representations import ActionGrid, depth_to_jet
 from grainctl.store.export import release_centre_from_pixel
+from rigspec.tank import gantry_to_slope_array, slope_to_gantry_array
 
 logger = logging.getLogger(__name__)
 
@@ -258,16 +259,10 @@ class Calibration:
         ]
 
     def gantry_to_slope(self, x_mm: Any, y_mm: Any) -> tuple[np.ndarray, np.ndarray]:
-        ou, ov = self.config.gantry_origin_cm
-        return ou + np.asarray(x_mm, dtype=np.float64) / 10.0, ov + np.asarray(
-            y_mm, dtype=np.float64
-        ) / 10.0
+        return gantry_to_slope_array(self.config.gantry_origin_cm, x_mm, y_mm)
 
     def slope_to_gantry(self, u_cm: Any, v_cm: Any) -> tuple[np.ndarray, np.ndarray]:
-        ou, ov = self.config.gantry_origin_cm
-        return (np.asarray(u_cm, dtype=np.float64) - ou) * 10.0, (
-            np.asarray(v_cm, dtype=np.float64) - ov
-        ) * 10.0
+        return slope_to_gantry_array(self.config.gantry_origin_cm, u_cm, v_cm)
 
     # --- the model image (release crop -> view -> model size) ------------------------
 

@@ -7,13 +7,9 @@ the tank's grain surface. Gantry coordinates are mm of the two linear axes:
 ``u = gantry_origin_cm[0] + x_mm / 10``, ``v = gantry_origin_cm[1] + y_mm / 10``.
 
 The action grid: ``grid_cols`` x ``grid_rows`` locations around ``grid_centre_mm``,
-``grid_pitch_mm`` apart (across, downhill), index = row * cols + col, columns along
-+x (across), rows along +y (downhill). The defaults put the 15 locations where the
-release's action images put them when the camera is posed as the default simulated
-one (a D435 at 620 mm, fx 385 px): the release crops 300 x 260 px of the 640x480
-frame and squeezes it to a square, so its square 8 px pattern of 128 is 3.04 cm across
-by 2.68 cm downhill on the slope, centred at (29.7, 35.4) cm, and its 20 px leg
-square is about 7.5 x 6.5 cm.
+``grid_pitch_mm`` apart (:mod:`rigspec.grid` has its layout and defaults). The
+release's 20 px leg square is about 7.5 x 6.5 cm on the slope. The tank's size, the
+gantry's origin and the grid's defaults are the rig's (:mod:`rigspec`).
 """
 
 from __future__ import annotations
@@ -22,6 +18,8 @@ import math
 from dataclasses import dataclass
 
 from grainctl.representations import FAR_MM, MODEL_SIZE, NEAR_MM, RELEASE_CROP, RELEASE_VIEW
+from rigspec.grid import GRID_CENTRE_MM, GRID_COLS, GRID_PITCH_MM, GRID_ROWS, grid_locations_mm
+from rigspec.tank import GANTRY_ORIGIN_CM, TANK_CM
 
 # The simulated gantry seen from above, relative to the leg's axis (u0, u1, v0, v1 cm):
 # the downhill-running arm left of the leg (out past the tank), the motor and hub, and
@@ -36,8 +34,8 @@ DEFAULT_GANTRY_MASK_CM = (
 @dataclass(frozen=True)
 class PerceptionConfig:
     # --- tank and rectified grid (slope cm) ---
-    tank_cm: tuple[float, float] = (60.0, 60.0)  # (across u, downhill v)
-    roi_cm: tuple[float, float, float, float] = (0.0, 0.0, 60.0, 60.0)  # (u0, v0, u1, v1)
+    tank_cm: tuple[float, float] = (TANK_CM, TANK_CM)  # (across u, downhill v)
+    roi_cm: tuple[float, float, float, float] = (0.0, 0.0, TANK_CM, TANK_CM)  # (u0, v0, u1, v1)
     cell_cm: float = 0.25  # rectified height-map resolution
     # --- camera expectations and the plane fit ---
     frame_size: tuple[int, int] = (640, 480)  # (width, height) px, the release's frame
@@ -54,11 +52,11 @@ class PerceptionConfig:
     axis_point_cm: tuple[float, float] = (30.0, 30.0)
     yaw_deg: float = 0.0
     # --- gantry and action grid ---
-    gantry_origin_cm: tuple[float, float] = (0.0, 0.0)  # slope (u, v) of gantry (0, 0) mm
-    grid_centre_mm: tuple[float, float] = (297.0, 354.0)
-    grid_pitch_mm: tuple[float, float] = (30.4, 26.8)  # (across, downhill)
-    grid_cols: int = 5
-    grid_rows: int = 3
+    gantry_origin_cm: tuple[float, float] = GANTRY_ORIGIN_CM  # slope (u, v) of gantry (0, 0) mm
+    grid_centre_mm: tuple[float, float] = GRID_CENTRE_MM
+    grid_pitch_mm: tuple[float, float] = GRID_PITCH_MM  # (across, downhill)
+    grid_cols: int = GRID_COLS
+    grid_rows: int = GRID_ROWS
     leg_size_cm: float = 6.0  # side of the leg's footprint square in the calibration picture
     # --- representations (the release's) ---
     near_mm: float = NEAR_MM
@@ -158,15 +156,6 @@ class PerceptionConfig:
 
     def grid_locations_mm(self) -> list[tuple[float, float]]:
         """Gantry (x, y) mm of each excavation location, index = row * cols + col."""
-        cx, cy = self.grid_centre_mm
-        px, py = self.grid_pitch_mm
-        out = []
-        for r in range(self.grid_rows):
-            for c in range(self.grid_cols):
-                out.append(
-                    (
-                        cx + (c - (self.grid_cols - 1) / 2.0) * px,
-                        cy + (r - (self.grid_rows - 1) / 2.0) * py,
-                    )
-                )
-        return out
+        return grid_locations_mm(
+            self.grid_centre_mm, self.grid_pitch_mm, self.grid_cols, self.grid_rows
+        )

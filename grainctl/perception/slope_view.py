@@ -26,6 +26,7 @@ import numpy as np
 from grainctl.perception.calibration import Calibration
 from grainctl.perception.errors import PerceptionError
 from grainctl.perception.observe import Grid, rectify
+from rigspec.tank import TANK_CM
 
 PX_PER_CM = 10.0  # a 60 cm tank is 600 px; a 2.5 cm obstacle's circle is 50 px across
 OBSTACLE_RADIUS_CM = 2.5  # the hemisphere's radius
@@ -58,7 +59,7 @@ class SlopeLayout:
     workspace's ``(u0, v0, u1, v1)`` boxes and the dig locations ``(index, u, v)``."""
 
     tank_cm: XY
-    roi_cm: tuple[float, float, float, float] = (0.0, 0.0, 60.0, 60.0)
+    roi_cm: tuple[float, float, float, float] = (0.0, 0.0, TANK_CM, TANK_CM)
     regions: tuple[tuple[float, float, float, float], ...] = ()
     grid: tuple[tuple[int, float, float], ...] = ()
 
@@ -78,7 +79,7 @@ class SlopeScene:
 
     tank_cm: XY
     heights: np.ndarray | None = None
-    roi_cm: tuple[float, float, float, float] = (0.0, 0.0, 60.0, 60.0)
+    roi_cm: tuple[float, float, float, float] = (0.0, 0.0, TANK_CM, TANK_CM)
     regions: tuple[tuple[float, float, float, float], ...] = ()
     grid: tuple[tuple[int, float, float], ...] = ()
     chosen: int | None = None

@@ -52,6 +52,7 @@ from drivers.faults import DeviceFault
 from grainctl.errors import GrainctlError
 from grainctl.trials.runner import TrialRequest, known_methods
 from grainctl.trials.tasks import SPECS, TASKS
+from rigspec.tank import TANK_CM
 
 if TYPE_CHECKING:
     from grainctl.config import Settings
@@ -348,10 +349,10 @@ def trajectory_png(
                     preds.append((float(r[col][0]), float(r[col][1])))
     pts = [p for path in paths for p in path] + [t for ts in outcome.targets for t in ts]
     pts += [(u, v) for _, u, v in candidates] + preds
-    us = [p[0] for p in pts] or [30.0]
-    vs = [p[1] for p in pts] or [30.0]
-    u0, u1 = max(min(us) - 6, 0.0), min(max(us) + 6, 60.0)
-    v0, v1 = max(min(vs) - 6, 0.0), min(max(vs) + 6, 60.0)
+    us = [p[0] for p in pts] or [TANK_CM / 2]
+    vs = [p[1] for p in pts] or [TANK_CM / 2]
+    u0, u1 = max(min(us) - 6, 0.0), min(max(us) + 6, TANK_CM)
+    v0, v1 = max(min(vs) - 6, 0.0), min(max(vs) + 6, TANK_CM)
     k = _PX_PER_CM
     if (u1 - u0) * k < _MIN_WIDTH_PX:  # room for the captions
         pad = (_MIN_WIDTH_PX / k - (u1 - u0)) / 2.0

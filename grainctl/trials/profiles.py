@@ -23,11 +23,20 @@ from __future__ import annotations
 import dataclasses
 from typing import TYPE_CHECKING, Any
 
+from rigspec import legs
+from rigspec.legs import QUADRUPED_LEG_LOCATIONS, QUADRUPED_NODES
+
 if TYPE_CHECKING:
     from grainctl.config import Settings
 
-QUADRUPED_NODES = (0, 1)  # left and right front leg
-QUADRUPED_LEG_LOCATIONS = (5, 9)  # grid indices under the legs' axes
+__all__ = [
+    "QUADRUPED_LEG_LOCATIONS",
+    "QUADRUPED_NODES",
+    "quadruped_legs_cm",
+    "quadruped_settings",
+    "trial_sim_settings",
+]
+
 TRIAL_SIM_SPEEDUP = 50.0  # see grainctl.trials.evaluate
 TRIAL_SIM_ENCODER_TIMEOUT_S = 0.5  # as the collection's (grainctl.collect.sim_settings)
 
@@ -36,17 +45,12 @@ def quadruped_legs_cm(settings: Settings) -> tuple[tuple[float, float], ...]:
     """Slope (u, v) cm of the front legs: the grid locations of
     :data:`QUADRUPED_LEG_LOCATIONS`, rounded to the 0.01 cm."""
     p = settings.perception
-    grid = p.grid_locations_mm()
-    ou, ov = p.gantry_origin_cm
-    return tuple(
-        (round(ou + grid[i][0] / 10.0, 2), round(ov + grid[i][1] / 10.0, 2))
-        for i in QUADRUPED_LEG_LOCATIONS
-    )
+    return legs.quadruped_legs_cm(p.grid_locations_mm(), p.gantry_origin_cm)
 
 
 def quadruped_settings(settings: Settings) -> Settings:
     """``settings`` as the quadruped rig (no gantry, two front legs, see the module)."""
-    legs = quadruped_legs_cm(settings)
+    where = quadruped_legs_cm(settings)
     return settings.model_copy(
         update={
             "rig": settings.rig.model_copy(update={"mode": "quadruped"}),
@@ -55,8 +59,8 @@ def quadruped_settings(settings: Settings) -> Settings:
                 settings.world,
                 gantry_leg_nodes=(),
                 fixed_leg_nodes=QUADRUPED_NODES,
-                fixed_leg_u_cm=tuple(u for u, _ in legs),
-                fixed_leg_v_cm=tuple(v for _, v in legs),
+                fixed_leg_u_cm=tuple(u for u, _ in where),
+                fixed_leg_v_cm=tuple(v for _, v in where),
             ),
         }
     )

@@ -90,6 +90,7 @@ from grainctl.trials.tasks import (
     sample_targets_for,
     spec_of,
 )
+from rigspec.legs import fixed_positions
 
 if TYPE_CHECKING:
     from grainctl.config import Settings
@@ -338,10 +339,7 @@ def leg_positions(settings: Settings) -> dict[int, XY]:
     """Quadruped: slope (u, v) cm of each front leg of ``legs.node_ids``, from the world's
     ``fixed_leg_nodes`` / ``fixed_leg_u_cm`` / ``fixed_leg_v_cm``."""
     w = settings.world
-    where = {
-        int(n): (float(u), float(v))
-        for n, u, v in zip(w.fixed_leg_nodes, w.fixed_leg_u_cm, w.fixed_leg_v_cm, strict=True)
-    }
+    where = fixed_positions(w.fixed_leg_nodes, w.fixed_leg_u_cm, w.fixed_leg_v_cm)
     missing = [n for n in settings.legs.node_ids if n not in where]
     if missing:
         raise TrialError(
@@ -880,7 +878,7 @@ class TrialRunner:
 
 
 def _radius(kind: str) -> float:
-    from drivers.sim.obstacles import shape_of
+    from rigspec.obstacles import shape_of
 
     return shape_of(kind).radius_cm
 

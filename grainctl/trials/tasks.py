@@ -46,7 +46,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivers.sim.obstacles import KINDS, shape_of
+from rigspec.obstacles import KINDS, shape_of
+from rigspec.tank import TANK_CM
 
 XY = tuple[float, float]
 Box = tuple[float, float, float, float]  # (u0, v0, u1, v1) cm
@@ -96,7 +97,7 @@ class Workspace:
     """Where targets may lie: the union of ``regions`` (slope cm), inside the tank."""
 
     regions: tuple[Box, ...]
-    tank_cm: tuple[float, float] = (60.0, 60.0)
+    tank_cm: tuple[float, float] = (TANK_CM, TANK_CM)
 
     def __post_init__(self) -> None:
         if not self.regions:
@@ -131,7 +132,7 @@ class Workspace:
 
 
 def gantry_workspace(
-    grid_cm: Sequence[XY], tank_cm: tuple[float, float] = (60.0, 60.0)
+    grid_cm: Sequence[XY], tank_cm: tuple[float, float] = (TANK_CM, TANK_CM)
 ) -> Workspace:
     """The gantry rig's target region from its grid locations (slope cm)."""
     us = [p[0] for p in grid_cm]
@@ -140,7 +141,7 @@ def gantry_workspace(
 
 
 def quadruped_workspace(
-    legs_cm: Sequence[XY], tank_cm: tuple[float, float] = (60.0, 60.0)
+    legs_cm: Sequence[XY], tank_cm: tuple[float, float] = (TANK_CM, TANK_CM)
 ) -> Workspace:
     """The quadruped's target region: a lane above each front leg (slope cm)."""
     boxes = tuple(

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from drivers.sim.granular import GranularConfig, GranularWorld
-from drivers.sim.obstacles import SHAPES
 from drivers.sim.world import LockedWorld
+from rigspec.obstacles import SHAPES
 
 LEG = (30.0, 38.0)  # excavation spot used throughout (cm)
 

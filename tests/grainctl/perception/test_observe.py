@@ -11,7 +11,6 @@ import pytest
 
 from drivers.realsense import DepthFrame
 from drivers.sim.granular import GranularWorld
-from drivers.sim.obstacles import KINDS
 from grainctl.perception import Calibration, PerceptionError, observe
 from grainctl.perception.observe import Observation
 from grainctl.perception.sim import depth_frame, render_frame
@@ -22,6 +21,7 @@ from grainctl.representations import (
     release_view,
     to_model_size,
 )
+from rigspec.obstacles import KINDS
 
 HOME_MM = (0.0, 0.0)  # the gantry's home: arm, motor and leg outside the tank
 

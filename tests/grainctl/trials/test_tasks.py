@@ -5,7 +5,6 @@ import math
 import numpy as np
 import pytest
 
-from drivers.sim.obstacles import shape_of
 from grainctl.config import parse_settings
 from grainctl.perception.config import PerceptionConfig
 from grainctl.trials.profiles import quadruped_legs_cm, quadruped_settings
@@ -22,6 +21,7 @@ from grainctl.trials.tasks import (
     sample_placement,
     sample_targets,
 )
+from rigspec.obstacles import shape_of
 
 GRID_CM = [(x / 10.0, y / 10.0) for x, y in PerceptionConfig().grid_locations_mm()]
 GANTRY = gantry_workspace(GRID_CM)
