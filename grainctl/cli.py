@@ -66,6 +66,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
 def _cmd_sim(args: argparse.Namespace) -> int:
     from grainctl.config import load_settings, parse_settings
+    from grainctl.rig import build_world
     from grainctl.sim_link import default_control_path, run_sim
 
     if args.child:  # the settings come from the parent, on the first line of stdin
@@ -77,6 +78,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     control = args.control or default_control_path(settings.data_dir(base))
     return run_sim(
         settings,
+        world=build_world(settings, streamed=True),
         control=control,
         print_config=args.print_config,
         config_out=args.config_out,

@@ -53,7 +53,6 @@ import dataclasses
 import json
 import logging
 import math
-import os
 import signal
 import statistics
 import sys
@@ -65,21 +64,29 @@ from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
 from drivers.faults import DeviceFault
-from grainctl.errors import GrainctlError
+from drivers.odrive import OdriveConfig
+from grainctl.collect_plan import PlanConfig, build_plan
+from grainctl.config import DEFAULT_CONFIG, load_settings
+from grainctl.errors import CollectError, GrainctlError, TrialError
+from grainctl.perception import Calibration, assign, calibrate, calibrate_command
+from grainctl.provenance import trial_provenance
+from grainctl.rig import DIRECT_SPEEDUP, DirectRig, Rig
 from grainctl.stepping import AT_MM as _AT_MM
 from grainctl.stepping import HOME_MM as HOME_MM
 from grainctl.stepping import FaultLatch as FaultLatch
-from grainctl.stepping import RigSteps, end_trial, fixed_leg_pixel_mask
+from grainctl.stepping import RigSteps, end_trial
 from grainctl.stepping import View as _View
 from grainctl.stepping import aside_mm as aside_mm
 from grainctl.stepping import durably as _durably
 from grainctl.stepping import footprint_clear as footprint_clear
 from grainctl.stepping import seen as _seen_in
+from grainctl.store import ExportConfig, TrialStatus, TrialStore, export_release
+from grainctl.store.export import LABEL_CSV
+from grainctl.trials.calibrate import calibration_frame, legs_pixel_mask, prompt_line
+from grainctl.trials.profiles import QUADRUPED_LEG_LOCATIONS, leg_positions, quadruped_settings
+from rigspec.obstacles import shape_of
 
 if TYPE_CHECKING:
-    import numpy as np
-
-    from drivers.realsense import DepthFrame
     from grainctl.collect_plan import Plan, PlanConfig, PlanEntry
     from grainctl.config import Settings
     from grainctl.perception import Calibration
@@ -95,10 +102,6 @@ _LEG_AT_LOCATION_CM = 0.5  # a quadruped leg this close to a grid location digs 
 
 ConfirmReset = Callable[[int, "PlanEntry"], Awaitable[bool | None]]
 StepHook = Callable[["TrialRecord", "StepRecord"], None]
-
-
-class CollectError(GrainctlError):
-    """The collection cannot start or had to stop; the message says why and what next."""
 
 
 @dataclass(frozen=True)
@@ -278,7 +281,6 @@ def plan_of(trial: TrialRecord) -> dict[str, Any] | None:
 
 def completed_entries(store: TrialStore, plan: Plan) -> dict[int, int]:
     """Plan entry -> id of a completed trial of it, over the whole store."""
-    from grainctl.store import TrialStatus
 
     digest = plan.digest
     out: dict[int, int] = {}
@@ -336,7 +338,6 @@ class Collector:
         self.result = CollectResult(plan=plan.identity(), counts=plan.counts())
         self._settings_doc = rig.settings.model_dump(mode="json", exclude={"api"})
         self._calib_doc = calib.to_dict()
-        from rigspec.obstacles import shape_of
 
         o = self.options
         self.ops = RigSteps(
@@ -356,8 +357,6 @@ class Collector:
             self.ops.pixel_mask = legs_pixel_mask(rig.settings, calib)
 
     def _legs_at_locations(self) -> dict[int, int]:
-        from grainctl.trials.runner import TrialError, leg_positions
-
         locations = self.plan.config.locations
         if not locations:
             raise CollectError(
@@ -417,7 +416,6 @@ class Collector:
         return self.result
 
     async def _trial(self, entry: PlanEntry) -> None:
-        from grainctl.store import TrialStatus
 
         config = {
             "collect": {
@@ -473,7 +471,6 @@ class Collector:
         await end_trial(self.store, trial_id, status, reason)
 
     async def _reset(self, trial: TrialRecord, entry: PlanEntry) -> None:
-        from grainctl.store import TrialStatus
 
         t = time.monotonic()
         if self.ask:
@@ -614,8 +611,6 @@ class Collector:
             return
         import numpy as np
 
-        from grainctl.perception import assign
-
         truth = [(float(p.u_cm), float(p.v_cm)) for p in view.truth]
         d = np.hypot(
             np.array([a for a, _ in truth])[:, None] - np.array([s[1] for s in seen])[None, :],
@@ -639,41 +634,6 @@ class _Declined(Exception):
 # --- the whole command -----------------------------------------------------------------
 
 
-async def prompt_line(message: str, stream: IO[str] | None = None) -> str:
-    """Print ``message`` and read one line from stdin without blocking the event loop
-    (and so that Ctrl-C can interrupt it). EOF reads as ``""``."""
-    out = stream if stream is not None else sys.stderr
-    out.write(message)
-    out.flush()
-    loop = asyncio.get_running_loop()
-    try:
-        fd = sys.stdin.fileno()
-    except (AttributeError, OSError, ValueError):
-        return ""
-    buf = bytearray()
-    done: asyncio.Future[str] = loop.create_future()
-
-    def readable() -> None:
-        try:
-            chunk = os.read(fd, 4096)
-        except BlockingIOError:
-            return
-        except OSError:
-            chunk = b""
-        buf.extend(chunk)
-        if (not chunk or b"\n" in buf) and not done.done():
-            done.set_result(buf.split(b"\n", 1)[0].decode("utf-8", "replace").strip())
-
-    try:
-        loop.add_reader(fd, readable)
-    except (PermissionError, OSError, ValueError):
-        return (await asyncio.to_thread(sys.stdin.readline)).strip()
-    try:
-        return await done
-    finally:
-        loop.remove_reader(fd)
-
-
 async def stdin_confirm_reset(index: int, entry: PlanEntry, plan: Plan | None = None) -> bool:
     """The CLI's technician dialogue for one reset: describe it, wait for Enter."""
     where = ", ".join(f"{k} at u = {u:.1f} cm, v = {v:.1f} cm" for k, u, v in entry.obstacles)
@@ -683,13 +643,6 @@ async def stdin_confirm_reset(index: int, entry: PlanEntry, plan: Plan | None = 
         "Press Enter when done, or type q and Enter to stop: "
     )
     return line.lower() not in ("q", "quit", "stop")
-
-
-def legs_pixel_mask(settings: Settings, calib: Calibration) -> np.ndarray:
-    """The quadruped: ``(H, W)`` bool, the depth pixels that may show its fixed legs."""
-    from grainctl.trials.runner import leg_positions
-
-    return fixed_leg_pixel_mask(calib, list(leg_positions(settings).values()))
 
 
 def sim_settings(settings: Settings, speedup: float | None = None) -> Settings:
@@ -703,41 +656,12 @@ def sim_settings(settings: Settings, speedup: float | None = None) -> Settings:
         return settings
     x = COLLECT_SIM_SPEEDUP if speedup is None else float(speedup)
     update: dict[str, Any] = {"sim": dataclasses.replace(settings.sim, speedup=x)}
-    from drivers.odrive import OdriveConfig
 
     if settings.legs.encoder_timeout_s == OdriveConfig().encoder_timeout_s:
         update["legs"] = dataclasses.replace(
             settings.legs, encoder_timeout_s=COLLECT_SIM_ENCODER_TIMEOUT_S
         )
     return settings.model_copy(update=update)
-
-
-async def calibration_frame(rig: Rig, *, ask: bool = True) -> DepthFrame:
-    """A frame of the empty slope, the gantry (if any) home: on the simulator the world
-    is reset without obstacles; on hardware the technician is asked to clear the slope
-    (``ask=False``: the slope is taken to be clear already)."""
-    assert rig.camera is not None
-    if rig.gantry is not None and math.dist(rig.gantry.position_mm, HOME_MM) > _AT_MM:
-        await rig.gantry.move_to(*HOME_MM)
-        await rig.gantry.wait_idle()
-    if rig.simulator is not None:
-        numbered = await rig.simulator.reset_empty()
-        while True:
-            frame = await rig.camera.next_frame()
-            if frame.frame_number > numbered:
-                return frame
-    if ask:
-        line = await prompt_line(
-            "\nCalibration: smooth the slope, take every obstacle out of the tank, and "
-            "press Enter (q to stop): "
-        )
-        if line.lower() in ("q", "quit", "stop"):
-            raise CollectError("calibration cancelled by the technician")
-    ready = time.monotonic() + 0.1
-    while True:
-        frame = await rig.camera.next_frame()
-        if frame.received_monotonic >= ready:
-            return frame
 
 
 async def collect(
@@ -761,12 +685,6 @@ async def collect(
     (:class:`grainctl.rig.DirectRig`), the same steps and records, reproducible per seed.
     Returns the result; raises :class:`CollectError` on a fault.
     """
-    from grainctl.collect_plan import build_plan
-    from grainctl.perception import Calibration, calibrate
-    from grainctl.provenance import trial_provenance
-    from grainctl.rig import DirectRig, Rig
-    from grainctl.store import ExportConfig, TrialStatus, TrialStore, export_release
-    from grainctl.store.export import LABEL_CSV
 
     plan = build_plan(plan_config, settings.perception)
     if export is not None and (export / LABEL_CSV).exists():
@@ -845,8 +763,6 @@ async def collect(
 
 async def calibrate_rig(settings: Settings, out: Path) -> Calibration:
     """``grainctl calibrate``: one frame of the empty slope -> calibration.json + .png."""
-    from grainctl.perception import calibrate_command
-    from grainctl.rig import Rig
 
     async with Rig(settings) as rig:
         frame = await calibration_frame(rig)
@@ -865,7 +781,6 @@ def _xy(text: str) -> tuple[float, float]:
 
 
 def _load(args: argparse.Namespace) -> tuple[Settings, Path]:
-    from grainctl.config import DEFAULT_CONFIG, load_settings
 
     settings = load_settings(args.config)
     base = (args.config or DEFAULT_CONFIG).resolve().parent
@@ -891,9 +806,6 @@ def _run_main(coro: Awaitable[Any]) -> Any:
 
 
 def _cmd_collect(args: argparse.Namespace) -> int:
-    from grainctl.collect_plan import PlanConfig
-    from grainctl.rig import DIRECT_SPEEDUP
-    from grainctl.trials.profiles import QUADRUPED_LEG_LOCATIONS, quadruped_settings
 
     settings, base = _load(args)
     if args.quadruped:
@@ -1032,8 +944,6 @@ def measure_collect_steps_per_s(quick: bool = False) -> dict[str, Any]:
     """The collection on the simulated rig, full stack (emulators, drivers, perception,
     store with fsyncs), into a temporary store. ``collect_steps_per_s`` counts
     excavations over the whole wall time (rig start and calibration included)."""
-    from grainctl.collect_plan import PlanConfig
-    from grainctl.config import load_settings
 
     settings = sim_settings(load_settings(), None)
     trials, steps = (2, 5) if quick else (6, 10)

@@ -35,7 +35,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
-import enum
 import functools
 import json
 import logging
@@ -60,9 +59,9 @@ from grainctl.collect import (
     FaultLatch,
     calibration_frame,
 )
-from grainctl.collect_plan import GROUPS, PAPER_GROUP_TRIALS, PlanConfig, build_plan
+from grainctl.collect_plan import build_plan
 from grainctl.config import DEFAULT_CONFIG, Settings
-from grainctl.errors import GrainctlError
+from grainctl.errors import Conflict, GrainctlError, NotFound, Unavailable
 from grainctl.events import EventBus
 from grainctl.notify import Notifier
 from grainctl.perception import Calibration, Observation, PerceptionError, calibrate, observe
@@ -78,8 +77,11 @@ from grainctl.perception.slope_view import (
 )
 from grainctl.policy import METHOD_MODEL, make_policy
 from grainctl.provenance import code_version, trial_provenance
+from grainctl.queue import QueueRunner
 from grainctl.representations import depth_to_jet
+from grainctl.requests import CollectRequest, InvalidRequest
 from grainctl.rig import Rig
+from grainctl.rigstate import RigState
 from grainctl.store import (
     StepRecord,
     StoreError,
@@ -92,8 +94,12 @@ from grainctl.store.filters import TrialFilter
 from grainctl.store.records import jsonable
 from grainctl.trial_media import Media, MediaError, build_media, plot_png
 from grainctl.trials.runner import TrialError, TrialRunner, leg_positions
-from grainctl.trials.tasks import TASKS, gantry_workspace, quadruped_workspace, spec_of
-from rigspec.obstacles import KINDS, shape_of
+from grainctl.trials.tasks import (
+    TASKS,
+    gantry_workspace,
+    quadruped_workspace,
+    spec_of,
+)
 
 if TYPE_CHECKING:
     from drivers.realsense import DepthFrame
@@ -123,7 +129,6 @@ DEFAULT_CHECKPOINTS: dict[str, dict[str, Path]] = {
         "plan": _MODELS / "grain-release-small.pt",
     },
 }
-MAX_OBSTACLES = 4  # K: obstacles in one trial
 # the depth view: an obstacle's circle (the hemisphere's radius), a target's square (half
 # its side: the paper's success distance)
 OBSTACLE_RADIUS_CM = 2.5
@@ -138,14 +143,6 @@ _WIND_DOWN_S = 10.0  # an abort waits this long for the trial to record its end
 _ESTOP_SETTLE_S = 1.0
 
 
-class RigState(enum.StrEnum):
-    IDLE = "idle"
-    RUNNING = "running"
-    AWAITING_RESET = "awaiting_reset"
-    FAULT = "fault"
-    ESTOPPED = "estopped"
-
-
 def _load_predictor(
     checkpoint: Path | str, calib: Calibration, threads: int, precision: str
 ) -> Any:
@@ -154,101 +151,6 @@ def _load_predictor(
     from grainctl.policy.predictor import ModelPredictor
 
     return ModelPredictor(checkpoint, calib, threads=threads, precision=precision)
-
-
-class Conflict(GrainctlError):
-    """A command that the current state does not allow (HTTP 409)."""
-
-
-class NotFound(GrainctlError):
-    """No such trial (HTTP 404)."""
-
-
-class Unavailable(GrainctlError):
-    """What was asked for does not exist yet, e.g. no camera frame (HTTP 503)."""
-
-
-class InvalidRequest(ValueError):
-    """A trial request out of range; ``field`` names the request's field (HTTP 422)."""
-
-    def __init__(self, field: str, message: str) -> None:
-        super().__init__(message)
-        self.field = field
-
-
-# --- the collection trial ------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class CollectRequest:
-    """One trial of the paper's collection protocol, run by :class:`Collector`.
-
-    ``method`` is the plan group (``same_location``, ``same_start``, ``vary_both``; None
-    draws it as the paper's proportions do for the seed); ``max_steps`` excavations;
-    ``seed`` seeds the plan (obstacle start, locations, the simulated slope);
-    ``obstacles`` (simulated rig only) places the obstacles at these ``(u, v)`` cm
-    instead of the plan's starts; ``confirm_reset`` waits for :meth:`Daemon.continue_`
-    before the trial (None: on hardware only).
-    """
-
-    method: str | None = None
-    max_steps: int = 10
-    seed: int = 0
-    obstacle: str = "hemisphere"
-    n_obstacles: int = 1
-    obstacles: tuple[tuple[float, float], ...] = ()
-    confirm_reset: bool | None = None
-
-    def __post_init__(self) -> None:
-        if self.method is not None and self.method not in GROUPS:
-            raise InvalidRequest("method", f"method must be one of {', '.join(GROUPS)} or null")
-        if self.obstacle not in KINDS:
-            raise InvalidRequest("obstacle", f"obstacle must be one of {', '.join(KINDS)}")
-        if self.obstacles:
-            if len(self.obstacles) > MAX_OBSTACLES:
-                raise InvalidRequest("obstacles", f"obstacles: at most {MAX_OBSTACLES} (K <= 4)")
-            if self.n_obstacles != len(self.obstacles):
-                raise InvalidRequest("obstacles", "n_obstacles must equal len(obstacles)")
-            r = shape_of(self.obstacle).radius_cm
-            tank_u, tank_v = PerceptionConfig().tank_cm
-            for i, (u, v) in enumerate(self.obstacles):
-                if not (math.isfinite(u) and math.isfinite(v)):
-                    raise InvalidRequest("obstacles", f"obstacles[{i}] must be finite")
-                if not (r <= u <= tank_u - r and r <= v <= tank_v - r):
-                    raise InvalidRequest(
-                        "obstacles",
-                        f"obstacles[{i}] ({u:g}, {v:g}) cm is outside the tank "
-                        f"(u within {r:g}-{tank_u - r:g}, v within {r:g}-{tank_v - r:g} cm)",
-                    )
-                for j, (a, b) in enumerate(self.obstacles[:i]):
-                    if math.hypot(u - a, v - b) < 2 * r:
-                        raise InvalidRequest(
-                            "obstacles", f"obstacles[{j}] and obstacles[{i}] overlap"
-                        )
-        try:
-            self.plan_config()
-        except ValueError as err:
-            name, _, rest = str(err).partition(" ")
-            name = {"steps": "max_steps", "obstacles": "n_obstacles"}.get(name, name)
-            raise InvalidRequest(name, f"{name} {rest}") from None
-
-    def plan_config(self) -> Any:
-        weights = PAPER_GROUP_TRIALS
-        if self.method is not None:
-            weights = tuple(int(g == self.method) for g in GROUPS)  # type: ignore[assignment]
-        return PlanConfig(
-            trials=1,
-            steps=self.max_steps,
-            seed=self.seed,
-            obstacle=self.obstacle,
-            obstacles=self.n_obstacles,
-            group_weights=weights,
-        )
-
-    def to_json(self) -> dict[str, Any]:
-        d = dataclasses.asdict(self)
-        d["obstacles"] = [list(p) for p in self.obstacles]
-        return d
 
 
 # --- a trial under way ---------------------------------------------------------------
@@ -583,7 +485,6 @@ class Daemon:
         (another process holds it, say) stops start-up."""
         # imported here, before the devices open: grainctl.queue reads trial bodies as
         # the API does, and the API imports this module
-        from grainctl.queue import QueueRunner
 
         self.queue = QueueRunner(self)
         # first, so that a device fault at open is sent too

@@ -30,7 +30,9 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
-from grainctl.daemon import Conflict, Daemon, NotFound, Unavailable, trial_summary
+from grainctl.collect import legs_pixel_mask
+from grainctl.daemon import Daemon, trial_summary
+from grainctl.errors import Conflict, NotFound, Unavailable
 from grainctl.store import (
     ExportConfig,
     StepRecord,
@@ -251,8 +253,6 @@ def release_options(daemon: Daemon, every_obstacle: bool) -> ReleaseOptions:
         return ReleaseOptions(ExportConfig(every_obstacle=every_obstacle))
     blank = None
     if daemon.settings.rig.mode == "quadruped":
-        from grainctl.collect import legs_pixel_mask
-
         blank = legs_pixel_mask(daemon.settings, calib)
     cfg = ExportConfig(
         near_mm=calib.config.near_mm,

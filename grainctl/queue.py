@@ -39,8 +39,9 @@ from typing import TYPE_CHECKING, Any
 
 from pydantic import ValidationError
 
-from grainctl.daemon import Conflict, InvalidRequest, NotFound, RigState, Unavailable
-from grainctl.errors import GrainctlError
+from grainctl.errors import Conflict, GrainctlError, NotFound, Unavailable
+from grainctl.requests import InvalidRequest, trial_request
+from grainctl.rigstate import RigState
 from grainctl.store import StoreError, TrialNotFound
 from grainctl.store.frames import FileOps, write_atomic
 from grainctl.trials.runner import leg_positions
@@ -95,16 +96,6 @@ class QueueEntry:
             started_at=doc.get("started_at"),
             ended_at=doc.get("ended_at"),
         )
-
-
-def trial_request(body: Mapping[str, Any]) -> Any:
-    """The daemon's request for a trial body, validated as ``POST /api/trials`` does
-    (pydantic's ``ValidationError``, :class:`InvalidRequest` or ``ValueError``)."""
-    # imported here: grainctl.api imports this module (loaded by the time this runs)
-    from grainctl.api.trials import TrialBody, collect_request, manipulate_request
-
-    parsed = TrialBody.model_validate(body)
-    return collect_request(parsed) if parsed.kind == "collect" else manipulate_request(parsed)
 
 
 class TrialQueue:

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from grainctl.errors import GrainctlError
+from rigspec.obstacles import KINDS
 
 if TYPE_CHECKING:
     from grainctl.config import Settings
@@ -55,7 +56,6 @@ class RecordResult:
 
 def parse_obstacle(text: str) -> tuple[str, float, float]:
     """``KIND:U:V`` (slope cm) -> ``(kind, u, v)``."""
-    from rigspec.obstacles import KINDS
 
     parts = text.split(":")
     if len(parts) != 3:

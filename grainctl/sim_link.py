@@ -42,6 +42,7 @@ from rigspec.obstacles import ObstaclePose
 
 if TYPE_CHECKING:
     from drivers.sim.rig import SimRig
+    from drivers.sim.world import World
 
 logger = logging.getLogger(__name__)
 
@@ -254,6 +255,7 @@ def sim_host_hello(host: Any) -> dict[str, Any]:
 def run_sim(
     settings: Settings,
     *,
+    world: World,
     control: Path,
     print_config: bool = False,
     config_out: Path | None = None,
@@ -261,9 +263,9 @@ def run_sim(
 ) -> int:
     """Run the simulator process until SIGINT/SIGTERM (``child``: until stdin closes,
     its parent gone). Prints the ready line (``child``: one JSON object on stdout) or
-    the config that reaches it."""
+    the config that reaches it. ``world`` is the scene it simulates
+    (:func:`grainctl.rig.build_world`, streamed)."""
     from drivers.sim.process import SimHost
-    from grainctl.rig import build_world
 
     s = settings
     # This process's entry point: its emulator threads (the GRBL board, the ODrive boards,
@@ -272,7 +274,6 @@ def run_sim(
     sys.setswitchinterval(0.001)
     control.parent.mkdir(parents=True, exist_ok=True)
     gantry = s.gantry if s.rig.mode == "gantry" else None
-    world = build_world(s, streamed=True)
     stop = threading.Event()
 
     def on_signal(signum: int, frame: object) -> None:

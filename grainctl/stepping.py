@@ -30,6 +30,8 @@ from typing import TYPE_CHECKING, Any, TypeVar
 import numpy as np
 
 from drivers.faults import DeviceFault
+from grainctl.errors import GrainctlError
+from grainctl.perception import observe
 from rigspec.tank import gantry_to_slope
 
 if TYPE_CHECKING:
@@ -102,7 +104,6 @@ async def durably(fn: Callable[..., _T], *args: Any, **kwargs: Any) -> _T:
 async def end_trial(store: Any, trial_id: int, status: str, reason: str) -> None:
     """Record how a trial ended; a store that refuses is logged, never raised (the
     trial is over either way, and the next start reads it ``interrupted``)."""
-    from grainctl.errors import GrainctlError
 
     try:
         record = await durably(store.set_status, trial_id, status, reason=reason)
@@ -398,7 +399,6 @@ class RigSteps:
         self, prev: View | None, at_mm: tuple[float, float] | None, expected: int | None
     ) -> View:
         """A fresh frame, perceived off the event loop (``prev`` carries identities)."""
-        from grainctl.perception import observe
 
         frame, truth = await self.fresh_frame()
         t = time.monotonic()

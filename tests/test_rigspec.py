@@ -23,11 +23,9 @@ def test_defaults_are_the_rigs() -> None:
 
 def test_grid_layout_and_transform() -> None:
     grid = grid_locations_mm((100.0, 200.0), (10.0, 20.0), 3, 2)
-    assert grid == [(90.0, 190.0), (100.0, 190.0), (110.0, 190.0)] + [
-        (90.0, 210.0),
-        (100.0, 210.0),
-        (110.0, 210.0),
-    ]
+    row0 = [(90.0, 190.0), (100.0, 190.0), (110.0, 190.0)]
+    row1 = [(90.0, 210.0), (100.0, 210.0), (110.0, 210.0)]
+    assert grid == row0 + row1
     assert gantry_to_slope((1.0, 2.0), 100.0, 50.0) == (11.0, 7.0)
     assert slope_to_gantry((1.0, 2.0), 11.0, 7.0) == (100.0, 50.0)
     legs = quadruped_legs_cm(grid_locations_mm(), GANTRY_ORIGIN_CM)

@@ -22,7 +22,8 @@ from grainctl.api import queue as trial_queue
 from grainctl.api.auth import ApiToken, resolve_token
 from grainctl.api.limits import BodyLimit
 from grainctl.config import DEFAULT_CONFIG, Settings
-from grainctl.daemon import Conflict, Daemon, NotFound, Unavailable
+from grainctl.daemon import Daemon
+from grainctl.errors import Conflict, NotFound, Unavailable
 from grainctl.tokens import TOKENS_FILE, TokenSet
 
 logger = logging.getLogger(__name__)

@@ -12,8 +12,8 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from grainctl.api.auth import Authorized
 from grainctl.api.deps import DaemonDep
-from grainctl.api.trials import MAX_STEPS, SlopePoint, TrialBody
-from grainctl.daemon import Daemon, Unavailable
+from grainctl.daemon import Daemon
+from grainctl.errors import Unavailable
 from grainctl.queue import (
     MAX_ENTRIES,
     EntryInvalid,
@@ -21,6 +21,8 @@ from grainctl.queue import (
     checked_bodies,
     rig_workspace,
 )
+from grainctl.requests import SlopePoint, TrialBody
+from grainctl.trials.runner import MAX_STEPS
 
 router = APIRouter(prefix="/api", tags=["queue"])
 

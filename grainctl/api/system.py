@@ -9,7 +9,7 @@ from fastapi.responses import JSONResponse
 
 from grainctl.api.auth import Authorized
 from grainctl.api.deps import DaemonDep
-from grainctl.daemon import Conflict
+from grainctl.errors import Conflict
 
 router = APIRouter(prefix="/api", tags=["system"])
 

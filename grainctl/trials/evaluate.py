@@ -49,8 +49,24 @@ from typing import IO, TYPE_CHECKING, Any
 import numpy as np
 
 from drivers.faults import DeviceFault
-from grainctl.errors import GrainctlError
-from grainctl.trials.runner import TrialRequest, known_methods
+from grainctl.errors import EvaluateError
+from grainctl.policy import METHOD_MODEL, make_policy
+from grainctl.policy.plan import PlanConfig
+from grainctl.provenance import trial_provenance
+from grainctl.rig import DIRECT_SPEEDUP, DirectRig, Rig
+from grainctl.stepping import FaultLatch
+from grainctl.store import TrialStore
+from grainctl.store.records import jsonable
+from grainctl.trials.feasible import Feasibility
+from grainctl.trials.oracle import oracle_for
+from grainctl.trials.profiles import quadruped_settings, trial_sim_settings
+from grainctl.trials.runner import (
+    RunnerOptions,
+    TrialRequest,
+    TrialRunner,
+    calibrate_on_rig,
+    known_methods,
+)
 from grainctl.trials.tasks import SPECS, TASKS
 from rigspec.tank import TANK_CM
 
@@ -60,7 +76,6 @@ if TYPE_CHECKING:
     from grainctl.policy.base import Policy
     from grainctl.rig import Rig
     from grainctl.store import StepRecord, TrialStore
-    from grainctl.trials.feasible import Feasibility
     from grainctl.trials.runner import TrialOutcome, TrialRunner
 
 logger = logging.getLogger(__name__)
@@ -88,10 +103,6 @@ class EvalRequest(TrialRequest):
     @classmethod
     def methods(cls) -> tuple[str, ...]:
         return known_methods() + EVAL_ONLY_METHODS
-
-
-class EvaluateError(GrainctlError):
-    """The evaluation cannot start or had to stop; the message says why and what next."""
 
 
 PLAN_SAMPLES = ("all", "median")
@@ -448,7 +459,6 @@ def _missing(path: Path, what: str) -> EvaluateError:
 
 def _checkpoint(config: EvaluateConfig, method: str) -> tuple[str, Path]:
     """The model a learned method takes (:data:`grainctl.policy.METHOD_MODEL`) and its path."""
-    from grainctl.policy import METHOD_MODEL
 
     what = METHOD_MODEL[method]
     paths = {"image": config.checkpoint, "vector": config.vector_checkpoint}
@@ -459,8 +469,6 @@ def _provenance(
     settings: Settings, config: EvaluateConfig, kind: str, method: str
 ) -> dict[str, str | None]:
     """What runs a trial of ``method``: its model's checkpoint, the settings, the code."""
-    from grainctl.policy import METHOD_MODEL
-    from grainctl.provenance import trial_provenance
 
     checkpoint = _checkpoint(config, method)[1] if method in METHOD_MODEL else None
     return trial_provenance(settings, checkpoint=checkpoint)
@@ -482,8 +490,6 @@ def build_policies(
     """One policy per method; the learned ones share a predictor per checkpoint, its
     model in ``precision`` (:func:`grainctl.model.precision.inference_path`); the oracle
     digs in copies of ``rig``'s simulated world."""
-    from grainctl.policy import make_policy
-    from grainctl.policy.plan import PlanConfig
 
     preds: dict[Path, Any] = {}  # by checkpoint
     out: dict[str, Policy] = {}
@@ -509,18 +515,6 @@ def build_policies(
     return out
 
 
-def oracle_for(rig: Rig | None, calib: Calibration) -> Policy:
-    """The oracle policy on ``rig``'s simulated world (gantry or quadruped)."""
-    from grainctl.trials.oracle import gantry_digger, leg_digger, oracle_policy
-
-    if rig is None or rig.sim is None:
-        raise EvaluateError("the oracle needs the simulated rig's world")
-    if rig.gantry is None:
-        return oracle_policy(rig.sim.world, leg_digger)
-    grid = [(float(x), float(y)) for x, y in calib.grid_gantry_mm()]
-    return oracle_policy(rig.sim.world, gantry_digger(grid, rig.settings.legs.node_ids[0]))
-
-
 async def evaluate(
     settings: Settings,
     config: EvaluateConfig,
@@ -532,8 +526,6 @@ async def evaluate(
     """Run the evaluation on the simulated rig: trials into the store ``out/store``, a
     trajectory plot per trial into ``out/plots`` (``config.plots``); the oracle's checks
     of drawn placements (``config.feasible``) into ``out/feasibility``."""
-    from grainctl.store import TrialStore
-    from grainctl.trials.feasible import Feasibility
 
     if settings.rig.backend != "sim":
         raise EvaluateError("evaluate runs on the simulated rig (rig.backend = 'sim')")
@@ -573,10 +565,6 @@ async def _evaluate_task(
     progress: EvalProgress | None,
     on_trial: Callable[[TrialOutcome], None] | None,
 ) -> None:
-    from grainctl.rig import DIRECT_SPEEDUP, DirectRig, Rig
-    from grainctl.stepping import FaultLatch
-    from grainctl.trials.profiles import quadruped_settings, trial_sim_settings
-    from grainctl.trials.runner import RunnerOptions, TrialRunner, calibrate_on_rig
 
     store_dir = out / "store"
     s = trial_sim_settings(settings, DIRECT_SPEEDUP if config.fast else config.speedup)
@@ -690,7 +678,6 @@ def write_report(result: EvaluateResult, out: Path) -> dict[str, Any]:
         ],
     }
     out.mkdir(parents=True, exist_ok=True)
-    from grainctl.store.records import jsonable
 
     (out / "report.json").write_text(json.dumps(jsonable(doc), indent=2) + "\n")
     cfg = result.config

@@ -21,6 +21,11 @@ from types import TracebackType
 from typing import TYPE_CHECKING, Any
 
 from grainctl.errors import GrainctlError
+from grainctl.rig import DIRECT_SPEEDUP, DirectRig
+from grainctl.store import TrialStore
+from grainctl.trials.oracle import oracle_for
+from grainctl.trials.profiles import quadruped_settings, trial_sim_settings
+from grainctl.trials.runner import TrialRunner, calibrate_on_rig
 from grainctl.trials.tasks import Placement, sample_placement, spec_of
 
 if TYPE_CHECKING:
@@ -59,7 +64,6 @@ class Feasibility:
         self._task = ""
 
     async def __aenter__(self) -> Feasibility:
-        from grainctl.store import TrialStore
 
         self._store = TrialStore(self.store_dir)
         return self
@@ -76,10 +80,6 @@ class Feasibility:
 
     async def open(self, task: str) -> None:
         """The directly excavated rig of ``task`` (gantry or quadruped), calibrated."""
-        from grainctl.rig import DIRECT_SPEEDUP, DirectRig
-        from grainctl.trials.evaluate import oracle_for
-        from grainctl.trials.profiles import quadruped_settings, trial_sim_settings
-        from grainctl.trials.runner import TrialRunner, calibrate_on_rig
 
         await self._close_rig()
         s = trial_sim_settings(self.settings, DIRECT_SPEEDUP)

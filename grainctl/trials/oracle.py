@@ -12,12 +12,19 @@ from __future__ import annotations
 import copy
 import math
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from grainctl.errors import EvaluateError
+from grainctl.perception import assign
 from grainctl.policy.base import Candidate, DecisionInput
 from grainctl.policy.plan import PlanConfig, PlanPolicy, PlanState
+
+if TYPE_CHECKING:
+    from grainctl.perception import Calibration
+    from grainctl.policy.base import Policy
+    from grainctl.rig import Rig
 
 ORACLE_DEPTH = 2
 
@@ -38,7 +45,6 @@ class WorldOutcomes:
         self.dig = dig
 
     def root(self, inp: DecisionInput, stages: dict[int, int]) -> PlanState:
-        from grainctl.perception import assign
 
         with self.world.lock:
             _settled(self.world.inner)
@@ -89,3 +95,13 @@ def oracle_policy(
     world: Any, dig: Callable[[Any, Candidate], None], depth: int = ORACLE_DEPTH
 ) -> PlanPolicy:
     return PlanPolicy(WorldOutcomes(world, dig), name="oracle", config=PlanConfig(depth=depth))
+
+
+def oracle_for(rig: Rig | None, calib: Calibration) -> Policy:
+    """The oracle policy on ``rig``'s simulated world (gantry or quadruped)."""
+    if rig is None or rig.sim is None:
+        raise EvaluateError("the oracle needs the simulated rig's world")
+    if rig.gantry is None:
+        return oracle_policy(rig.sim.world, leg_digger)
+    grid = [(float(x), float(y)) for x, y in calib.grid_gantry_mm()]
+    return oracle_policy(rig.sim.world, gantry_digger(grid, rig.settings.legs.node_ids[0]))

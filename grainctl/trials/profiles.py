@@ -23,8 +23,10 @@ from __future__ import annotations
 import dataclasses
 from typing import TYPE_CHECKING, Any
 
+from drivers.odrive import OdriveConfig
+from grainctl.errors import TrialError
 from rigspec import legs
-from rigspec.legs import QUADRUPED_LEG_LOCATIONS, QUADRUPED_NODES
+from rigspec.legs import QUADRUPED_LEG_LOCATIONS, QUADRUPED_NODES, fixed_positions
 
 if TYPE_CHECKING:
     from grainctl.config import Settings
@@ -32,6 +34,7 @@ if TYPE_CHECKING:
 __all__ = [
     "QUADRUPED_LEG_LOCATIONS",
     "QUADRUPED_NODES",
+    "leg_positions",
     "quadruped_legs_cm",
     "quadruped_settings",
     "trial_sim_settings",
@@ -72,7 +75,6 @@ def trial_sim_settings(settings: Settings, speedup: float | None = None) -> Sett
     deadline left at the driver's default is relaxed as for the collection."""
     if settings.rig.backend != "sim":
         return settings
-    from drivers.odrive import OdriveConfig
 
     x = TRIAL_SIM_SPEEDUP if speedup is None else float(speedup)
     update: dict[str, Any] = {"sim": dataclasses.replace(settings.sim, speedup=x)}
@@ -81,3 +83,18 @@ def trial_sim_settings(settings: Settings, speedup: float | None = None) -> Sett
             settings.legs, encoder_timeout_s=TRIAL_SIM_ENCODER_TIMEOUT_S
         )
     return settings.model_copy(update=update)
+
+
+def leg_positions(settings: Settings) -> dict[int, tuple[float, float]]:
+    """Quadruped: slope (u, v) cm of each front leg of ``legs.node_ids``, from the world's
+    ``fixed_leg_nodes`` / ``fixed_leg_u_cm`` / ``fixed_leg_v_cm``."""
+    w = settings.world
+    where = fixed_positions(w.fixed_leg_nodes, w.fixed_leg_u_cm, w.fixed_leg_v_cm)
+    missing = [n for n in settings.legs.node_ids if n not in where]
+    if missing:
+        raise TrialError(
+            f"quadruped: legs.node_ids {missing} have no position; list them in "
+            "world.fixed_leg_nodes with world.fixed_leg_u_cm and world.fixed_leg_v_cm "
+            "(see grainctl.trials.profiles.quadruped_settings)"
+        )
+    return {int(n): where[int(n)] for n in settings.legs.node_ids}

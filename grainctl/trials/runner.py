@@ -55,7 +55,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from drivers.faults import CameraPlaybackEnded, DeviceFault
-from grainctl.errors import GrainctlError
+from grainctl.errors import TrialError
+from grainctl.perception import assign
 from grainctl.policy.base import (
     Candidate,
     Decision,
@@ -73,7 +74,11 @@ from grainctl.stepping import (
     durably,
     end_trial,
     fixed_leg_pixel_mask,
+    seen,
 )
+from grainctl.store import TrialStatus
+from grainctl.trials.calibrate import calibrate_on_rig as calibrate_on_rig
+from grainctl.trials.profiles import leg_positions
 from grainctl.trials.tasks import (
     LEG_LANE_HALF_CM,
     MAX_OBSTACLES,
@@ -90,10 +95,9 @@ from grainctl.trials.tasks import (
     sample_targets_for,
     spec_of,
 )
-from rigspec.legs import fixed_positions
+from rigspec.obstacles import shape_of
 
 if TYPE_CHECKING:
-    from grainctl.config import Settings
     from grainctl.perception import Calibration, Observation
     from grainctl.rig import Rig
     from grainctl.store import StepRecord, TrialRecord, TrialStore
@@ -109,10 +113,6 @@ FALLBACK_METHODS = ("grain", "vector", "baseline", "grain-plus", "grain-plan")
 StepHook = Callable[
     ["TrialRecord", "StepRecord", "Decision | None", "Observation"], "Awaitable[None] | None"
 ]
-
-
-class TrialError(GrainctlError):
-    """A trial cannot run as requested on this rig; the message says why and what next."""
 
 
 def known_methods() -> tuple[str, ...]:
@@ -335,21 +335,6 @@ def outcome_from_store(store: TrialStore, trial_id: int) -> dict[str, Any]:
 # --- the runner -------------------------------------------------------------------------
 
 
-def leg_positions(settings: Settings) -> dict[int, XY]:
-    """Quadruped: slope (u, v) cm of each front leg of ``legs.node_ids``, from the world's
-    ``fixed_leg_nodes`` / ``fixed_leg_u_cm`` / ``fixed_leg_v_cm``."""
-    w = settings.world
-    where = fixed_positions(w.fixed_leg_nodes, w.fixed_leg_u_cm, w.fixed_leg_v_cm)
-    missing = [n for n in settings.legs.node_ids if n not in where]
-    if missing:
-        raise TrialError(
-            f"quadruped: legs.node_ids {missing} have no position; list them in "
-            "world.fixed_leg_nodes with world.fixed_leg_u_cm and world.fixed_leg_v_cm "
-            "(see grainctl.trials.profiles.quadruped_settings)"
-        )
-    return {int(n): where[int(n)] for n in settings.legs.node_ids}
-
-
 @dataclass
 class _Run:
     """What a trial gathered so far (kept for the outcome whatever ends it)."""
@@ -437,7 +422,6 @@ class TrialRunner:
         """Run one trial. Raises ValueError for targets outside the workspace and
         :class:`TrialError` for a request this rig cannot run (nothing recorded then);
         a device fault ends the trial ``fault`` (returned); cancellation propagates."""
-        from grainctl.store import TrialStatus
 
         spec = spec_of(request.task)
         if spec.quadruped != self.quadruped:
@@ -696,7 +680,6 @@ class TrialRunner:
     def _identify(self, view: View, placement: Placement | None, k: int) -> list[int]:
         """Track id of each obstacle: matched to the placement (simulator), else the
         tracks across the slope, left to right."""
-        from grainctl.perception import assign
 
         tracks = [ob for ob in view.obs.obstacles if ob.missed == 0]
         if len(tracks) < k:
@@ -787,7 +770,6 @@ class TrialRunner:
         targets: dict[int, XY],
         started: float,
     ) -> StepRecord:
-        from grainctl.stepping import seen
 
         t = time.monotonic()
         truth: dict[str, Any] | None = None
@@ -878,20 +860,9 @@ class TrialRunner:
 
 
 def _radius(kind: str) -> float:
-    from rigspec.obstacles import shape_of
 
     return shape_of(kind).radius_cm
 
 
 def _since(mark: dict[str, float], now: dict[str, float]) -> dict[str, float]:
     return {k: 1000.0 * (v - mark.get(k, 0.0)) for k, v in now.items() if v - mark.get(k, 0.0) > 0}
-
-
-async def calibrate_on_rig(rig: Rig, *, ask: bool = True) -> Calibration:
-    """Calibrate from a frame of the empty slope
-    (:func:`grainctl.collect.calibration_frame`)."""
-    from grainctl.collect import calibration_frame
-    from grainctl.perception import calibrate
-
-    frame = await calibration_frame(rig, ask=ask)
-    return await asyncio.to_thread(calibrate, frame, rig.settings.perception)
