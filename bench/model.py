@@ -23,7 +23,7 @@
   ``plain_transformer_relu_efficiency`` with the layer's default activation, ReLU;
 - ``fast_vs_fp32_max_diff_cm``: largest difference of a predicted centre, the decision
   path (``dtype``) vs fp32, over the decision inputs, for both presets (a release frame
-  when present; the trained ``models/grain-release-small.pt`` and
+  when present; the trained ``grainctl/models/grain-release-small.pt`` and
   ``runs/grain-release-paper.pt`` when present, else random weights); 0 where ``dtype`` is
   fp32. ``bf16_vs_fp32_max_diff_cm`` is the same number under its former name;
 - ``train_samples_per_s_paper`` / ``train_samples_per_s_small``: training throughput
@@ -47,10 +47,11 @@ from grainctl.model import ViTConfig, build_model, preset
 from grainctl.model.inference import decide, decision_inputs, prepare_for_inference
 from grainctl.model.precision import InferencePath, inference_path
 from grainctl.representations import ActionGrid, Preprocessing, action_images, to_model_size
+from grainctl.resources import SHIPPED_MODELS
 
 ROOT = Path(__file__).resolve().parents[1]
 RELEASE = ROOT.parent / "shared" / "data" / "grain-release"
-SMALL_CKPT = ROOT / "models" / "grain-release-small.pt"
+SMALL_CKPT = SHIPPED_MODELS["grain-release-small"]
 PAPER_CKPT = ROOT / "runs" / "grain-release-paper.pt"
 
 

@@ -14,10 +14,10 @@ perception, the small model's grain policy, the store with fsyncs).
   feed and acceleration; everything else at wall time) per wall second, over whole
   trials (reset, first frame and final record included);
 - ``step_wall_ms_p50``: wall time of a whole step; ``speedup``: the emulators';
-  ``moves_per_step``; ``checkpoint``: the model used (``models/grain-sim-small.pt``,
-  else the shipped ``models/grain-release-small.pt``);
+  ``moves_per_step``; ``checkpoint``: the model used (``grainctl/models/grain-sim-small.pt``,
+  else the shipped ``grainctl/models/grain-release-small.pt``);
 - ``plan_decide_ms_p50`` / ``_p90``: a grain-plan decision (two digs ahead) over its own
-  model (``plan_checkpoint``: ``models/grain-sim-quantile.pt`` where present, else the
+  model (``plan_checkpoint``: ``grainctl/models/grain-sim-quantile.pt`` where present, else the
   grain model), made after the trials on every decision input they gave the grain policy
   (which they follow), with torch's default threads; ``plan_decisions``.
 

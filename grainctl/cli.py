@@ -27,7 +27,9 @@ PLUGINS = (
 
 
 def _add_config(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", type=Path, default=None, help="TOML config (default: config.toml)")
+    p.add_argument(
+        "--config", type=Path, default=None, help="TOML config (default: the built-in defaults)"
+    )
 
 
 def _cmd_check_config(args: argparse.Namespace) -> int:
@@ -65,7 +67,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
 
 def _cmd_sim(args: argparse.Namespace) -> int:
-    from grainctl.config import load_settings, parse_settings
+    from grainctl.config import config_base, load_settings, parse_settings
     from grainctl.rig import build_world
     from grainctl.sim_link import default_control_path, run_sim
 
@@ -74,7 +76,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         base = Path.cwd()
     else:
         settings = load_settings(args.config)
-        base = (args.config or Path("config.toml")).resolve().parent
+        base = config_base(args.config)
     control = args.control or default_control_path(settings.data_dir(base))
     return run_sim(
         settings,

@@ -66,7 +66,7 @@ from typing import IO, TYPE_CHECKING, Any
 from drivers.faults import DeviceFault
 from drivers.odrive import OdriveConfig
 from grainctl.collect_plan import PlanConfig, build_plan
-from grainctl.config import DEFAULT_CONFIG, load_settings
+from grainctl.config import config_base, load_settings
 from grainctl.errors import CollectError, GrainctlError, TrialError
 from grainctl.perception import Calibration, assign, calibrate, calibrate_command
 from grainctl.provenance import trial_provenance
@@ -783,7 +783,7 @@ def _xy(text: str) -> tuple[float, float]:
 def _load(args: argparse.Namespace) -> tuple[Settings, Path]:
 
     settings = load_settings(args.config)
-    base = (args.config or DEFAULT_CONFIG).resolve().parent
+    base = config_base(args.config)
     return settings, base
 
 
@@ -885,7 +885,9 @@ def register(subparsers: Any) -> None:
         "by default) on the configured rig into the trial store; run it again with the same "
         "options to resume.",
     )
-    p.add_argument("--config", type=Path, default=None, help="TOML config (default: config.toml)")
+    p.add_argument(
+        "--config", type=Path, default=None, help="TOML config (default: the built-in defaults)"
+    )
     p.add_argument("--trials", type=int, default=100, help="trials in the plan (default 100)")
     p.add_argument("--steps", type=int, default=10, help="excavations per trial (default 10)")
     p.add_argument("--seed", type=int, default=0, help="seed of the plan (default 0)")
@@ -932,7 +934,9 @@ def register(subparsers: Any) -> None:
     p.set_defaults(func=_cmd_collect)
 
     p = subparsers.add_parser("calibrate", help="calibrate the camera on the empty slope")
-    p.add_argument("--config", type=Path, default=None, help="TOML config (default: config.toml)")
+    p.add_argument(
+        "--config", type=Path, default=None, help="TOML config (default: the built-in defaults)"
+    )
     p.add_argument("--out", type=Path, default=None, help="folder (default: the data dir)")
     p.set_defaults(func=_cmd_calibrate)
 

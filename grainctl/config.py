@@ -26,7 +26,6 @@ from drivers.sim.rig import SimConfig
 from grainctl.errors import ConfigError
 from grainctl.perception.config import PerceptionConfig
 
-DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "config.toml"
 DATA_DIR_ENV = "GRAINCTL_DATA_DIR"
 
 _T = TypeVar("_T")
@@ -210,9 +209,17 @@ def parse_settings(data: dict[str, Any], source: str = "<config>") -> Settings:
         raise ConfigError(f"{source}: {_describe(err)}") from None
 
 
+def config_base(path: Path | str | None) -> Path:
+    """The folder a config's relative paths (``rig.data_dir``) are relative to: the
+    config file's, or the working directory when none was given."""
+    return Path(path).resolve().parent if path is not None else Path.cwd()
+
+
 def load_settings(path: Path | str | None = None) -> Settings:
-    """Read and validate a TOML config file (the embedded default when ``path`` is None)."""
-    path = Path(path) if path is not None else DEFAULT_CONFIG
+    """Read and validate a TOML config file (None: the defaults, which live in the code)."""
+    if path is None:
+        return Settings()
+    path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as err:

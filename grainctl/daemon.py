@@ -60,7 +60,7 @@ from grainctl.collect import (
     calibration_frame,
 )
 from grainctl.collect_plan import build_plan
-from grainctl.config import DEFAULT_CONFIG, Settings
+from grainctl.config import Settings, config_base
 from grainctl.errors import Conflict, GrainctlError, NotFound, Unavailable
 from grainctl.events import EventBus
 from grainctl.notify import Notifier
@@ -80,6 +80,7 @@ from grainctl.provenance import code_version, trial_provenance
 from grainctl.queue import QueueRunner
 from grainctl.representations import depth_to_jet
 from grainctl.requests import CollectRequest, InvalidRequest
+from grainctl.resources import SHIPPED_MODELS
 from grainctl.rig import Rig
 from grainctl.rigstate import RigState
 from grainctl.store import (
@@ -116,17 +117,17 @@ MEDIA_DIR = "media"  # per-trial videos, beside the store (a disposable cache)
 # ablation (trained on simulated data only), ``grain-plan`` the quantile model of the
 # outcome on the simulated rig (on hardware, until one is trained on the release, the
 # image-action ensemble, its members as the samples)
-_MODELS = DEFAULT_CONFIG.parent / "models"
+_MODELS = SHIPPED_MODELS
 DEFAULT_CHECKPOINTS: dict[str, dict[str, Path]] = {
     "sim": {
-        "image": _MODELS / "grain-sim-small.pt",
-        "vector": _MODELS / "grain-sim-vector.pt",
-        "plan": _MODELS / "grain-sim-quantile.pt",
+        "image": _MODELS["grain-sim-small"],
+        "vector": _MODELS["grain-sim-vector"],
+        "plan": _MODELS["grain-sim-quantile"],
     },
     "hardware": {
-        "image": _MODELS / "grain-release-small.pt",
-        "vector": _MODELS / "grain-sim-vector.pt",
-        "plan": _MODELS / "grain-release-small.pt",
+        "image": _MODELS["grain-release-small"],
+        "vector": _MODELS["grain-sim-vector"],
+        "plan": _MODELS["grain-release-small"],
     },
 }
 # the depth view: an obstacle's circle (the hemisphere's radius), a target's square (half
@@ -433,7 +434,7 @@ class Daemon:
         self.settings = settings
         self.config_path = config_path  # the config file given (its digest is recorded)
         self.data_dir = (
-            Path(data_dir) if data_dir is not None else settings.data_dir(DEFAULT_CONFIG.parent)
+            Path(data_dir) if data_dir is not None else settings.data_dir(config_base(config_path))
         )
         self.state = RigState.IDLE
         self.reason = ""  # why the state is fault/estopped

@@ -185,7 +185,9 @@ def register(subparsers: Any) -> None:
         description="Record the configured depth stream through librealsense's recorder; "
         "play it back with camera.playback in the config.",
     )
-    p.add_argument("--config", type=Path, default=None, help="TOML config (default: config.toml)")
+    p.add_argument(
+        "--config", type=Path, default=None, help="TOML config (default: the built-in defaults)"
+    )
     p.add_argument("--out", type=Path, required=True, help="the recording to write (.db3)")
     p.add_argument("--seconds", type=float, required=True, help="how long to record (s)")
     p.add_argument(

@@ -9,7 +9,7 @@ import uvicorn
 from uvicorn.protocols.http.httptools_impl import STATUS_LINE, HttpToolsProtocol
 
 from grainctl.api import create_app
-from grainctl.config import DEFAULT_CONFIG, Settings
+from grainctl.config import Settings, config_base
 from grainctl.notify import require_secret
 
 # A request's line and headers, bytes: h11's default bound (httptools has none)
@@ -95,7 +95,7 @@ def serve(
     config_path: Path | None = None,
 ) -> int:
     # a relative data_dir is relative to the config file's folder
-    base = (config_path or DEFAULT_CONFIG).resolve().parent
+    base = config_base(config_path)
     # here, not in the lifespan: a missing webhook secret stops start-up with one line
     require_secret(settings.notify)
     app = create_app(settings, data_dir=settings.data_dir(base), config_path=config_path)

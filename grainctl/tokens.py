@@ -227,10 +227,10 @@ def tokens_path(args: argparse.Namespace) -> Path:
     as ``grainctl serve`` finds it."""
     if args.data_dir is not None:
         return Path(args.data_dir) / TOKENS_FILE
-    from grainctl.config import DEFAULT_CONFIG, load_settings
+    from grainctl.config import config_base, load_settings
 
     settings = load_settings(args.config)
-    base = Path(args.config or DEFAULT_CONFIG).resolve().parent
+    base = config_base(args.config)
     return settings.data_dir(base) / TOKENS_FILE
 
 
@@ -278,7 +278,7 @@ def register(subparsers: Any) -> None:
 
     def common(q: argparse.ArgumentParser) -> None:
         q.add_argument(
-            "--config", type=Path, default=None, help="TOML config (default: config.toml)"
+            "--config", type=Path, default=None, help="TOML config (default: the built-in defaults)"
         )
         q.add_argument(
             "--data-dir",

@@ -21,15 +21,15 @@ from grainctl.api import camera, events, history, system, trials
 from grainctl.api import queue as trial_queue
 from grainctl.api.auth import ApiToken, resolve_token
 from grainctl.api.limits import BodyLimit
-from grainctl.config import DEFAULT_CONFIG, Settings
+from grainctl.config import Settings, config_base
 from grainctl.daemon import Daemon
 from grainctl.errors import Conflict, NotFound, Unavailable
+from grainctl.resources import STATIC_DIR
 from grainctl.tokens import TOKENS_FILE, TokenSet
 
 logger = logging.getLogger(__name__)
 
 MAX_BODY_BYTES = 64 * 1024
-STATIC_DIR = Path(__file__).resolve().parent / "static"
 
 
 def _finite(value: Any) -> Any:
@@ -71,7 +71,7 @@ def create_app(
     the generated API token, the named tokens); ``token`` is the API token (default: see
     :func:`resolve_token`); ``preload_model`` see :class:`Daemon`; ``config_path`` is
     the config file the settings were read from (None: none given), recorded by digest."""
-    folder = Path(data_dir) if data_dir is not None else settings.data_dir(DEFAULT_CONFIG.parent)
+    folder = Path(data_dir) if data_dir is not None else settings.data_dir(config_base(config_path))
     # first: a bad token file stops the start (TokenFileError) before anything is written
     named_tokens = TokenSet(folder / TOKENS_FILE)
     resolved = ApiToken(token, "given") if token else resolve_token(settings.api.token, folder)

@@ -88,7 +88,7 @@ class ModelPredictor:
         except CheckpointError as err:
             raise CheckpointError(
                 f"{err}; give the path of a checkpoint written by `grainctl-model train` "
-                "(the shipped one is models/grain-release-small.pt)"
+                "(the shipped one is grainctl/models/grain-release-small.pt)"
             ) from None
         self.checkpoint: Checkpoint = ckpt
         self.calibration = calibration

@@ -32,7 +32,7 @@ def _names(text: str, allowed: tuple[str, ...], what: str) -> tuple[str, ...]:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from grainctl.config import DEFAULT_CONFIG, load_settings
+    from grainctl.config import config_base, load_settings
     from grainctl.trials.evaluate import (
         DEFAULT_CHECKPOINT,
         DEFAULT_PLAN_CHECKPOINT,
@@ -47,7 +47,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     )
 
     settings = load_settings(args.config)
-    base = (args.config or DEFAULT_CONFIG).resolve().parent
+    base = config_base(args.config)
     try:
         config = EvaluateConfig(
             tasks=_names(args.task, TASKS, "--task"),
@@ -104,7 +104,9 @@ def register(subparsers: Any) -> None:
         "final positions as a markdown table, and write report.md, report.json and a "
         "trajectory plot per trial in --out.",
     )
-    p.add_argument("--config", type=Path, default=None, help="TOML config (default: config.toml)")
+    p.add_argument(
+        "--config", type=Path, default=None, help="TOML config (default: the built-in defaults)"
+    )
     p.add_argument(
         "--task", default="single", help=f"comma-separated tasks: {', '.join(TASKS)}, or all"
     )
@@ -125,7 +127,7 @@ def register(subparsers: Any) -> None:
         "--plan-checkpoint",
         type=Path,
         default=None,
-        help="grain-plan's model (default: models/grain-sim-quantile.pt)",
+        help="grain-plan's model (default: grainctl/models/grain-sim-quantile.pt)",
     )
     p.add_argument(
         "--plan-depth", type=int, default=2, choices=(1, 2), help="grain-plan's lookahead (2)"

@@ -53,6 +53,7 @@ from grainctl.errors import EvaluateError
 from grainctl.policy import METHOD_MODEL, make_policy
 from grainctl.policy.plan import PlanConfig
 from grainctl.provenance import trial_provenance
+from grainctl.resources import SHIPPED_MODELS
 from grainctl.rig import DIRECT_SPEEDUP, DirectRig, Rig
 from grainctl.stepping import FaultLatch
 from grainctl.store import TrialStore
@@ -80,10 +81,9 @@ if TYPE_CHECKING:
 
 logger = logging.getLogger(__name__)
 
-ROOT = Path(__file__).resolve().parents[2]
-DEFAULT_CHECKPOINT = ROOT / "models" / "grain-sim-small.pt"
-DEFAULT_PLAN_CHECKPOINT = ROOT / "models" / "grain-sim-quantile.pt"
-DEFAULT_VECTOR_CHECKPOINT = ROOT / "models" / "grain-sim-vector.pt"
+DEFAULT_CHECKPOINT = SHIPPED_MODELS["grain-sim-small"]
+DEFAULT_PLAN_CHECKPOINT = SHIPPED_MODELS["grain-sim-quantile"]
+DEFAULT_VECTOR_CHECKPOINT = SHIPPED_MODELS["grain-sim-vector"]
 EVAL_SIM_SPEEDUP = 50.0
 METHOD_LABELS = {
     "grain": "GRAIN",

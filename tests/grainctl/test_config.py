@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from grainctl.config import DEFAULT_CONFIG, load_settings, parse_settings
+from grainctl.config import Settings, load_settings, parse_settings
 from grainctl.errors import ConfigError
 
 
@@ -13,7 +13,7 @@ def test_embedded_default_is_the_simulated_rig() -> None:
     assert s.rig.backend == "sim"
     assert s.api.host == "127.0.0.1"
     assert s.legs.rev_per_s == pytest.approx(0.33)
-    assert DEFAULT_CONFIG.is_file()
+    assert s == Settings()  # no file: the defaults, which live in the code
 
 
 @pytest.mark.parametrize(

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 import grainctl
-from grainctl.config import DEFAULT_CONFIG, parse_settings
+from grainctl.config import parse_settings
 from grainctl.provenance import (
     code_version,
     describe_code,
@@ -20,6 +20,8 @@ from grainctl.provenance import (
     settings_sha256,
     trial_provenance,
 )
+
+EXAMPLE_CONFIG = Path(__file__).resolve().parents[2] / "config.toml"  # the defaults, annotated
 
 
 def sim_settings(**sections: dict[str, object]) -> object:
@@ -84,10 +86,10 @@ def test_code_version_names_the_checkout_commit(tmp_path: Path) -> None:
 def test_trial_provenance_digests_what_was_given(tmp_path: Path) -> None:
     ckpt = tmp_path / "m.pt"
     ckpt.write_bytes(b"weights")
-    prov = trial_provenance(sim_settings(), checkpoint=ckpt, config_path=DEFAULT_CONFIG)
+    prov = trial_provenance(sim_settings(), checkpoint=ckpt, config_path=EXAMPLE_CONFIG)
     assert prov["checkpoint"] == "m.pt"
     assert prov["checkpoint_sha256"] == hashlib.sha256(b"weights").hexdigest()
-    assert prov["config_sha256"] == hashlib.sha256(DEFAULT_CONFIG.read_bytes()).hexdigest()
+    assert prov["config_sha256"] == hashlib.sha256(EXAMPLE_CONFIG.read_bytes()).hexdigest()
     none = trial_provenance(sim_settings(), checkpoint=tmp_path / "gone.pt")
     assert none["checkpoint"] == "gone.pt" and none["checkpoint_sha256"] is None
     assert none["config_sha256"] is None and none["settings_sha256"] == prov["settings_sha256"]

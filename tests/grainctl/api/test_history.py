@@ -16,12 +16,13 @@ from fastapi.testclient import TestClient
 
 import grainctl
 from grainctl.api import create_app
-from grainctl.config import DEFAULT_CONFIG
 from grainctl.daemon import DEFAULT_CHECKPOINTS
 from grainctl.history import CSV_FIELDS
 from grainctl.provenance import settings_sha256
 from grainctl.store import TrialStore
 from tests.grainctl.api.support import AUTH, TOKEN, sim_settings, wait_trial_end
+
+ROOT = Path(__file__).resolve().parents[3]
 
 M = {"kind": "manipulate", "task": "single", "max_steps": 1, "seed": 2}
 
@@ -163,7 +164,7 @@ def test_bad_filters_answer_422_naming_the_parameter(client: TestClient) -> None
 
 def test_a_config_file_given_is_recorded_by_digest(tmp_path: Path) -> None:
     config = tmp_path / "rig.toml"
-    config.write_text(DEFAULT_CONFIG.read_text() + "\n# this rig\n")
+    config.write_text((ROOT / "config.toml").read_text() + "\n# this rig\n")
     app = create_app(
         sim_settings(), token=TOKEN, data_dir=tmp_path, preload_model=False, config_path=config
     )

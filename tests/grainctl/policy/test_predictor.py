@@ -33,8 +33,9 @@ from grainctl.policy import (
 )
 from grainctl.policy.predictor import ModelPredictor
 from grainctl.representations import Preprocessing, action_images
+from grainctl.resources import SHIPPED_MODELS
 
-SMALL = Path(__file__).resolve().parents[3] / "models" / "grain-release-small.pt"
+SMALL = SHIPPED_MODELS["grain-release-small"]
 HOME_MM = (0.0, 0.0)
 
 pytestmark = pytest.mark.skipif(not SMALL.is_file(), reason=f"{SMALL} not present")

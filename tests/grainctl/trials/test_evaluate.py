@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from grainctl.cli import main
+from grainctl.resources import SHIPPED_MODELS
 from grainctl.trials.evaluate import (
     EvalProgress,
     EvaluateConfig,
@@ -23,7 +24,7 @@ from grainctl.trials.evaluate import (
 from grainctl.trials.runner import TrialOutcome
 
 ROOT = Path(__file__).resolve().parents[3]
-SHIPPED = ROOT / "models" / "grain-release-small.pt"
+SHIPPED = SHIPPED_MODELS["grain-release-small"]
 
 
 def _outcome(method: str, success: bool, final: float, preds: tuple[float, ...]) -> TrialOutcome:
