@@ -40,6 +40,17 @@ def _cmd_check_config(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_config_dump(args: argparse.Namespace) -> int:
+    from grainctl.config import dump_settings, load_settings
+
+    text = dump_settings(load_settings(args.config))
+    if args.output is None:
+        sys.stdout.write(text)
+    else:
+        args.output.write_text(text, encoding="utf-8")
+    return 0
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     module = importlib.import_module(f"bench.{args.name}")
     # Options after the name: --json and --quick are the command's; the rest go to the
@@ -122,6 +133,15 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("check-config", help="validate a config file and print it resolved")
     _add_config(p)
     p.set_defaults(func=_cmd_check_config)
+
+    p = sub.add_parser("config", help="the settings as a config file")
+    config_sub = p.add_subparsers(dest="config_command", required=True)
+    p = config_sub.add_parser(
+        "dump", help="write every key of the settings (the defaults, or --config's) as TOML"
+    )
+    _add_config(p)
+    p.add_argument("-o", "--output", type=Path, default=None, help="write here (default: stdout)")
+    p.set_defaults(func=_cmd_config_dump)
 
     p = sub.add_parser("bench", help="run a benchmark and print one JSON object")
     p.add_argument("name", choices=BENCHES)

@@ -9,6 +9,8 @@ the key and the reason.
 from __future__ import annotations
 
 import dataclasses
+import json
+import math
 import os
 import tomllib
 from pathlib import Path
@@ -27,6 +29,9 @@ from grainctl.errors import ConfigError
 from grainctl.perception.config import PerceptionConfig
 
 DATA_DIR_ENV = "GRAINCTL_DATA_DIR"
+# the legs' default CAN interface (drivers.odrive.OdriveConfig): python-can's bus inside
+# one process, which only the simulated rig's emulated boards are on
+SIM_CAN_INTERFACE = OdriveConfig().interface
 
 _T = TypeVar("_T")
 _STRICT = ConfigDict(extra="forbid")
@@ -165,8 +170,16 @@ class Settings(BaseModel):
     def _shared_facts(self) -> Settings:
         """Where two sections state one fact of the rig, they must agree: the simulated
         world (used whenever the rig is simulated) and perception both know the tank's
-        size and where the gantry's origin lies on the slope."""
+        size and where the gantry's origin lies on the slope. A real rig names its CAN
+        adapter: the legs' default interface is the simulator's in-process bus."""
         if not self.rig.simulated:
+            if self.legs.interface == SIM_CAN_INTERFACE:
+                raise ValueError(
+                    "legs.interface: a real rig (rig.backend = 'hardware') names its CAN "
+                    "adapter (socketcan, pcan, slcan, ...; see docs/HARDWARE.md); "
+                    f"{SIM_CAN_INTERFACE!r}, the default, is python-can's in-process bus, "
+                    "which no leg is on"
+                )
             return self
         w, p = self.world, self.perception
         if p.tank_cm != (w.tank_cm, w.tank_cm):
@@ -194,11 +207,12 @@ class Settings(BaseModel):
 def _describe(err: ValidationError) -> str:
     lines = []
     for e in err.errors():
-        key = ".".join(str(p) for p in e["loc"]) or "(top level)"
+        key = ".".join(str(p) for p in e["loc"])
         msg = e["msg"].removeprefix("Value error, ")
         if e["type"] in ("extra_forbidden", "unexpected_keyword_argument"):
             msg = "unknown key"
-        lines.append(f"{key}: {msg}")
+        # checks across sections (no location) name their keys themselves
+        lines.append(f"{key}: {msg}" if key else msg)
     return "; ".join(lines)
 
 
@@ -229,3 +243,45 @@ def load_settings(path: Path | str | None = None) -> Settings:
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{path}: not valid TOML: {err}") from None
     return parse_settings(data, str(path))
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if not math.isfinite(v):
+            raise ValueError(f"{v!r} has no TOML form here")
+        return repr(float(f"{v:.12g}"))  # 0.9, not 0.8999999999999999 (3 x 0.3)
+    if isinstance(v, str):
+        return json.dumps(v)  # a JSON string is a TOML basic string
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise ValueError(f"{v!r} has no TOML form here")
+
+
+def settings_toml(settings: Settings, *, header: str = "", exclude: tuple[str, ...] = ()) -> str:
+    """The settings as a TOML config file (every key written but the sections in
+    ``exclude``; None values left out)."""
+    lines = [f"# {line}" for line in header.splitlines()]
+    for section, values in settings.model_dump(mode="json").items():
+        if section in exclude:
+            continue
+        if isinstance(values, dict) and any(isinstance(v, dict) for v in values.values()):
+            raise ValueError(f"[{section}] has a nested table")
+        lines.append(f"\n[{section}]")
+        for key, value in values.items():
+            if value is not None:
+                lines.append(f"{key} = {_toml_value(value)}")
+    return "\n".join(lines) + "\n"
+
+
+DUMP_HEADER = """grainctl settings: every key, at the values in effect (`grainctl config dump`).
+A config file needs only the keys it changes: the others keep these defaults."""
+
+
+def dump_settings(settings: Settings | None = None) -> str:
+    """The whole settings (the defaults when None) as a TOML config file that loads back
+    to the same settings."""
+    return settings_toml(settings if settings is not None else Settings(), header=DUMP_HEADER)

@@ -23,7 +23,6 @@ import contextlib
 import dataclasses
 import json
 import logging
-import math
 import os
 import signal
 import subprocess
@@ -37,6 +36,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 from drivers.faults import TransportLost
 from drivers.sim.control import WorldOps, poses_from_json
 from grainctl.config import Settings, parse_settings
+from grainctl.config import settings_toml as settings_toml
 from grainctl.errors import GrainctlError
 from rigspec.obstacles import ObstaclePose
 
@@ -196,38 +196,6 @@ def hardware_settings(settings: Settings, hello: dict[str, Any], control: str | 
         doc["gantry"] = hello["gantry"]
     doc["legs"] = hello["legs"]
     return parse_settings(doc, "the simulator's config")
-
-
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        if not math.isfinite(v):
-            raise ValueError(f"{v!r} has no TOML form here")
-        return repr(float(f"{v:.12g}"))  # 0.9, not 0.8999999999999999 (3 x 0.3)
-    if isinstance(v, str):
-        return json.dumps(v)  # a JSON string is a TOML basic string
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise ValueError(f"{v!r} has no TOML form here")
-
-
-def settings_toml(settings: Settings, *, header: str = "", exclude: tuple[str, ...] = ()) -> str:
-    """The settings as a TOML config file (every key written but the sections in
-    ``exclude``; None values left out)."""
-    lines = [f"# {line}" for line in header.splitlines()]
-    for section, values in settings.model_dump(mode="json").items():
-        if section in exclude:
-            continue
-        if isinstance(values, dict) and any(isinstance(v, dict) for v in values.values()):
-            raise ValueError(f"[{section}] has a nested table")
-        lines.append(f"\n[{section}]")
-        for key, value in values.items():
-            if value is not None:
-                lines.append(f"{key} = {_toml_value(value)}")
-    return "\n".join(lines) + "\n"
 
 
 def default_control_path(data_dir: Path) -> Path:

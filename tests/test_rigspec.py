@@ -46,5 +46,11 @@ def test_sections_sharing_a_fact_must_agree() -> None:
     )
     assert ok.world.tank_cm == 40.0
     # on a real rig the simulated world is not used, so it does not have to agree
-    hw = parse_settings({"rig": {"backend": "hardware"}, "world": {"tank_cm": 40.0}})
+    hw = parse_settings(
+        {
+            "rig": {"backend": "hardware"},
+            "legs": {"interface": "socketcan"},
+            "world": {"tank_cm": 40.0},
+        }
+    )
     assert hw.perception.tank_cm == (TANK_CM, TANK_CM)

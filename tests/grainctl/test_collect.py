@@ -165,7 +165,7 @@ def test_sim_settings_of_the_collection() -> None:
     assert s.legs.encoder_timeout_s == COLLECT_SIM_ENCODER_TIMEOUT_S
     s = sim_settings(parse_settings({"legs": {"encoder_timeout_s": 0.2}}), 20.0)
     assert s.sim.speedup == 20.0 and s.legs.encoder_timeout_s == 0.2  # set in the config
-    hw = parse_settings({"rig": {"backend": "hardware"}})
+    hw = parse_settings({"rig": {"backend": "hardware"}, "legs": {"interface": "socketcan"}})
     assert sim_settings(hw) == hw
 
 

@@ -46,7 +46,8 @@ def host() -> Iterator[SimHost]:
 def test_the_backends_and_sim_socket_in_the_config() -> None:
     assert parse_settings({"rig": {"backend": "sim-process"}}).rig.simulated
     assert parse_settings({"rig": {"sim_socket": "/run/sim.sock"}}).rig.simulated
-    assert not parse_settings({"rig": {"backend": "hardware"}}).rig.simulated
+    hw = {"rig": {"backend": "hardware"}, "legs": {"interface": "socketcan"}}
+    assert not parse_settings(hw).rig.simulated
     with pytest.raises(ConfigError, match=r"rig\.backend"):
         parse_settings({"rig": {"backend": "simulator"}})
 
