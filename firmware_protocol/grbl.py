@@ -664,7 +664,13 @@ class GrblHostParser:
 
     Realtime bytes are taken out wherever they appear, even mid-line. Other bytes of
     0x80 and above are dropped. A line ends at ``\\r`` or ``\\n``; GRBL answers an empty
-    line with ``ok`` too, so ``\\r\\n`` gives two lines. Used by the emulator.
+    line with ``ok`` too, so ``\\r\\n`` gives two lines.
+
+    The rule stated as one function, for reading a host's byte stream whole (a capture,
+    a test). The emulator (:mod:`drivers.sim.grbl_emulator`) applies the same rule byte
+    by byte as each byte arrives, because it also keeps GRBL's receive buffer
+    (:data:`RX_BUFFER_SIZE` bytes, overflow dropped) between the split and the line
+    reader; its wire log agrees with this parser (tests/drivers/sim).
     """
 
     def __init__(self, max_line: int = 1024) -> None:

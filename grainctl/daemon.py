@@ -176,7 +176,7 @@ class LiveTrial:
     override: tuple[str, str] | None = None
     resume: asyncio.Event = field(default_factory=asyncio.Event)
     task: asyncio.Task[None] | None = None
-    error: BaseException | None = None
+    error: Exception | None = None
     success: bool | None = None  # as recorded (completed trials)
     reason: str | None = None  # as recorded
 
@@ -1072,6 +1072,7 @@ class Daemon:
         assert rig is not None and calib is not None and self.store is not None
         if request.obstacles and rig.simulator is None:
             raise InvalidRequest("obstacles", "obstacle placement is for the simulated rig only")
+        request.check_tank(self.settings.perception.tank_cm)
         try:
             plan = build_plan(request.plan_config(), self.settings.perception)
         except ValueError as err:
@@ -1129,6 +1130,10 @@ class Daemon:
             raise InvalidRequest(
                 "task", f"task {request.task!r} cannot run on this rig (rig.mode = {runner.mode!r})"
             )
+        try:
+            request.check_tank(runner.tank_cm)
+        except ValueError as err:
+            raise InvalidRequest("obstacles", str(err)) from None
         try:
             request.check_workspace(runner.workspace)
         except ValueError as err:
@@ -1219,7 +1224,7 @@ class Daemon:
             await run()
         except asyncio.CancelledError:
             logger.info("trial %s: stopped (%s)", live.id, live.override)
-        except BaseException as err:
+        except Exception as err:  # KeyboardInterrupt, SystemExit: the process is ending
             live.error = err
             fault = _device_fault(err)
             if isinstance(err, _TrialFault):

@@ -519,9 +519,14 @@ def check_body(
 ) -> None:
     """Refuse (``ValidationError``, :class:`InvalidRequest`, ``ValueError``) a trial body
     that ``POST /api/trials`` would refuse before starting anything: out of range, a task
-    that this rig does not run (``tasks``: the daemon's), targets outside ``workspace``
-    (the rig's, None before a calibration)."""
+    that this rig does not run (``tasks``: the daemon's), obstacles outside the tank and
+    targets outside ``workspace`` (the rig's, None before a calibration)."""
     request = trial_request(body)
+    if workspace is not None:
+        try:
+            request.check_tank(workspace.tank_cm)
+        except ValueError as err:  # InvalidRequest included
+            raise InvalidRequest("obstacles", str(err)) from None
     if body.get("kind") != "manipulate":
         return
     if request.task not in tasks:

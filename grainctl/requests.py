@@ -18,7 +18,6 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from grainctl.collect_plan import GROUPS, PAPER_GROUP_TRIALS, PlanConfig
-from grainctl.perception.config import PerceptionConfig
 from grainctl.trials.runner import MAX_STEPS, TrialRequest
 from grainctl.trials.tasks import MAX_OBSTACLES, spec_of
 from rigspec.obstacles import KINDS, shape_of
@@ -63,16 +62,9 @@ class CollectRequest:
             if self.n_obstacles != len(self.obstacles):
                 raise InvalidRequest("obstacles", "n_obstacles must equal len(obstacles)")
             r = shape_of(self.obstacle).radius_cm
-            tank_u, tank_v = PerceptionConfig().tank_cm
             for i, (u, v) in enumerate(self.obstacles):
                 if not (math.isfinite(u) and math.isfinite(v)):
                     raise InvalidRequest("obstacles", f"obstacles[{i}] must be finite")
-                if not (r <= u <= tank_u - r and r <= v <= tank_v - r):
-                    raise InvalidRequest(
-                        "obstacles",
-                        f"obstacles[{i}] ({u:g}, {v:g}) cm is outside the tank "
-                        f"(u within {r:g}-{tank_u - r:g}, v within {r:g}-{tank_v - r:g} cm)",
-                    )
                 for j, (a, b) in enumerate(self.obstacles[:i]):
                     if math.hypot(u - a, v - b) < 2 * r:
                         raise InvalidRequest(
@@ -84,6 +76,19 @@ class CollectRequest:
             name, _, rest = str(err).partition(" ")
             name = {"steps": "max_steps", "obstacles": "n_obstacles"}.get(name, name)
             raise InvalidRequest(name, f"{name} {rest}") from None
+
+    def check_tank(self, tank_cm: tuple[float, float]) -> None:
+        """:class:`InvalidRequest` unless every placed obstacle lies wholly inside the
+        tank ``tank_cm`` (across, downhill cm: the rig's ``perception.tank_cm``)."""
+        r = shape_of(self.obstacle).radius_cm
+        tank_u, tank_v = tank_cm
+        for i, (u, v) in enumerate(self.obstacles):
+            if not (r <= u <= tank_u - r and r <= v <= tank_v - r):
+                raise InvalidRequest(
+                    "obstacles",
+                    f"obstacles[{i}] ({u:g}, {v:g}) cm is outside the tank "
+                    f"(u within {r:g}-{tank_u - r:g}, v within {r:g}-{tank_v - r:g} cm)",
+                )
 
     def plan_config(self) -> Any:
         weights = PAPER_GROUP_TRIALS

@@ -187,8 +187,8 @@ class TrialRequest:
                 except ValueError as err:
                     raise ValueError(f"obstacles[{i}]: {err}") from None
                 uu, vv = _xy((u, v), f"obstacles[{i}]")
-                if not (0.0 <= uu <= 60.0 and 0.0 <= vv <= 60.0):
-                    raise ValueError(f"obstacles[{i}] must lie inside the tank (0-60 cm)")
+                if uu < 0.0 or vv < 0.0:  # the far walls are the rig's (check_tank)
+                    raise ValueError(f"obstacles[{i}] must lie inside the tank (u, v >= 0 cm)")
                 obs.append((str(kind), uu, vv))
             object.__setattr__(self, "obstacles", tuple(obs))
         if self.targets is not None:
@@ -202,6 +202,17 @@ class TrialRequest:
                     raise ValueError(f"targets[{i}] must be a list of (u_cm, v_cm) targets")
                 tg.append(tuple(_xy(t, f"targets[{i}][{j}]") for j, t in enumerate(ts)))
             object.__setattr__(self, "targets", tuple(tg))
+
+    def check_tank(self, tank_cm: tuple[float, float]) -> None:
+        """ValueError naming the first placed obstacle outside the tank ``tank_cm``
+        (across, downhill cm: the rig's ``perception.tank_cm``)."""
+        tu, tv = tank_cm
+        for i, (_, u, v) in enumerate(self.obstacles or ()):
+            if not (0.0 <= u <= tu and 0.0 <= v <= tv):
+                raise ValueError(
+                    f"obstacles[{i}] must lie inside the tank (u within 0-{tu:g}, "
+                    f"v within 0-{tv:g} cm)"
+                )
 
     def check_workspace(self, space: Workspace) -> None:
         """ValueError naming the first target outside ``space``."""
@@ -393,6 +404,7 @@ class TrialRunner:
             aside_clearance_cm=o.aside_clearance_cm,
         )
         tank = calib.config.tank_cm
+        self.tank_cm = tank  # (across, downhill) cm
         if self.quadruped:
             self.legs_cm = leg_positions(rig.settings)
             self.candidates = tuple(Candidate(n, uv) for n, uv in self.legs_cm.items())
@@ -429,6 +441,7 @@ class TrialRunner:
             raise TrialError(
                 f"task {request.task!r} needs rig.mode = {need!r}; this rig is {self.mode!r}"
             )
+        request.check_tank(self.tank_cm)
         request.check_workspace(self.workspace)
         self.faults.check()
         first: View | None = None

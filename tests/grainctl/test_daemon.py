@@ -277,3 +277,29 @@ async def test_a_trial_ended_by_the_shutdown_is_logged_as_it_is_recorded(
     ]
     assert ends == [f"trial {trial_id} {trial.status}: {trial.reason}"], ends
     assert trial.reason == "the daemon shut down"
+
+
+async def test_a_trial_task_lets_the_process_end(daemon: Daemon) -> None:
+    """SystemExit and KeyboardInterrupt raised by a trial's code are not taken for the
+    trial's failure: they leave the trial task (its end still recorded by the daemon)."""
+    from grainctl.daemon import LiveTrial
+    from grainctl.stepping import FaultLatch
+
+    loop = asyncio.get_running_loop()
+    for stop in (SystemExit(3), KeyboardInterrupt()):
+        live = LiveTrial(
+            kind="manipulate",
+            method="baseline",
+            task_name="single",
+            request={},
+            faults=FaultLatch(),
+            created=loop.create_future(),
+        )
+        daemon.trial = live
+
+        async def run(stop: BaseException = stop) -> None:
+            raise stop
+
+        with pytest.raises(type(stop)):
+            await daemon._run_trial(live, run)
+        assert daemon.trial is None and live.error is None

@@ -433,3 +433,25 @@ def test_a_held_clock_stops_the_carriage_while_the_board_answers() -> None:
             assert host.wait_status(lambda st: st.state == "Idle").mpos[0] == pytest.approx(20.0)
         finally:
             host.close()
+
+
+def test_the_emulator_splits_input_as_the_host_parser_does(emu: GrblEmulator, host: Client) -> None:
+    # realtime bytes mid-line, a byte above 0x7f, CR LF (two lines), a line left open
+    stream = b"$I?\n$G\x85\xfe\r\n?$$"
+    _unlocked(host)
+    t0 = time.monotonic()
+    host.send(stream + b"\n")
+    assert emu.wait_wire(0x85, after=t0, timeout=2.0) is not None
+    deadline = time.monotonic() + 2.0
+    expected = grbl.GrblHostParser().feed(stream + b"\n")
+    seen: list[object] = []
+    while time.monotonic() < deadline:
+        seen = [
+            grbl.Realtime(e.data[0]) if e.kind == "realtime" else e.data.decode("ascii")
+            for e in emu.wire_log()
+            if e.direction == "rx" and e.t >= t0
+        ]
+        if len(seen) >= len(expected):
+            break
+        time.sleep(0.01)
+    assert seen == expected
