@@ -33,14 +33,15 @@ class InvalidRequest(ValueError):
 
 @dataclass(frozen=True)
 class CollectRequest:
-    """One trial of the paper's collection protocol, run by :class:`Collector`.
+    """One trial of the paper's collection protocol, run by :class:`grainctl.collect.Collector`.
 
     ``method`` is the plan group (``same_location``, ``same_start``, ``vary_both``; None
     draws it as the paper's proportions do for the seed); ``max_steps`` excavations;
     ``seed`` seeds the plan (obstacle start, locations, the simulated slope);
     ``obstacles`` (simulated rig only) places the obstacles at these ``(u, v)`` cm
-    instead of the plan's starts; ``confirm_reset`` waits for :meth:`Daemon.continue_`
-    before the trial (None: on hardware only).
+    instead of the plan's starts (held to the rig's tank by :meth:`check_tank`);
+    ``confirm_reset`` waits for :meth:`grainctl.daemon.Daemon.continue_` before the
+    trial (None: on hardware only).
     """
 
     method: str | None = None
