@@ -59,7 +59,7 @@ def test_request_defaults_follow_the_task() -> None:
         ({"seed": -1}, "seed"),
         ({"k": 2, "obstacles": [("hemisphere", 30, 20)]}, "obstacles"),
         ({"obstacles": [("brick", 30, 20)]}, r"obstacles\[0\]"),
-        ({"obstacles": [("hemisphere", 30, 80)]}, r"obstacles\[0\]"),
+        ({"obstacles": [("hemisphere", 30, -5)]}, r"obstacles\[0\]"),  # the far walls: check_tank
         ({"k": 1, "targets": [[(30, 33)], [(25, 31)]]}, "targets"),
         ({"targets": [[(30, 33), (30, 35), (30, 37)]]}, r"targets\[0\]"),
         ({"targets": [[(30, float("nan"))]]}, r"targets\[0\]\[0\]"),
