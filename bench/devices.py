@@ -89,7 +89,7 @@ async def _estop_latencies(rig: Rig, n: int) -> list[float]:
                     None,
                 )
             if t_can is None:
-                seen = {}
+                seen: dict[int, float] = {}
                 for f in rig.sim.odrive.received(since=t0):
                     if f.arbitration_id & 0x1F == estop_id:
                         seen.setdefault(f.node_id, f.t)

@@ -27,7 +27,9 @@ PLUGINS = (
 
 
 def _add_config(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", type=Path, default=None, help="TOML config (default: config.toml)")
+    p.add_argument(
+        "--config", type=Path, default=None, help="TOML config (default: the built-in defaults)"
+    )
 
 
 def _cmd_check_config(args: argparse.Namespace) -> int:
@@ -35,6 +37,17 @@ def _cmd_check_config(args: argparse.Namespace) -> int:
 
     settings = load_settings(args.config)
     print(json.dumps(settings.model_dump(mode="json"), indent=2))
+    return 0
+
+
+def _cmd_config_dump(args: argparse.Namespace) -> int:
+    from grainctl.config import dump_settings, load_settings
+
+    text = dump_settings(load_settings(args.config))
+    if args.output is None:
+        sys.stdout.write(text)
+    else:
+        args.output.write_text(text, encoding="utf-8")
     return 0
 
 
@@ -65,7 +78,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
 
 def _cmd_sim(args: argparse.Namespace) -> int:
-    from grainctl.config import load_settings, parse_settings
+    from grainctl.config import config_base, load_settings, parse_settings
+    from grainctl.rig import build_world
     from grainctl.sim_link import default_control_path, run_sim
 
     if args.child:  # the settings come from the parent, on the first line of stdin
@@ -73,10 +87,11 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         base = Path.cwd()
     else:
         settings = load_settings(args.config)
-        base = (args.config or Path("config.toml")).resolve().parent
+        base = config_base(args.config)
     control = args.control or default_control_path(settings.data_dir(base))
     return run_sim(
         settings,
+        world=build_world(settings, streamed=True),
         control=control,
         print_config=args.print_config,
         config_out=args.config_out,
@@ -118,6 +133,15 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("check-config", help="validate a config file and print it resolved")
     _add_config(p)
     p.set_defaults(func=_cmd_check_config)
+
+    p = sub.add_parser("config", help="the settings as a config file")
+    config_sub = p.add_subparsers(dest="config_command", required=True)
+    p = config_sub.add_parser(
+        "dump", help="write every key of the settings (the defaults, or --config's) as TOML"
+    )
+    _add_config(p)
+    p.add_argument("-o", "--output", type=Path, default=None, help="write here (default: stdout)")
+    p.set_defaults(func=_cmd_config_dump)
 
     p = sub.add_parser("bench", help="run a benchmark and print one JSON object")
     p.add_argument("name", choices=BENCHES)

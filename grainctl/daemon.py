@@ -35,7 +35,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
-import enum
 import functools
 import json
 import logging
@@ -52,7 +51,6 @@ import numpy as np
 # Everything a request or a trial may need is imported here, at start: an import on the
 # event loop (compiling a module, say) could hold it past the legs' watchdog.
 from drivers.faults import CameraPlaybackEnded, DeviceFault
-from drivers.sim.obstacles import KINDS, shape_of
 from grainctl.collect import (
     CollectError,
     CollectOptions,
@@ -60,9 +58,9 @@ from grainctl.collect import (
     FaultLatch,
     calibration_frame,
 )
-from grainctl.collect_plan import GROUPS, PAPER_GROUP_TRIALS, PlanConfig, build_plan
-from grainctl.config import DEFAULT_CONFIG, Settings
-from grainctl.errors import GrainctlError
+from grainctl.collect_plan import build_plan
+from grainctl.config import Settings, config_base
+from grainctl.errors import Conflict, GrainctlError, NotFound, Unavailable
 from grainctl.events import EventBus
 from grainctl.notify import Notifier
 from grainctl.perception import Calibration, Observation, PerceptionError, calibrate, observe
@@ -78,8 +76,12 @@ from grainctl.perception.slope_view import (
 )
 from grainctl.policy import METHOD_MODEL, make_policy
 from grainctl.provenance import code_version, trial_provenance
+from grainctl.queue import QueueRunner
 from grainctl.representations import depth_to_jet
+from grainctl.requests import CollectRequest, InvalidRequest
+from grainctl.resources import SHIPPED_MODELS
 from grainctl.rig import Rig
+from grainctl.rigstate import RigState
 from grainctl.store import (
     StepRecord,
     StoreError,
@@ -92,7 +94,12 @@ from grainctl.store.filters import TrialFilter
 from grainctl.store.records import jsonable
 from grainctl.trial_media import Media, MediaError, build_media, plot_png
 from grainctl.trials.runner import TrialError, TrialRunner, leg_positions
-from grainctl.trials.tasks import TASKS, gantry_workspace, quadruped_workspace, spec_of
+from grainctl.trials.tasks import (
+    TASKS,
+    gantry_workspace,
+    quadruped_workspace,
+    spec_of,
+)
 
 if TYPE_CHECKING:
     from drivers.realsense import DepthFrame
@@ -109,20 +116,19 @@ MEDIA_DIR = "media"  # per-trial videos, beside the store (a disposable cache)
 # ablation (trained on simulated data only), ``grain-plan`` the quantile model of the
 # outcome on the simulated rig (on hardware, until one is trained on the release, the
 # image-action ensemble, its members as the samples)
-_MODELS = DEFAULT_CONFIG.parent / "models"
+_MODELS = SHIPPED_MODELS
 DEFAULT_CHECKPOINTS: dict[str, dict[str, Path]] = {
     "sim": {
-        "image": _MODELS / "grain-sim-small.pt",
-        "vector": _MODELS / "grain-sim-vector.pt",
-        "plan": _MODELS / "grain-sim-quantile.pt",
+        "image": _MODELS["grain-sim-small"],
+        "vector": _MODELS["grain-sim-vector"],
+        "plan": _MODELS["grain-sim-quantile"],
     },
     "hardware": {
-        "image": _MODELS / "grain-release-small.pt",
-        "vector": _MODELS / "grain-sim-vector.pt",
-        "plan": _MODELS / "grain-release-small.pt",
+        "image": _MODELS["grain-release-small"],
+        "vector": _MODELS["grain-sim-vector"],
+        "plan": _MODELS["grain-release-small"],
     },
 }
-MAX_OBSTACLES = 4  # K: obstacles in one trial
 # the depth view: an obstacle's circle (the hemisphere's radius), a target's square (half
 # its side: the paper's success distance)
 OBSTACLE_RADIUS_CM = 2.5
@@ -136,14 +142,6 @@ _WIND_DOWN_S = 10.0  # an abort waits this long for the trial to record its end
 _ESTOP_SETTLE_S = 1.0
 
 
-class RigState(enum.StrEnum):
-    IDLE = "idle"
-    RUNNING = "running"
-    AWAITING_RESET = "awaiting_reset"
-    FAULT = "fault"
-    ESTOPPED = "estopped"
-
-
 def _load_predictor(
     checkpoint: Path | str, calib: Calibration, threads: int, precision: str
 ) -> Any:
@@ -152,101 +150,6 @@ def _load_predictor(
     from grainctl.policy.predictor import ModelPredictor
 
     return ModelPredictor(checkpoint, calib, threads=threads, precision=precision)
-
-
-class Conflict(GrainctlError):
-    """A command that the current state does not allow (HTTP 409)."""
-
-
-class NotFound(GrainctlError):
-    """No such trial (HTTP 404)."""
-
-
-class Unavailable(GrainctlError):
-    """What was asked for does not exist yet, e.g. no camera frame (HTTP 503)."""
-
-
-class InvalidRequest(ValueError):
-    """A trial request out of range; ``field`` names the request's field (HTTP 422)."""
-
-    def __init__(self, field: str, message: str) -> None:
-        super().__init__(message)
-        self.field = field
-
-
-# --- the collection trial ------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class CollectRequest:
-    """One trial of the paper's collection protocol, run by :class:`Collector`.
-
-    ``method`` is the plan group (``same_location``, ``same_start``, ``vary_both``; None
-    draws it as the paper's proportions do for the seed); ``max_steps`` excavations;
-    ``seed`` seeds the plan (obstacle start, locations, the simulated slope);
-    ``obstacles`` (simulated rig only) places the obstacles at these ``(u, v)`` cm
-    instead of the plan's starts; ``confirm_reset`` waits for :meth:`Daemon.continue_`
-    before the trial (None: on hardware only).
-    """
-
-    method: str | None = None
-    max_steps: int = 10
-    seed: int = 0
-    obstacle: str = "hemisphere"
-    n_obstacles: int = 1
-    obstacles: tuple[tuple[float, float], ...] = ()
-    confirm_reset: bool | None = None
-
-    def __post_init__(self) -> None:
-        if self.method is not None and self.method not in GROUPS:
-            raise InvalidRequest("method", f"method must be one of {', '.join(GROUPS)} or null")
-        if self.obstacle not in KINDS:
-            raise InvalidRequest("obstacle", f"obstacle must be one of {', '.join(KINDS)}")
-        if self.obstacles:
-            if len(self.obstacles) > MAX_OBSTACLES:
-                raise InvalidRequest("obstacles", f"obstacles: at most {MAX_OBSTACLES} (K <= 4)")
-            if self.n_obstacles != len(self.obstacles):
-                raise InvalidRequest("obstacles", "n_obstacles must equal len(obstacles)")
-            r = shape_of(self.obstacle).radius_cm
-            tank_u, tank_v = PerceptionConfig().tank_cm
-            for i, (u, v) in enumerate(self.obstacles):
-                if not (math.isfinite(u) and math.isfinite(v)):
-                    raise InvalidRequest("obstacles", f"obstacles[{i}] must be finite")
-                if not (r <= u <= tank_u - r and r <= v <= tank_v - r):
-                    raise InvalidRequest(
-                        "obstacles",
-                        f"obstacles[{i}] ({u:g}, {v:g}) cm is outside the tank "
-                        f"(u within {r:g}-{tank_u - r:g}, v within {r:g}-{tank_v - r:g} cm)",
-                    )
-                for j, (a, b) in enumerate(self.obstacles[:i]):
-                    if math.hypot(u - a, v - b) < 2 * r:
-                        raise InvalidRequest(
-                            "obstacles", f"obstacles[{j}] and obstacles[{i}] overlap"
-                        )
-        try:
-            self.plan_config()
-        except ValueError as err:
-            name, _, rest = str(err).partition(" ")
-            name = {"steps": "max_steps", "obstacles": "n_obstacles"}.get(name, name)
-            raise InvalidRequest(name, f"{name} {rest}") from None
-
-    def plan_config(self) -> Any:
-        weights = PAPER_GROUP_TRIALS
-        if self.method is not None:
-            weights = tuple(int(g == self.method) for g in GROUPS)  # type: ignore[assignment]
-        return PlanConfig(
-            trials=1,
-            steps=self.max_steps,
-            seed=self.seed,
-            obstacle=self.obstacle,
-            obstacles=self.n_obstacles,
-            group_weights=weights,
-        )
-
-    def to_json(self) -> dict[str, Any]:
-        d = dataclasses.asdict(self)
-        d["obstacles"] = [list(p) for p in self.obstacles]
-        return d
 
 
 # --- a trial under way ---------------------------------------------------------------
@@ -271,7 +174,7 @@ class LiveTrial:
     override: tuple[str, str] | None = None
     resume: asyncio.Event = field(default_factory=asyncio.Event)
     task: asyncio.Task[None] | None = None
-    error: BaseException | None = None
+    error: Exception | None = None
     success: bool | None = None  # as recorded (completed trials)
     reason: str | None = None  # as recorded
 
@@ -529,7 +432,7 @@ class Daemon:
         self.settings = settings
         self.config_path = config_path  # the config file given (its digest is recorded)
         self.data_dir = (
-            Path(data_dir) if data_dir is not None else settings.data_dir(DEFAULT_CONFIG.parent)
+            Path(data_dir) if data_dir is not None else settings.data_dir(config_base(config_path))
         )
         self.state = RigState.IDLE
         self.reason = ""  # why the state is fault/estopped
@@ -580,7 +483,6 @@ class Daemon:
         (another process holds it, say) stops start-up."""
         # imported here, before the devices open: grainctl.queue reads trial bodies as
         # the API does, and the API imports this module
-        from grainctl.queue import QueueRunner
 
         self.queue = QueueRunner(self)
         # first, so that a device fault at open is sent too
@@ -1159,6 +1061,7 @@ class Daemon:
         assert rig is not None and calib is not None and self.store is not None
         if request.obstacles and rig.simulator is None:
             raise InvalidRequest("obstacles", "obstacle placement is for the simulated rig only")
+        request.check_tank(self.settings.perception.tank_cm)
         try:
             plan = build_plan(request.plan_config(), self.settings.perception)
         except ValueError as err:
@@ -1216,6 +1119,10 @@ class Daemon:
             raise InvalidRequest(
                 "task", f"task {request.task!r} cannot run on this rig (rig.mode = {runner.mode!r})"
             )
+        try:
+            request.check_tank(runner.tank_cm)
+        except ValueError as err:
+            raise InvalidRequest("obstacles", str(err)) from None
         try:
             request.check_workspace(runner.workspace)
         except ValueError as err:
@@ -1306,7 +1213,7 @@ class Daemon:
             await run()
         except asyncio.CancelledError:
             logger.info("trial %s: stopped (%s)", live.id, live.override)
-        except BaseException as err:
+        except Exception as err:  # KeyboardInterrupt, SystemExit: the process is ending
             live.error = err
             fault = _device_fault(err)
             if isinstance(err, _TrialFault):

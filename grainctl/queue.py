@@ -39,8 +39,9 @@ from typing import TYPE_CHECKING, Any
 
 from pydantic import ValidationError
 
-from grainctl.daemon import Conflict, InvalidRequest, NotFound, RigState, Unavailable
-from grainctl.errors import GrainctlError
+from grainctl.errors import Conflict, GrainctlError, NotFound, Unavailable
+from grainctl.requests import InvalidRequest, trial_request
+from grainctl.rigstate import RigState
 from grainctl.store import StoreError, TrialNotFound
 from grainctl.store.frames import FileOps, write_atomic
 from grainctl.trials.runner import leg_positions
@@ -95,16 +96,6 @@ class QueueEntry:
             started_at=doc.get("started_at"),
             ended_at=doc.get("ended_at"),
         )
-
-
-def trial_request(body: Mapping[str, Any]) -> Any:
-    """The daemon's request for a trial body, validated as ``POST /api/trials`` does
-    (pydantic's ``ValidationError``, :class:`InvalidRequest` or ``ValueError``)."""
-    # imported here: grainctl.api imports this module (loaded by the time this runs)
-    from grainctl.api.trials import TrialBody, collect_request, manipulate_request
-
-    parsed = TrialBody.model_validate(body)
-    return collect_request(parsed) if parsed.kind == "collect" else manipulate_request(parsed)
 
 
 class TrialQueue:
@@ -528,9 +519,14 @@ def check_body(
 ) -> None:
     """Refuse (``ValidationError``, :class:`InvalidRequest`, ``ValueError``) a trial body
     that ``POST /api/trials`` would refuse before starting anything: out of range, a task
-    that this rig does not run (``tasks``: the daemon's), targets outside ``workspace``
-    (the rig's, None before a calibration)."""
+    that this rig does not run (``tasks``: the daemon's), obstacles outside the tank and
+    targets outside ``workspace`` (the rig's, None before a calibration)."""
     request = trial_request(body)
+    if workspace is not None:
+        try:
+            request.check_tank(workspace.tank_cm)
+        except ValueError as err:  # InvalidRequest included
+            raise InvalidRequest("obstacles", str(err)) from None
     if body.get("kind") != "manipulate":
         return
     if request.task not in tasks:

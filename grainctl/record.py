@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from grainctl.errors import GrainctlError
+from rigspec.obstacles import KINDS
 
 if TYPE_CHECKING:
     from grainctl.config import Settings
@@ -55,7 +56,6 @@ class RecordResult:
 
 def parse_obstacle(text: str) -> tuple[str, float, float]:
     """``KIND:U:V`` (slope cm) -> ``(kind, u, v)``."""
-    from drivers.sim.obstacles import KINDS
 
     parts = text.split(":")
     if len(parts) != 3:
@@ -185,7 +185,9 @@ def register(subparsers: Any) -> None:
         description="Record the configured depth stream through librealsense's recorder; "
         "play it back with camera.playback in the config.",
     )
-    p.add_argument("--config", type=Path, default=None, help="TOML config (default: config.toml)")
+    p.add_argument(
+        "--config", type=Path, default=None, help="TOML config (default: the built-in defaults)"
+    )
     p.add_argument("--out", type=Path, required=True, help="the recording to write (.db3)")
     p.add_argument("--seconds", type=float, required=True, help="how long to record (s)")
     p.add_argument(

@@ -23,11 +23,23 @@ from __future__ import annotations
 import dataclasses
 from typing import TYPE_CHECKING, Any
 
+from drivers.odrive import OdriveConfig
+from grainctl.errors import TrialError
+from rigspec import legs
+from rigspec.legs import QUADRUPED_LEG_LOCATIONS, QUADRUPED_NODES, fixed_positions
+
 if TYPE_CHECKING:
     from grainctl.config import Settings
 
-QUADRUPED_NODES = (0, 1)  # left and right front leg
-QUADRUPED_LEG_LOCATIONS = (5, 9)  # grid indices under the legs' axes
+__all__ = [
+    "QUADRUPED_LEG_LOCATIONS",
+    "QUADRUPED_NODES",
+    "leg_positions",
+    "quadruped_legs_cm",
+    "quadruped_settings",
+    "trial_sim_settings",
+]
+
 TRIAL_SIM_SPEEDUP = 50.0  # see grainctl.trials.evaluate
 TRIAL_SIM_ENCODER_TIMEOUT_S = 0.5  # as the collection's (grainctl.collect.sim_settings)
 
@@ -36,17 +48,12 @@ def quadruped_legs_cm(settings: Settings) -> tuple[tuple[float, float], ...]:
     """Slope (u, v) cm of the front legs: the grid locations of
     :data:`QUADRUPED_LEG_LOCATIONS`, rounded to the 0.01 cm."""
     p = settings.perception
-    grid = p.grid_locations_mm()
-    ou, ov = p.gantry_origin_cm
-    return tuple(
-        (round(ou + grid[i][0] / 10.0, 2), round(ov + grid[i][1] / 10.0, 2))
-        for i in QUADRUPED_LEG_LOCATIONS
-    )
+    return legs.quadruped_legs_cm(p.grid_locations_mm(), p.gantry_origin_cm)
 
 
 def quadruped_settings(settings: Settings) -> Settings:
     """``settings`` as the quadruped rig (no gantry, two front legs, see the module)."""
-    legs = quadruped_legs_cm(settings)
+    where = quadruped_legs_cm(settings)
     return settings.model_copy(
         update={
             "rig": settings.rig.model_copy(update={"mode": "quadruped"}),
@@ -55,8 +62,8 @@ def quadruped_settings(settings: Settings) -> Settings:
                 settings.world,
                 gantry_leg_nodes=(),
                 fixed_leg_nodes=QUADRUPED_NODES,
-                fixed_leg_u_cm=tuple(u for u, _ in legs),
-                fixed_leg_v_cm=tuple(v for _, v in legs),
+                fixed_leg_u_cm=tuple(u for u, _ in where),
+                fixed_leg_v_cm=tuple(v for _, v in where),
             ),
         }
     )
@@ -68,7 +75,6 @@ def trial_sim_settings(settings: Settings, speedup: float | None = None) -> Sett
     deadline left at the driver's default is relaxed as for the collection."""
     if not settings.rig.on_simulator:
         return settings
-    from drivers.odrive import OdriveConfig
 
     x = TRIAL_SIM_SPEEDUP if speedup is None else float(speedup)
     update: dict[str, Any] = {"sim": dataclasses.replace(settings.sim, speedup=x)}
@@ -77,3 +83,18 @@ def trial_sim_settings(settings: Settings, speedup: float | None = None) -> Sett
             settings.legs, encoder_timeout_s=TRIAL_SIM_ENCODER_TIMEOUT_S
         )
     return settings.model_copy(update=update)
+
+
+def leg_positions(settings: Settings) -> dict[int, tuple[float, float]]:
+    """Quadruped: slope (u, v) cm of each front leg of ``legs.node_ids``, from the world's
+    ``fixed_leg_nodes`` / ``fixed_leg_u_cm`` / ``fixed_leg_v_cm``."""
+    w = settings.world
+    where = fixed_positions(w.fixed_leg_nodes, w.fixed_leg_u_cm, w.fixed_leg_v_cm)
+    missing = [n for n in settings.legs.node_ids if n not in where]
+    if missing:
+        raise TrialError(
+            f"quadruped: legs.node_ids {missing} have no position; list them in "
+            "world.fixed_leg_nodes with world.fixed_leg_u_cm and world.fixed_leg_v_cm "
+            "(see grainctl.trials.profiles.quadruped_settings)"
+        )
+    return {int(n): where[int(n)] for n in settings.legs.node_ids}

@@ -55,7 +55,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from drivers.faults import CameraPlaybackEnded, DeviceFault
-from grainctl.errors import GrainctlError
+from grainctl.errors import TrialError
+from grainctl.perception import assign
 from grainctl.policy.base import (
     Candidate,
     Decision,
@@ -73,7 +74,11 @@ from grainctl.stepping import (
     durably,
     end_trial,
     fixed_leg_pixel_mask,
+    seen,
 )
+from grainctl.store import TrialStatus
+from grainctl.trials.calibrate import calibrate_on_rig as calibrate_on_rig
+from grainctl.trials.profiles import leg_positions
 from grainctl.trials.tasks import (
     LEG_LANE_HALF_CM,
     MAX_OBSTACLES,
@@ -90,9 +95,9 @@ from grainctl.trials.tasks import (
     sample_targets_for,
     spec_of,
 )
+from rigspec.obstacles import shape_of
 
 if TYPE_CHECKING:
-    from grainctl.config import Settings
     from grainctl.perception import Calibration, Observation
     from grainctl.rig import Rig
     from grainctl.store import StepRecord, TrialRecord, TrialStore
@@ -108,10 +113,6 @@ FALLBACK_METHODS = ("grain", "vector", "baseline", "grain-plus", "grain-plan")
 StepHook = Callable[
     ["TrialRecord", "StepRecord", "Decision | None", "Observation"], "Awaitable[None] | None"
 ]
-
-
-class TrialError(GrainctlError):
-    """A trial cannot run as requested on this rig; the message says why and what next."""
 
 
 def known_methods() -> tuple[str, ...]:
@@ -186,8 +187,8 @@ class TrialRequest:
                 except ValueError as err:
                     raise ValueError(f"obstacles[{i}]: {err}") from None
                 uu, vv = _xy((u, v), f"obstacles[{i}]")
-                if not (0.0 <= uu <= 60.0 and 0.0 <= vv <= 60.0):
-                    raise ValueError(f"obstacles[{i}] must lie inside the tank (0-60 cm)")
+                if uu < 0.0 or vv < 0.0:  # the far walls are the rig's (check_tank)
+                    raise ValueError(f"obstacles[{i}] must lie inside the tank (u, v >= 0 cm)")
                 obs.append((str(kind), uu, vv))
             object.__setattr__(self, "obstacles", tuple(obs))
         if self.targets is not None:
@@ -201,6 +202,17 @@ class TrialRequest:
                     raise ValueError(f"targets[{i}] must be a list of (u_cm, v_cm) targets")
                 tg.append(tuple(_xy(t, f"targets[{i}][{j}]") for j, t in enumerate(ts)))
             object.__setattr__(self, "targets", tuple(tg))
+
+    def check_tank(self, tank_cm: tuple[float, float]) -> None:
+        """ValueError naming the first placed obstacle outside the tank ``tank_cm``
+        (across, downhill cm: the rig's ``perception.tank_cm``)."""
+        tu, tv = tank_cm
+        for i, (_, u, v) in enumerate(self.obstacles or ()):
+            if not (0.0 <= u <= tu and 0.0 <= v <= tv):
+                raise ValueError(
+                    f"obstacles[{i}] must lie inside the tank (u within 0-{tu:g}, "
+                    f"v within 0-{tv:g} cm)"
+                )
 
     def check_workspace(self, space: Workspace) -> None:
         """ValueError naming the first target outside ``space``."""
@@ -334,24 +346,6 @@ def outcome_from_store(store: TrialStore, trial_id: int) -> dict[str, Any]:
 # --- the runner -------------------------------------------------------------------------
 
 
-def leg_positions(settings: Settings) -> dict[int, XY]:
-    """Quadruped: slope (u, v) cm of each front leg of ``legs.node_ids``, from the world's
-    ``fixed_leg_nodes`` / ``fixed_leg_u_cm`` / ``fixed_leg_v_cm``."""
-    w = settings.world
-    where = {
-        int(n): (float(u), float(v))
-        for n, u, v in zip(w.fixed_leg_nodes, w.fixed_leg_u_cm, w.fixed_leg_v_cm, strict=True)
-    }
-    missing = [n for n in settings.legs.node_ids if n not in where]
-    if missing:
-        raise TrialError(
-            f"quadruped: legs.node_ids {missing} have no position; list them in "
-            "world.fixed_leg_nodes with world.fixed_leg_u_cm and world.fixed_leg_v_cm "
-            "(see grainctl.trials.profiles.quadruped_settings)"
-        )
-    return {int(n): where[int(n)] for n in settings.legs.node_ids}
-
-
 @dataclass
 class _Run:
     """What a trial gathered so far (kept for the outcome whatever ends it)."""
@@ -410,6 +404,7 @@ class TrialRunner:
             aside_clearance_cm=o.aside_clearance_cm,
         )
         tank = calib.config.tank_cm
+        self.tank_cm = tank  # (across, downhill) cm
         if self.quadruped:
             self.legs_cm = leg_positions(rig.settings)
             self.candidates = tuple(Candidate(n, uv) for n, uv in self.legs_cm.items())
@@ -439,7 +434,6 @@ class TrialRunner:
         """Run one trial. Raises ValueError for targets outside the workspace and
         :class:`TrialError` for a request this rig cannot run (nothing recorded then);
         a device fault ends the trial ``fault`` (returned); cancellation propagates."""
-        from grainctl.store import TrialStatus
 
         spec = spec_of(request.task)
         if spec.quadruped != self.quadruped:
@@ -447,6 +441,7 @@ class TrialRunner:
             raise TrialError(
                 f"task {request.task!r} needs rig.mode = {need!r}; this rig is {self.mode!r}"
             )
+        request.check_tank(self.tank_cm)
         request.check_workspace(self.workspace)
         self.faults.check()
         first: View | None = None
@@ -698,7 +693,6 @@ class TrialRunner:
     def _identify(self, view: View, placement: Placement | None, k: int) -> list[int]:
         """Track id of each obstacle: matched to the placement (simulator), else the
         tracks across the slope, left to right."""
-        from grainctl.perception import assign
 
         tracks = [ob for ob in view.obs.obstacles if ob.missed == 0]
         if len(tracks) < k:
@@ -789,7 +783,6 @@ class TrialRunner:
         targets: dict[int, XY],
         started: float,
     ) -> StepRecord:
-        from grainctl.stepping import seen
 
         t = time.monotonic()
         truth: dict[str, Any] | None = None
@@ -880,20 +873,9 @@ class TrialRunner:
 
 
 def _radius(kind: str) -> float:
-    from drivers.sim.obstacles import shape_of
 
     return shape_of(kind).radius_cm
 
 
 def _since(mark: dict[str, float], now: dict[str, float]) -> dict[str, float]:
     return {k: 1000.0 * (v - mark.get(k, 0.0)) for k, v in now.items() if v - mark.get(k, 0.0) > 0}
-
-
-async def calibrate_on_rig(rig: Rig, *, ask: bool = True) -> Calibration:
-    """Calibrate from a frame of the empty slope
-    (:func:`grainctl.collect.calibration_frame`)."""
-    from grainctl.collect import calibration_frame
-    from grainctl.perception import calibrate
-
-    frame = await calibration_frame(rig, ask=ask)
-    return await asyncio.to_thread(calibrate, frame, rig.settings.perception)

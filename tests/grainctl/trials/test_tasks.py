@@ -5,7 +5,6 @@ import math
 import numpy as np
 import pytest
 
-from drivers.sim.obstacles import shape_of
 from grainctl.config import parse_settings
 from grainctl.perception.config import PerceptionConfig
 from grainctl.trials.profiles import quadruped_legs_cm, quadruped_settings
@@ -22,6 +21,7 @@ from grainctl.trials.tasks import (
     sample_placement,
     sample_targets,
 )
+from rigspec.obstacles import shape_of
 
 GRID_CM = [(x / 10.0, y / 10.0) for x, y in PerceptionConfig().grid_locations_mm()]
 GANTRY = gantry_workspace(GRID_CM)
@@ -59,7 +59,7 @@ def test_request_defaults_follow_the_task() -> None:
         ({"seed": -1}, "seed"),
         ({"k": 2, "obstacles": [("hemisphere", 30, 20)]}, "obstacles"),
         ({"obstacles": [("brick", 30, 20)]}, r"obstacles\[0\]"),
-        ({"obstacles": [("hemisphere", 30, 80)]}, r"obstacles\[0\]"),
+        ({"obstacles": [("hemisphere", 30, -5)]}, r"obstacles\[0\]"),  # the far walls: check_tank
         ({"k": 1, "targets": [[(30, 33)], [(25, 31)]]}, "targets"),
         ({"targets": [[(30, 33), (30, 35), (30, 37)]]}, r"targets\[0\]"),
         ({"targets": [[(30, float("nan"))]]}, r"targets\[0\]\[0\]"),
