@@ -49,6 +49,7 @@ import contextlib
 import enum
 import logging
 import math
+import select
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -384,6 +385,7 @@ class OdriveLeg:
         fut: asyncio.Future[cs.Message] = loop.create_future()
         waiters = self._waiters.setdefault(cs.CmdId(cmd), [])
         waiters.append(fut)
+        self._owner._listen()
         try:
             self._owner._send(self, frame)
             async with asyncio.timeout(wait):
@@ -432,6 +434,7 @@ class OdriveLeg:
         if self._last_estimate is None:
             fut = asyncio.get_running_loop().create_future()
             self._est_watchers.append(fut)
+            self._owner._listen()
             try:
                 async with asyncio.timeout(first_wait):
                     await fut
@@ -517,6 +520,7 @@ class OdriveLeg:
         await self._owner._read_siblings(self, ())  # before the clear that erases theirs
         self._mode = _Mode.ARMING
         self._hold_target = None
+        self._owner._listen()
         zero = cs.encode(node, cs.SetInputVel(0.0, 0.0))
         # Fed from the clear on: 0.5.6's watchdog expires in IDLE too, and an expiry
         # between the clear and the closed-loop request would refuse the request.
@@ -562,6 +566,7 @@ class OdriveLeg:
         if self._pos is None:  # the first estimate after closed loop is the first position
             fut = asyncio.get_running_loop().create_future()
             self._est_watchers.append(fut)
+            self._owner._listen()
             try:
                 async with asyncio.timeout(cfg.arm_timeout_s):
                     await fut
@@ -604,6 +609,7 @@ class OdriveLeg:
         fut: asyncio.Future[bool] = asyncio.get_running_loop().create_future()
         entry: _HeartbeatWatcher = (wanted, refused_by, fut)
         self._hb_watchers.append(entry)
+        self._owner._listen()
         try:
             async with asyncio.timeout(within_s):
                 ok = await fut
@@ -633,6 +639,7 @@ class OdriveLeg:
         motion.prev_pos = pos
         self._motion = motion
         self._hold_target = None
+        self._owner._listen()
         try:
             self._owner._send(
                 self,
@@ -909,6 +916,7 @@ class OdriveBus:
         self._bus: can.BusABC | None = None
         self._notifier: can.Notifier | None = None
         self._reader_fd = -1  # the bus's descriptor while the loop reads it
+        self._listening = False  # the loop reads it as frames arrive (else at each tick)
         self._tick_task: asyncio.Task[None] | None = None
         self._legs = {n: OdriveLeg(self, n) for n in self.config.node_ids}
         self._fault: LegFault | None = None
@@ -978,11 +986,14 @@ class OdriveBus:
         fd = _fileno(self._bus)
         if fd >= 0:
             # A bus with a file descriptor (socketcan, slcan's serial port) is read by the
-            # loop when it is readable. Not by python-can's Notifier: in its loop reader a
-            # receive error is not passed to the listener, and a port that hung up stays
-            # readable, so the error would repeat at every loop turn and latch nothing.
-            loop.add_reader(fd, self._on_readable, fd)
+            # loop. Not by python-can's Notifier: in its loop reader a receive error is not
+            # passed to the listener, and a port that hung up stays readable, so the error
+            # would repeat at every loop turn and latch nothing. While a leg moves or
+            # waits for an answer the loop reads each frame as it arrives; otherwise every
+            # tick reads what came since (a board's 100 Hz estimates then wake the loop 40
+            # times a second, not 100; silence deadlines are 0.2-0.3 s).
             self._reader_fd = fd
+            self._listen()
         else:
             # no descriptor (virtual, some vendor interfaces): python-can's reader thread;
             # a short timeout keeps close() from blocking the loop for long
@@ -1213,31 +1224,36 @@ class OdriveBus:
         self._latch(LegTransportLost(self.device, f"receive failed: {exc}"))
 
     def _on_readable(self, fd: int) -> None:
-        bus = self._bus
-        # one frame per readiness, or every whole frame a chunked serial adapter holds
-        chunked = bus if isinstance(bus, ChunkedSlcanBus) else None
-        first = True
-        while bus is not None and self._bus is bus:
-            try:
-                if not first and not (chunked is not None and chunked.pending()):
-                    return
-                first = False
-                msg = bus.recv(0)
-            except (can.CanError, OSError) as exc:
-                # the transport is gone (a serial adapter unplugged, its pty hung up): read
-                # no more, latch the fault once
-                self._stop_reader()
-                self._on_receive_error(exc)
-                return
-            if msg is None:
-                return
-            self._on_frame(msg)
+        self._drain()
 
-    def _stop_reader(self) -> None:
-        if self._reader_fd >= 0:
+    def _wants_frames(self) -> bool:
+        """A leg moves, arms or waits for a frame: frames are read as they arrive."""
+        return any(
+            leg._motion is not None
+            or leg._mode is _Mode.ARMING
+            or leg._hb_watchers
+            or leg._est_watchers
+            or any(leg._waiters.values())
+            for leg in self._legs.values()
+        )
+
+    def _listen(self) -> None:
+        """Read frames as they arrive (until a tick finds nothing waiting for them)."""
+        if self._reader_fd >= 0 and not self._listening:
+            asyncio.get_running_loop().add_reader(
+                self._reader_fd, self._on_readable, self._reader_fd
+            )
+            self._listening = True
+
+    def _stop_listening(self) -> None:
+        if self._listening:
+            self._listening = False
             with contextlib.suppress(RuntimeError, ValueError, OSError):
                 asyncio.get_running_loop().remove_reader(self._reader_fd)
-            self._reader_fd = -1
+
+    def _stop_reader(self) -> None:
+        self._stop_listening()
+        self._reader_fd = -1
 
     def _drain(self) -> None:
         """Read every frame the bus already holds (a tick judges silence after them).
@@ -1249,17 +1265,23 @@ class OdriveBus:
         frame's age. A Notifier thread (no descriptor) has queued its frames on the loop
         already, ahead of this tick."""
         bus = self._bus
-        if self._reader_fd < 0 or bus is None:
+        fd = self._reader_fd
+        if fd < 0 or bus is None:
             return
         chunked = bus if isinstance(bus, ChunkedSlcanBus) else None
         for _ in range(_DRAIN_MAX_FRAMES):
             if self._bus is not bus or self._reader_fd < 0:
                 return
             try:
-                if chunked is not None and not chunked.pending():
+                # a line already buffered, else the descriptor readable: a port that hung
+                # up is readable too, and its read raises
+                buffered = chunked is not None and chunked.has_line()
+                if not buffered and not select.select([fd], [], [], 0)[0]:
                     return
                 msg = bus.recv(0)
             except (can.CanError, OSError) as exc:
+                # the transport is gone (a serial adapter unplugged, its pty hung up): read
+                # no more, latch the fault once
                 self._stop_reader()
                 self._on_receive_error(exc)
                 return
@@ -1296,6 +1318,8 @@ class OdriveBus:
                     watchdog * 1000,
                 )
             self._drain()
+            if not self._wants_frames():
+                self._stop_listening()
             now = time.monotonic()
             for leg in self._legs.values():
                 leg._on_tick(now)

@@ -4,8 +4,8 @@ python-can 4.6's ``slcanBus._read`` takes one byte per ``Serial.read`` call, a `
 and a ``read`` system call for each of a frame's ~25 characters; at the legs' idle traffic
 (a board's encoder estimates at 100 Hz and its heartbeat at 10 Hz) that alone is a few
 percent of a core. :class:`ChunkedSlcanBus` reads what the port holds in one call and
-hands out one LAWICEL line (ended by CR, or BEL for an error reply) at a time, so a
-reader woken by the port's descriptor takes every complete frame with :meth:`pending`.
+hands out one LAWICEL line (ended by CR, or BEL for an error reply) at a time; a reader
+takes the lines already buffered while :meth:`has_line`, then waits on the descriptor.
 
 Its writes end when the line is in the kernel's buffer, as a socketcan send ends when
 the frame is queued. python-can writes with pyserial's ``write`` and then ``flush``:
@@ -43,10 +43,10 @@ class ChunkedSlcanBus(_slcan.slcanBus):
         del buf[: end + 1]
         return line
 
-    def pending(self) -> bool:
-        """A whole line is buffered, or bytes wait in the port: ``recv(0)`` would not be idle."""
+    def has_line(self) -> bool:
+        """A whole line is buffered: ``recv(0)`` returns it without reading the port."""
         buf = self._buffer
-        return b"\r" in buf or b"\a" in buf or self.serialPortOrig.in_waiting > 0
+        return b"\r" in buf or b"\a" in buf
 
     def _write(self, string: str) -> None:
         port = self.serialPortOrig

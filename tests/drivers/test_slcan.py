@@ -42,17 +42,17 @@ def test_frames_in_one_chunk_come_out_one_at_a_time(
     first = bus.recv(0)
     assert first is not None
     assert (first.arbitration_id, bytes(first.data)) == (0x009, b"\x01\x02\x03\x04")
-    assert bus.pending()
+    assert bus.has_line()
     second = bus.recv(0)
     assert second is not None
     assert (second.arbitration_id, bytes(second.data)) == (0x001, b"\xaa\xbb")
-    assert not bus.pending()  # the third is not whole yet
+    assert not bus.has_line()  # the third is not whole yet
     assert bus.recv(0) is None
     os.write(master, b"7111\r")  # id 0x007, one byte 0x11
     third = bus.recv(0.5)
     assert third is not None
     assert (third.arbitration_id, bytes(third.data)) == (0x007, b"\x11")
-    assert not bus.pending()
+    assert not bus.has_line()
 
 
 def test_a_hung_up_adapter_raises(adapter: tuple[int, ChunkedSlcanBus]) -> None:
