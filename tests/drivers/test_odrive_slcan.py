@@ -127,3 +127,22 @@ async def test_an_adapter_that_goes_away_is_a_lost_transport(slcan_rig: SlcanRig
         assert bus._reader_fd == -1  # the dead port is not read again
         await asyncio.sleep(0.05)
         assert len(faults) == 1
+
+
+async def test_an_idle_bus_is_read_at_its_ticks_and_an_answer_as_it_arrives(
+    slcan_rig: SlcanRig,
+) -> None:
+    async with OdriveBus(slcan_rig.config) as bus:
+        leg = bus.leg(0)
+        # armed and still: nothing waits for a frame, so the ticks read the bus
+        await until(lambda: not bus._listening, 2.0, "the loop to stop reading each frame")
+        seen = leg.last_heartbeat
+        await until(lambda: leg.last_heartbeat != seen, 1.0, "a heartbeat read at a tick")
+        assert not bus._listening
+        task = asyncio.create_task(leg.request(cs.CmdId.GET_BUS_VOLTAGE_CURRENT))
+        await asyncio.sleep(0)
+        assert bus._listening  # a request is answered as its reply arrives
+        reply = await task
+        assert isinstance(reply, cs.GetBusVoltageCurrent)
+        await until(lambda: not bus._listening, 2.0, "the ticks to read the bus again")
+        assert bus.fault is None
