@@ -56,6 +56,9 @@ KEYS = (
 )
 # From the test metrics: how much the 5 % of pairs that moved most weigh.
 TAIL = ("top5_moves_share_of_no_motion", "top5_moves_share_of_error", "ratio_without_top5_moves")
+# Of quantile models: the test trials' 80 % interval coverage and CRPS, the validation's
+# coverage.
+LEVELS = ("coverage_80", "crps_cm", "val_coverage_80")
 
 
 def _log(text: str) -> None:
@@ -87,6 +90,10 @@ def _row(split_seed: int, result: dict[str, Any]) -> dict[str, Any]:
         "epochs_run": result["epochs_run"],
         "wall_s": result["wall_s"],
     }
+    if "coverage_80" in test:
+        row["coverage_80"] = test["coverage_80"]
+        row["crps_cm"] = test["crps_cm"]
+        row["val_coverage_80"] = val.get("coverage_80", math.nan)
     members = result.get("members")
     if members:
         row["ensemble"] = len(members)
@@ -125,6 +132,7 @@ def run(
     weight_decay: float | None = None,
     batch_size: int | None = None,
     shift_px: int | None = None,
+    keep: str | None = None,
     init_from: str = "",
     out_dir: str = "",
 ) -> dict[str, Any]:
@@ -154,6 +162,7 @@ def run(
                 weight_decay=weight_decay,
                 batch_size=batch_size,
                 shift_px=shift_px,
+                keep=keep,
                 split_seed=s,
                 threads=threads,
                 time_limit_min=time_limit_min,
@@ -178,6 +187,7 @@ def run(
             tmp.cleanup()
     n_models = per_seed[0].get("ensemble", 1)
     keys = KEYS + TAIL + (("member_ratio", "member_val_ratio") if n_models > 1 else ())
+    keys += tuple(k for k in LEVELS if k in per_seed[0])
     mean = {k: _mean(per_seed, k) for k in keys}
     return {
         "data": list(data),
@@ -228,6 +238,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--weight-decay", type=float, default=None)
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument("--shift-px", type=int, default=None, help="augmentation (see train)")
+    p.add_argument("--keep", choices=("best", "last"), default=None, help="epoch kept (see train)")
     p.add_argument("--init-from", default="", help="start every model from this checkpoint")
     p.add_argument("--out-dir", default="", help="keep the checkpoints here")
     p.add_argument("--quick", action="store_true", help="2 epochs, first seed only")

@@ -30,6 +30,7 @@ from torch import nn
 
 from grainctl.data import load_dataset
 from grainctl.data.samples import DynamicsDataset, split_by_trial
+from grainctl.representations import Preprocessing
 
 RELEASE = "/work/shared/data/grain-release"
 # channel groups of the dataset's (7, H, W) images
@@ -99,6 +100,19 @@ def _inputs(ds: DynamicsDataset, groups: list[str]) -> torch.Tensor:
     return torch.cat(planes, 1)
 
 
+def _crop(x: torch.Tensor, pos_cm: torch.Tensor, side: int) -> torch.Tensor:
+    """``(N, C, 128, 128)`` -> ``(N, C, side, side)`` centred on the obstacle (the release's
+    label -> view map, zeros outside the image)."""
+    sx, ox, sy, oy = Preprocessing().label_to_view
+    size = x.shape[-1]
+    px = torch.stack([pos_cm[:, 0] * sx + ox, pos_cm[:, 1] * sy + oy], 1)  # (N, 2)
+    centre = (px + 0.5) / size * 2 - 1  # grid units
+    ramp = (torch.arange(side, dtype=torch.float32) - (side - 1) / 2) * 2 / size
+    gy, gx = torch.meshgrid(ramp, ramp, indexing="ij")
+    grid = torch.stack([gx, gy], -1)[None] + centre[:, None, None, :]  # (N, side, side, 2)
+    return F.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+
+
 def _ratio(pred_cm: np.ndarray, ds: DynamicsDataset) -> tuple[float, float, float]:
     truth, pos = ds.target_cm.numpy(), ds.pos_cm.numpy()
     mae = float(np.abs(pred_cm - truth).mean())
@@ -116,10 +130,15 @@ def run_split(ds: DynamicsDataset, split_seed: int, args: argparse.Namespace) ->
         for k, v in (("train", tr), ("val", va), ("test", te))
     }
     unit = args.cm_per_unit
+    if args.crop:
+        x = {k: _crop(v, parts[k].pos_cm, args.crop) for k, v in x.items()}
     pos = {k: v.pos_cm / unit for k, v in parts.items()}  # label units
     disp = parts["train"].target_cm / unit - pos["train"]  # (N, 2) label units
     torch.manual_seed(args.seed)
     model = PlainCNN(x["train"].shape[1], args.width, args.pos_input, args.pool)
+    if args.zero_head:
+        nn.init.zeros_(model.head[2].weight)
+        nn.init.zeros_(model.head[2].bias)
     opt = torch.optim.Adam(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     n = len(disp)
     steps = args.epochs * math.ceil(n / args.batch)
@@ -179,6 +198,8 @@ def main() -> int:
     p.add_argument("--pos-input", action="store_true", help="current position at the head")
     p.add_argument("--width", type=int, default=32)
     p.add_argument("--pool", type=int, default=1, help="average-pool the 128 px input first")
+    p.add_argument("--crop", type=int, default=0, help="input: this square around the obstacle")
+    p.add_argument("--zero-head", action="store_true", help="start from 'stays put'")
     p.add_argument("--epochs", type=int, default=40)
     p.add_argument("--batch", type=int, default=32)
     p.add_argument("--lr", type=float, default=1e-3)

@@ -77,6 +77,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
             labels=args.labels,
             ensemble=args.ensemble,
             shift_px=args.shift_px,
+            keep=args.keep,
         )
     except ValueError as err:
         raise GrainctlError(f"train: {err}") from None
@@ -194,6 +195,13 @@ def register(subparsers: Any) -> None:
         default=None,
         help="augment: shift training samples across the slope by up to this many model "
         "pixels (default: the preset's, 0)",
+    )
+    p.add_argument(
+        "--keep",
+        choices=("best", "last"),
+        default=None,
+        help="the epoch kept: best on the validation trials or the last (default: the "
+        "preset's, best)",
     )
     p.add_argument("--seed", type=int, default=0, help="initialisation and shuffling seed")
     p.add_argument(

@@ -52,6 +52,7 @@ SCHEDULES = ("constant", "onecycle")
 # positions are where the obstacle lies in the depth view (grainctl's own exports).
 LABEL_FRAMES = ("release", "view")
 DEVICES = ("auto", "cpu", "cuda")
+KEEP = ("best", "last")
 
 
 @dataclass(frozen=True)
@@ -92,6 +93,9 @@ class TrainConfig:
     # model pixels drawn from [-shift_px, shift_px], its images, action and positions
     # together, the displacement kept (as if the slope were the same across); 0: off.
     shift_px: int = 0
+    # Which epoch the checkpoint keeps: "best" (lowest error on the validation trials) or
+    # "last" (the epoch count fixed in advance, the validation trials only measured).
+    keep: str = "best"
 
     def __post_init__(self) -> None:
         preset(self.preset)
@@ -127,6 +131,8 @@ class TrainConfig:
             raise ValueError("ensemble must be >= 0")
         if self.shift_px < 0:
             raise ValueError("shift_px must be >= 0")
+        if self.keep not in KEEP:
+            raise ValueError(f"keep must be one of {KEEP}")
 
     @classmethod
     def for_preset(cls, name: str, **overrides: Any) -> TrainConfig:
@@ -481,7 +487,7 @@ def _train(
                 vm = evaluate(model, val_ds, median_disp, device=ctx.device, bf16=bf16)
                 record["val_mae_cm"] = vm["mae_cm"]
                 record["val_no_motion_mae_cm"] = vm["no_motion_mae_cm"]
-                improved = vm["mae_cm"] < best["val_mae_cm"]
+                improved = vm["mae_cm"] < best["val_mae_cm"] or cfg.keep == "last"
             else:
                 improved = True
             history.append(record)

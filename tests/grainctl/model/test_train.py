@@ -202,3 +202,21 @@ def test_the_largest_moves_share_of_the_error() -> None:
     assert out["top5_moves_share_of_error"] == pytest.approx(14 / (14 + 19))
     assert out["ratio_without_top5_moves"] == pytest.approx(0.5)
     assert largest_moves(pos, pos, pos) == {}  # nothing moved
+
+
+def test_keeping_the_last_epoch(synth: Path, tmp_path: Path) -> None:
+    cfg = TrainConfig.for_preset(
+        "small",
+        data=(str(synth),),
+        out=str(tmp_path / "m.pt"),
+        epochs=3,
+        progress=False,
+        threads=1,
+        ensemble=1,
+        keep="last",
+    )
+    result = train(cfg)
+    assert result["best_epoch"] == 2 and "val_mae_cm" in result["history"][0]
+    assert load_checkpoint(tmp_path / "m.pt").train["keep"] == "last"
+    with pytest.raises(ValueError, match="keep"):
+        TrainConfig(keep="first")
