@@ -16,6 +16,7 @@ The target of step ``t`` is the centre at ``t+1`` of the same trial.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import itertools
 import logging
 import re
@@ -48,12 +49,19 @@ class ReleaseConfig:
     image_size: int = 128
     # Check every action PNG against Alg. 1 at the grid centre of its csv index.
     check_action_images: bool = True
+    # An obstacle only moves downhill: a frame whose centre lies more than this many cm
+    # uphill of the frame before it (or a frame more than this far downhill of both
+    # neighbours, the one after it back uphill) is a failed detection and rejected;
+    # 0: off. The release's colour-camera labels have such jumps (9 and 21 cm).
+    max_uphill_cm: float = 2.5
 
     def __post_init__(self) -> None:
         if self.cm_per_unit <= 0:
             raise ValueError("cm_per_unit must be > 0")
         if self.image_size <= 0:
             raise ValueError("image_size must be > 0")
+        if self.max_uphill_cm < 0:
+            raise ValueError("max_uphill_cm must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -160,6 +168,48 @@ def read_labels(root: Path, grid: ActionGrid) -> tuple[dict[str, list[Frame]], l
     return dict(by_trial), rejected, n_rows
 
 
+def reject_uphill_jumps(
+    by_trial: dict[str, list[Frame]], max_uphill_units: float, cm_per_unit: float
+) -> list[str]:
+    """Mark frames whose position no downhill motion explains invalid (in place); returns
+    a rejection line per frame. In step order, a frame more than ``max_uphill_units``
+    uphill (smaller y) of the last kept frame is rejected, unless that kept frame is
+    itself the outlier: more than that downhill of both the frame before it and this
+    one, which agrees with the frame before it (a spike), and is then rejected instead."""
+    lines: list[str] = []
+    t = max_uphill_units
+    for trial, frames in by_trial.items():
+        kept: list[int] = []  # indices into frames, valid and accepted
+        bad: dict[int, str] = {}
+        for i, f in enumerate(frames):
+            if not f.valid:
+                continue
+            y = f.center[1]
+            if kept and y < frames[kept[-1]].center[1] - t:
+                last = frames[kept[-1]].center[1]
+                before = frames[kept[-2]].center[1] if len(kept) > 1 else None
+                spike = last > y + t and (before is None or (last > before + t and y >= before - t))
+                if spike:
+                    j = kept.pop()
+                    bad[j] = f"{(last - y) * cm_per_unit:.1f} cm downhill of step {f.step}"
+                    kept.append(i)
+                else:
+                    bad[i] = (
+                        f"{(last - y) * cm_per_unit:.1f} cm uphill of step {frames[kept[-1]].step}"
+                    )
+                continue
+            kept.append(i)
+        for j in sorted(bad):
+            f = frames[j]
+            frames[j] = dataclasses.replace(f, valid=False)
+            lines.append(
+                f"{trial} step {f.step} (label.csv line {f.row}): the centre lies {bad[j]}, "
+                "which an obstacle moving only downhill cannot; a failed detection, frame "
+                "rejected"
+            )
+    return lines
+
+
 def read_rgb(path: Path) -> np.ndarray:
     """A PNG as ``(H, W, 3)`` uint8 RGB; :class:`DatasetError` if unreadable."""
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
@@ -182,6 +232,10 @@ def read_release(
     if not root.is_dir():
         raise DatasetError(f"{root}: release folder not found")
     by_trial, rejected, n_rows = read_labels(root, grid)
+    if cfg.max_uphill_cm > 0:
+        rejected += reject_uphill_jumps(
+            by_trial, cfg.max_uphill_cm / cfg.cm_per_unit, cfg.cm_per_unit
+        )
     for line in rejected:
         logger.warning("%s", line)
 

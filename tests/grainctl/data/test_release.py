@@ -9,7 +9,15 @@ import numpy as np
 import pytest
 
 from grainctl.data import DatasetError, DynamicsDataset, load_dataset, read_release, split_by_trial
-from grainctl.data.release import ACTION_DIR, DELTA_DIR, RAW_DIR, ReleaseConfig, parse_name
+from grainctl.data.release import (
+    ACTION_DIR,
+    DELTA_DIR,
+    RAW_DIR,
+    Frame,
+    ReleaseConfig,
+    parse_name,
+    reject_uphill_jumps,
+)
 from grainctl.data.synthetic import synthetic_release
 
 RELEASE = Path(__file__).resolve().parents[4] / "shared" / "data" / "grain-release"
@@ -144,8 +152,16 @@ def release() -> DynamicsDataset:
 @needs_release
 def test_release_facts(release: DynamicsDataset) -> None:
     rep = pytest.release_report  # type: ignore[attr-defined]
-    assert (rep.n_frames, rep.n_trials, rep.n_pairs, rep.n_samples) == (604, 66, 538, 535)
-    assert len(rep.rejected) == 2
+    assert (rep.n_frames, rep.n_trials, rep.n_pairs, rep.n_samples) == (604, 66, 538, 528)
+    assert len(rep.rejected) == 6
+    # colour-camera detections no downhill motion explains (each costs one or two pairs)
+    jumps = [r.split(" (")[0] for r in rep.rejected if "moving only downhill" in r]
+    assert jumps == [
+        "20240507_x00y10 step 2",
+        "20240511_random2 step 9",
+        "20240511_random2 step 11",
+        "20240511_random3 step 1",
+    ]
     assert any("separator row" in r for r in rep.rejected)
     assert any("20240418_x-2y10_depth_0.png" in r and "Center Y = 1" in r for r in rep.rejected)
     assert [m.split(" (")[0] for m in rep.missing] == [
@@ -153,9 +169,28 @@ def test_release_facts(release: DynamicsDataset) -> None:
         "20240507_x00y20 step 5",
     ]
     # Two trials (20240418_x00y10, _x00y12) have a single frame and so no pair.
-    assert len(release) == 535 and len(release.trial_names()) == 64
-    # No motion over the usable pairs (README: 0.98 cm over all 538, failed one included).
+    assert len(release) == 528 and len(release.trial_names()) == 64
+    # No motion over the usable pairs (README: 0.98 cm over all 538, failed ones included).
     disp = release.displacement_cm()
-    assert np.abs(disp).mean() == pytest.approx(0.96, abs=0.02)
+    assert np.abs(disp).mean() == pytest.approx(0.89, abs=0.02)
+    assert disp[:, 1].min() > -2.5  # nothing moves uphill any more
     assert np.abs(disp[:, 1]).mean() > 3 * np.abs(disp[:, 0]).mean()  # mostly downhill
     assert int((release.actions == 2).sum()) > 250
+
+
+def test_uphill_jumps_and_downhill_spikes_are_rejected() -> None:
+    def trial(ys: list[float]) -> list[Frame]:
+        return [Frame("t", i, f"t_{i}.png", i + 2, (0.5, y / 40), 2) for i, y in enumerate(ys)]
+
+    frames = {
+        "up": trial([10, 12, 2, 13, 14]),  # step 2 jumps 10 cm uphill and back
+        "spike": trial([8, 18, 9, 10]),  # step 1 jumps downhill and back
+        "end": trial([20, 21, 17]),  # the last frame lies uphill
+        "noise": trial([10, 12, 11, 13]),  # 1 cm back: detection noise, kept
+    }
+    lines = reject_uphill_jumps(frames, 2.5 / 40, 40.0)
+    bad = {t: [f.step for f in fs if not f.valid] for t, fs in frames.items()}
+    assert bad == {"up": [2], "spike": [1], "end": [2], "noise": []}
+    assert len(lines) == 3 and all("failed detection" in line for line in lines)
+    with pytest.raises(ValueError, match="max_uphill_cm"):
+        ReleaseConfig(max_uphill_cm=-1)
