@@ -192,16 +192,11 @@ class SimRig:
     def gantry_config(self) -> GrblConfig | None:
         if self._gantry_cfg is None:
             return None
-        g = self._gantry_cfg
-        # The emulated board moves ``speedup`` times faster than wall time while the
-        # driver polls it at the board's wall-clock rate (5 Hz): the same wall time of
-        # motion queued ahead is ``speedup`` times the board's seconds of it, else a move
-        # would be released a poll at a time, ``speedup`` times slower than it runs.
-        return dataclasses.replace(
-            g,
-            port=self._tty,
-            max_queued_motion_s=g.max_queued_motion_s * max(1.0, self.config.speedup),
-        )
+        # The driver as on a real board: it polls at the board's rate of wall time and
+        # queues at most max_queued_motion_s of the board's motion (a frozen host lets
+        # the gantry run no further). At a speed-up the board runs out a queue faster
+        # than the next poll comes, so a long move goes in bursts of that much motion.
+        return dataclasses.replace(self._gantry_cfg, port=self._tty)
 
     @property
     def legs_config(self) -> OdriveConfig:

@@ -62,8 +62,8 @@ def test_hardware_config_reaches_the_host_and_reads_back(host: SimHost) -> None:
     assert hw.legs.interface == "slcan" and hw.legs.channel == host.slcan.path  # type: ignore[union-attr]
     assert hw.legs.send_timeout_s >= SLCAN_SEND_TIMEOUT_S
     assert hw.gantry.port == host.gantry_config.port  # type: ignore[union-attr]
-    # the board's queue holds the same wall time of motion as at speed-up 1
-    assert hw.gantry.max_queued_motion_s == 10.0 * settings.gantry.max_queued_motion_s  # type: ignore[union-attr]
+    # the board's own queue limit, at any speed-up (a frozen host lets it run no further)
+    assert hw.gantry.max_queued_motion_s == settings.gantry.max_queued_motion_s  # type: ignore[union-attr]
     text = settings_toml(hw, exclude=("sim", "world"))
     doc = tomllib.loads(text)
     assert "sim" not in doc and "world" not in doc
