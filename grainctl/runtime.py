@@ -6,8 +6,8 @@ API while other threads compute (the model, the emulators of "sim-in-process"):
 - the heap frozen (``gc.freeze``): a full collection walks every tracked object with
   the interpreter stopped; with torch loaded that is 0.1-0.3 s, longer than the legs'
   0.2 s watchdog. What exists at :meth:`InterpreterTuning.__enter__` (imported modules,
-  torch) is left out of the collector's passes; what is created later is still
-  collected;
+  torch) is left out of the collector's passes (and what exists at each
+  :meth:`InterpreterTuning.freeze_now`); what is created later is still collected;
 - the GIL switch interval at 1 ms (the default is 5 ms): a thread that wants the
   interpreter waits up to this for it, the event loop at every wake-up.
 
@@ -54,6 +54,16 @@ class InterpreterTuning:
                 gc.collect()
                 gc.freeze()
         return self
+
+    def freeze_now(self) -> None:
+        """Collect, then leave what is alive now out of the collector's passes too: for an
+        entry point that keeps loading between runs of the control loops (a test session
+        between tests, whose objects would otherwise make each full pass longer)."""
+        if not self._entered:
+            raise RuntimeError("InterpreterTuning.freeze_now() outside its with block")
+        if self._previous is not None:  # the outermost owns the freeze
+            gc.collect()
+            gc.freeze()
 
     def __exit__(
         self,

@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING
 import pytest
 
 if TYPE_CHECKING:
+    from grainctl.runtime import InterpreterTuning
     from tests.grainctl.served import SimProcess
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
@@ -86,15 +87,23 @@ def shared_dir() -> Path:
 
 
 @pytest.fixture(autouse=True, scope="session")
-def tuned_interpreter() -> Iterator[None]:
+def tuned_interpreter() -> Iterator[InterpreterTuning]:
     """The test process is the entry point of the daemons and rigs it opens: the
     interpreter set up as ``grainctl serve`` sets it (:mod:`grainctl.runtime`), once
     every test module is imported, so that the collector's full passes (0.1-0.3 s with
     torch loaded) leave those objects out of the timing-sensitive device tests."""
     from grainctl.runtime import InterpreterTuning
 
-    with InterpreterTuning():
-        yield
+    with InterpreterTuning() as tuning:
+        yield tuning
+
+
+@pytest.fixture(autouse=True)
+def heap_frozen_before_each_test(tuned_interpreter: InterpreterTuning) -> None:
+    """What the tests before left alive is frozen too: a full collection inside a test's
+    daemon then walks only that test's objects (a session's worth took 0.15-0.3 s, a
+    tripped 0.2 s watchdog)."""
+    tuned_interpreter.freeze_now()
 
 
 @pytest.fixture

@@ -26,6 +26,11 @@ def test_a_bad_switch_interval_is_refused() -> None:
         InterpreterTuning(0.0)
 
 
+def test_freeze_now_belongs_inside_its_block() -> None:
+    with pytest.raises(RuntimeError, match="outside"):
+        InterpreterTuning().freeze_now()
+
+
 def test_in_a_fresh_process_it_is_undone_on_exit() -> None:
     import subprocess
     from pathlib import Path
@@ -34,8 +39,9 @@ def test_in_a_fresh_process_it_is_undone_on_exit() -> None:
         "import gc, sys\n"
         "from grainctl.runtime import InterpreterTuning\n"
         "before = sys.getswitchinterval()\n"
-        "with InterpreterTuning():\n"
+        "with InterpreterTuning() as t:\n"
         "    assert sys.getswitchinterval() == 0.001 and gc.get_freeze_count() > 0\n"
+        "    t.freeze_now()\n"
         "assert sys.getswitchinterval() == before and gc.get_freeze_count() == 0\n"
     )
     root = Path(__file__).resolve().parents[2]
