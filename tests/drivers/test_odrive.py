@@ -330,23 +330,41 @@ async def test_watchdog_trips_when_the_control_path_freezes(make_rig: Callable[.
             await leg.excavate()
 
 
-async def test_a_late_control_loop_is_not_a_silent_leg(make_rig: Callable[..., Rig]) -> None:
-    # A board's silence is judged by when its frames arrived: heartbeats that came while
-    # the loop was held up, read after it, show a board that was not silent.
+async def test_a_heartbeat_is_as_old_as_its_arrival_not_its_reading(
+    make_rig: Callable[..., Rig],
+) -> None:
+    # A board's silence is judged by when its frames arrived (the bus's stamp), not by
+    # when the host read them: a heartbeat read now that arrived past the timeout ago
+    # shows a board silent since, and one that arrived just now a live board.
     rig = make_rig(speedup=10.0)
+    emu = rig.emu
     async with OdriveBus(rig.config) as bus:
         leg = bus.leg(0)
-        await leg.stop()  # idle: the board's watchdog is not armed, only the host is late
-        await asyncio.sleep(0.05)
-        late_before = bus.late_ticks
-        freeze_event_loop(2.0 * rig.config.stale_after_s)
-        await asyncio.sleep(3.0 * rig.config.heartbeat_period_s)  # heartbeats come again
-        assert bus.fault is None, bus.fault
-        assert bus.late_ticks > late_before  # counted (and logged)
-        # the leg is still supervised: heartbeats that really stop are a silent leg
-        rig.emu.stop_heartbeats(0)
-        await until(lambda: bus.fault is not None, 2.0 * rig.config.stale_after_s, "LegSilent")
-        assert isinstance(bus.fault, LegSilent)
+        await leg.stop()  # idle: the board's watchdog is not armed
+        emu.stop_heartbeats(0)
+        frame = cs.encode(0, cs.Heartbeat(axis_state=IDLE))
+
+        def read_now(arrived_s_ago: float) -> None:
+            stamp = time.time() - arrived_s_ago  # python-can stamps with time.time()
+            msg = can.Message(
+                timestamp=stamp, arbitration_id=frame.arbitration_id, data=frame.data,
+                is_extended_id=False,
+            )  # fmt: skip
+            bus._on_frame(msg)
+
+        read_now(0.0)
+        assert leg.last_heartbeat is not None
+        fresh = leg.last_heartbeat
+        read_now(0.0)
+        await asyncio.sleep(rig.config.heartbeat_period_s)
+        assert bus.fault is None, bus.fault  # read at once: alive
+        # heartbeats read now and again, each arrived past the timeout ago: silent
+        deadline = time.monotonic() + 2.0 * rig.config.stale_after_s
+        while bus.fault is None and time.monotonic() < deadline:
+            read_now(rig.config.stale_after_s + 0.1)
+            assert leg.last_heartbeat is not None and leg.last_heartbeat < fresh + 0.2
+            await asyncio.sleep(0.02)
+        assert isinstance(bus.fault, LegSilent), bus.fault
 
 
 async def test_a_board_silent_while_the_loop_was_late_is_found_after_it(
