@@ -176,9 +176,9 @@ class Settings(BaseModel):
     @pydantic.model_validator(mode="after")
     def _shared_facts(self) -> Settings:
         """Where two sections state one fact of the rig, they must agree: the simulated
-        world (used whenever the rig is simulated) and perception both know the tank's
-        size and where the gantry's origin lies on the slope. A real rig names its CAN
-        adapter: the legs' default interface is the simulator's in-process bus."""
+        world (where the simulator runs from this config) and perception both know the
+        tank's size and where the gantry's origin lies on the slope. A real rig names its
+        CAN adapter: the legs' default interface is the simulator's in-process bus."""
         if not self.rig.simulated:
             if self.legs.interface == SIM_CAN_INTERFACE:
                 raise ValueError(
@@ -187,6 +187,10 @@ class Settings(BaseModel):
                     f"{SIM_CAN_INTERFACE!r}, the default, is python-can's in-process bus, "
                     "which no leg is on"
                 )
+            return self
+        if self.rig.backend == "hardware":
+            # a running simulator reached as hardware (rig.sim_socket): its world is in
+            # its own config, checked there
             return self
         w, p = self.world, self.perception
         if p.tank_cm != (w.tank_cm, w.tank_cm):

@@ -7,6 +7,7 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import os
+import time
 import tty
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -34,11 +35,22 @@ def adapter() -> Iterator[tuple[int, ChunkedSlcanBus]]:
             bus.shutdown()
 
 
+def _arrived(bus: ChunkedSlcanBus, n: int) -> None:
+    """Wait until ``n`` bytes wait in the port: a pty hands a write to the other side
+    through the kernel's work queue, not at once."""
+    deadline = time.monotonic() + 5.0
+    while bus.serialPortOrig.in_waiting < n:
+        assert time.monotonic() < deadline, "the pty did not deliver the write"
+        time.sleep(0.001)
+
+
 def test_frames_in_one_chunk_come_out_one_at_a_time(
     adapter: tuple[int, ChunkedSlcanBus],
 ) -> None:
     master, bus = adapter
-    os.write(master, b"t0094" + b"01020304" + b"\rt0012AABB\rt00")  # two and a half frames
+    data = b"t0094" + b"01020304" + b"\rt0012AABB\rt00"  # two and a half frames
+    os.write(master, data)
+    _arrived(bus, len(data))
     first = bus.recv(0)
     assert first is not None
     assert (first.arbitration_id, bytes(first.data)) == (0x009, b"\x01\x02\x03\x04")
@@ -49,7 +61,7 @@ def test_frames_in_one_chunk_come_out_one_at_a_time(
     assert not bus.has_line()  # the third is not whole yet
     assert bus.recv(0) is None
     os.write(master, b"7111\r")  # id 0x007, one byte 0x11
-    third = bus.recv(0.5)
+    third = bus.recv(2.0)
     assert third is not None
     assert (third.arbitration_id, bytes(third.data)) == (0x007, b"\x11")
     assert not bus.has_line()
