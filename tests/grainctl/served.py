@@ -60,13 +60,7 @@ class Served:
         self.wait("/api/status", lambda d: d["state"] == "idle", timeout)
 
     def stop(self, sig: int = signal.SIGTERM) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-        try:
-            self.proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait(timeout=10)
+        _end(self.proc, sig)
         self.http.close()
         self._log.close()
 
@@ -95,15 +89,20 @@ class SimProcess:
             time.sleep(0.05)
 
     def stop(self, sig: int = signal.SIGTERM) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-        try:
-            self.proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait(timeout=10)
+        _end(self.proc, sig)
         self._log.close()
         shutil.rmtree(self._sock_dir, ignore_errors=True)
+
+
+def _end(proc: subprocess.Popen[bytes], sig: int) -> None:
+    """Signal ``proc`` and wait for it; killed if it has not ended within 20 s."""
+    if proc.poll() is None:
+        proc.send_signal(sig)
+    try:
+        proc.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(timeout=10)
 
 
 def sim_children_of(pid: int) -> list[int]:
