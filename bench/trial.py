@@ -35,9 +35,11 @@ import time
 from pathlib import Path
 from typing import Any
 
+from grainctl.resources import MODELS_DIR
+
 ROOT = Path(__file__).resolve().parents[1]
-CHECKPOINTS = (ROOT / "models" / "grain-sim-small.pt", ROOT / "models" / "grain-release-small.pt")
-PLAN_CHECKPOINT = ROOT / "models" / "grain-sim-quantile.pt"
+CHECKPOINTS = (MODELS_DIR / "grain-sim-small.pt", MODELS_DIR / "grain-release-small.pt")
+PLAN_CHECKPOINT = MODELS_DIR / "grain-sim-quantile.pt"
 OVERHEAD_PHASES = ("frame", "observe", "decide", "record")
 
 logger = logging.getLogger(__name__)
