@@ -312,10 +312,14 @@ class Collector:
         progress: Progress | None = None,
         on_step: StepHook | None = None,
         faults: FaultLatch | None = None,
+        resume: bool = True,
     ) -> None:
         self.rig = rig
         self.store = store
         self.plan = plan
+        # False: every entry runs, whatever the store holds (a daemon's collection
+        # request is one request, never the resumption of a plan)
+        self.resume = resume
         self.calib = calib
         self.options = options or CollectOptions()
         self.progress = progress
@@ -385,7 +389,7 @@ class Collector:
     async def run(self, limit: int | None = None) -> CollectResult:
         """Run every entry not completed yet (at most ``limit`` trials); returns the result.
         Raises :class:`CollectError` when a trial ends in a fault."""
-        done = completed_entries(self.store, self.plan)
+        done = completed_entries(self.store, self.plan) if self.resume else {}
         todo = [e for e in self.plan.entries if e.index not in done]
         self.result.skipped = sorted(done)
         if self.progress is not None:

@@ -31,8 +31,9 @@ from typing import Any, BinaryIO
 import numpy as np
 
 from grainctl.collect import legs_pixel_mask
-from grainctl.daemon import Daemon, trial_summary
+from grainctl.daemon import Daemon
 from grainctl.errors import Conflict, NotFound, Unavailable
+from grainctl.presenters import trial_summary
 from grainctl.store import (
     ExportConfig,
     StepRecord,

@@ -161,7 +161,7 @@ def test_the_graph_sees_every_package() -> None:
         assert any(_package(m) == pkg for m in MODULES), pkg
     # function-level imports are edges too (a known one: the daemon's model loader)
     assert any(
-        e.source == "grainctl.daemon" and e.target == "grainctl.policy.predictor" for e in EDGES
+        e.source == "grainctl.predictors" and e.target == "grainctl.policy.predictor" for e in EDGES
     )
 
 

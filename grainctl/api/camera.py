@@ -23,7 +23,7 @@ router = APIRouter(prefix="/api/camera", tags=["camera"])
 async def depth_png(daemon: DaemonDep) -> Response:
     """The latest depth frame as a JET colormap (near to far), obstacles as circles with
     their ids, targets as squares, predicted positions as dots."""
-    png = await daemon.depth_png()
+    png = await daemon.dashboard.depth_png()
     return Response(png, media_type="image/png", headers={"Cache-Control": "no-store"})
 
 
@@ -39,7 +39,7 @@ async def slope_png(daemon: DaemonDep) -> Response:
     """The rectified top-down slope view of the latest frame (the height map, in slope
     cm at a fixed scale: ``slope_view`` in the geometry) with the workspace, the dig
     locations, obstacles, targets, predicted outcomes and the trial's trajectories."""
-    png = await daemon.slope_png()
+    png = await daemon.dashboard.slope_png()
     return Response(png, media_type="image/png", headers={"Cache-Control": "no-store"})
 
 
@@ -47,4 +47,4 @@ async def slope_png(daemon: DaemonDep) -> Response:
 async def geometry(daemon: DaemonDep) -> dict[str, Any]:
     """How pixels of the depth view map to slope cm (3x3 homographies on the prepared
     surface), the tank's size and the action grid."""
-    return daemon.camera_geometry()
+    return daemon.dashboard.camera_geometry()

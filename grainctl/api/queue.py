@@ -14,15 +14,11 @@ from grainctl.api.auth import Authorized
 from grainctl.api.deps import DaemonDep
 from grainctl.daemon import Daemon
 from grainctl.errors import Unavailable
-from grainctl.queue import (
-    MAX_ENTRIES,
-    EntryInvalid,
-    QueueRunner,
-    checked_bodies,
-    rig_workspace,
-)
+from grainctl.queue import QueueRunner
+from grainctl.queue_bodies import MAX_ENTRIES, EntryInvalid, checked_bodies
 from grainctl.requests import SlopePoint, TrialBody
 from grainctl.trials.runner import MAX_STEPS
+from grainctl.views import rig_workspace
 
 router = APIRouter(prefix="/api", tags=["queue"])
 
@@ -96,7 +92,7 @@ async def add_to_queue(body: QueueBody, daemon: DaemonDep, _: Authorized) -> dic
             trials if body.trials is not None else None,
             batch,
             daemon.tasks(),
-            rig_workspace(daemon),
+            rig_workspace(daemon.settings, daemon.calibration),
         )
     except EntryInvalid as err:
         raise _invalid(err) from None

@@ -13,7 +13,7 @@ from pydantic import BaseModel
 from grainctl.api.auth import Authorized
 from grainctl.api.deps import DaemonDep
 from grainctl.api.history import TrialFilterDep
-from grainctl.daemon import encode_json
+from grainctl.presenters import encode_json
 from grainctl.requests import (
     InvalidRequest,
     TrialBody,
@@ -83,14 +83,14 @@ async def list_trials(
     creation time (``since`` inclusive, ``until`` exclusive: Unix seconds or ISO 8601),
     ``status``, ``method``, ``task``, ``kind``, ``ids`` (comma lists), ``total``
     counting what they select (422 naming a bad one)."""
-    body = await daemon.trials_page(limit=limit, offset=offset, filters=filters)
+    body = await daemon.dashboard.trials_page(limit=limit, offset=offset, filters=filters)
     return Response(body, media_type="application/json")
 
 
 @router.get("/trials/{trial_id}")
 async def get_trial(trial_id: TrialId, daemon: DaemonDep) -> Response:
     """One trial with its steps (actions, obstacle positions, predictions) and outcome."""
-    return await json_response(await daemon.get_trial(trial_id))
+    return await json_response(await daemon.dashboard.get_trial(trial_id))
 
 
 @router.get(
@@ -104,7 +104,7 @@ async def get_trial(trial_id: TrialId, daemon: DaemonDep) -> Response:
 async def trial_media(trial_id: TrialId, daemon: DaemonDep) -> Response:
     """The slope view over the trial, one frame a step, made from the stored frames: an
     MP4, or an animated GIF where no video codec is present."""
-    media, data = await daemon.trial_media(trial_id)
+    media, data = await daemon.dashboard.trial_media(trial_id)
     disposition = f'attachment; filename="{media.filename}"'
     return Response(data, media_type=media.media_type, headers={"Content-Disposition": disposition})
 
@@ -119,7 +119,7 @@ async def trial_media(trial_id: TrialId, daemon: DaemonDep) -> Response:
 )
 async def trial_plot(trial_id: TrialId, daemon: DaemonDep) -> Response:
     """The trajectory plot: the last step's slope view with every obstacle's path."""
-    return Response(await daemon.trial_plot(trial_id), media_type="image/png")
+    return Response(await daemon.dashboard.trial_plot(trial_id), media_type="image/png")
 
 
 @router.post("/trials/{trial_id}/abort")

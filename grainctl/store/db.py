@@ -286,6 +286,14 @@ class TrialStore:
         # (kind, method) -> the provenance of a new trial created without one (a
         # command's own store sets it: what runs its trials); runs in create_trial's thread
         self.provenance_of: Callable[[str, str], Mapping[str, str | None]] | None = None
+        # trial id -> the (status, reason) an outside stop gives it (a daemon's abort,
+        # e-stop or shutdown), or None: a terminal set_status of that trial records it
+        # instead of the end asked for, whatever the trial's code records then; runs in
+        # set_status's thread
+        self.end_override: Callable[[int], tuple[str, str] | None] | None = None
+        # a trial's row as committed by create_trial or set_status; runs in the writing
+        # thread, after the commit (a daemon publishes its live trial's changes)
+        self.on_commit: Callable[[TrialRecord], None] | None = None
         # committed write transactions so far: equal versions, equal contents (a
         # reader's cache key; this process is the store's only writer)
         self.version = 0
@@ -558,6 +566,8 @@ class TrialStore:
             trial_id = int(cur.lastrowid or 0)
             record = self._get_trial(c, trial_id)
         logger.info("trial %d recorded (%s, %s, %s)", trial_id, kind_v, method, st)
+        if self.on_commit is not None:
+            self.on_commit(record)
         return record
 
     def set_status(
@@ -569,8 +579,12 @@ class TrialStore:
         reason: str | None = None,
     ) -> TrialRecord:
         """Move a trial along its life cycle; ``success`` is required for ``completed`` and
-        refused otherwise. Terminal statuses are final (:class:`IllegalTransition`)."""
+        refused otherwise. Terminal statuses are final (:class:`IllegalTransition`); a
+        terminal one gives way to :attr:`end_override`'s."""
         new = TrialStatus(status)
+        override = self.end_override(trial_id) if new.terminal and self.end_override else None
+        if override is not None:
+            new, reason, success = TrialStatus(override[0]), override[1], None
         if new is TrialStatus.COMPLETED and not isinstance(success, bool):
             raise ValueError("success must be True or False when a trial is completed")
         if new is not TrialStatus.COMPLETED and success is not None:
@@ -600,6 +614,8 @@ class TrialStore:
             )
             record = self._get_trial(c, trial_id)
         logger.info("trial %d: %s -> %s", trial_id, old, new)
+        if self.on_commit is not None:
+            self.on_commit(record)
         return record
 
     def add_step(

@@ -13,21 +13,14 @@ import numpy as np
 import pytest
 
 from firmware_protocol import cansimple as cs
-from grainctl.daemon import (
-    CALIBRATION_FILE,
-    CollectRequest,
-    Conflict,
-    Daemon,
-    DepthView,
-    InvalidRequest,
-    NotFound,
-    RigState,
-    decision_reason,
-    predicted_points,
-    render_depth_view,
-)
+from grainctl.daemon import CALIBRATION_FILE, Daemon
+from grainctl.errors import Conflict, NotFound
 from grainctl.events import Subscription
+from grainctl.presenters import decision_reason, predicted_points
+from grainctl.requests import CollectRequest, InvalidRequest
+from grainctl.rigstate import RigState
 from grainctl.store import TrialStatus, TrialStore
+from grainctl.views import DepthView, render_depth_view
 from tests.grainctl.api.support import sim_settings
 
 
@@ -55,7 +48,7 @@ async def _ended(d: Daemon, trial_id: int) -> dict[str, Any]:
     if live is not None and live.task is not None:
         await asyncio.wait_for(asyncio.shield(live.task), 20.0)
     assert d.trial is None
-    return await d.get_trial(trial_id)
+    return await d.dashboard.get_trial(trial_id)
 
 
 async def test_start_recovers_the_store_and_reads_the_calibration_file(tmp_path: Path) -> None:
@@ -76,7 +69,7 @@ async def test_start_recovers_the_store_and_reads_the_calibration_file(tmp_path:
         assert second.calibration is not None
         assert second.calibration.distance_mm == pytest.approx(first.calibration.distance_mm)
         assert second.store is not None and second.store.recovered == (left.id,)
-        trial = await second.get_trial(left.id)
+        trial = await second.dashboard.get_trial(left.id)
         assert trial["status"] == "interrupted" and "interrupted" in trial["reason"]
     finally:
         await second.shutdown()
@@ -240,7 +233,7 @@ async def test_concurrent_trial_list_requests_share_one_read(
             return list_trials(*args, **kw)
 
         monkeypatch.setattr(d.store, "list_trials", counted)
-        pages = await asyncio.gather(*(d.trials_page(limit=2) for _ in range(6)))
+        pages = await asyncio.gather(*(d.dashboard.trials_page(limit=2) for _ in range(6)))
         assert len(set(pages)) == 1 and len(reads) == 1
         assert [t["seed"] for t in json.loads(pages[0])["trials"]] == [2, 1]
 
@@ -250,27 +243,28 @@ async def test_concurrent_trial_list_requests_share_one_read(
         d.store.create_trial("collect", "random", seed=3)
         monkeypatch.setattr(d.store, "list_trials", failing)
         with pytest.raises(OSError):
-            await d.trials_page(limit=2)
+            await d.dashboard.trials_page(limit=2)
         monkeypatch.setattr(d.store, "list_trials", counted)
-        page = json.loads(await d.trials_page(limit=2))  # a failed read is not kept
+        page = json.loads(await d.dashboard.trials_page(limit=2))  # a failed read is not kept
         assert page["total"] == 4 and [t["seed"] for t in page["trials"]] == [3, 2]
     finally:
         d.store.close()
 
 
 def test_each_learned_method_takes_its_shipped_model_or_the_one_given(tmp_path: Path) -> None:
-    from grainctl.daemon import DEFAULT_CHECKPOINTS
+    from grainctl.predictors import DEFAULT_CHECKPOINTS
 
     d = Daemon(sim_settings(), data_dir=tmp_path, preload_model=False)
     shipped = DEFAULT_CHECKPOINTS["sim"]
-    assert (d.checkpoint, d.vector_checkpoint, d.plan_checkpoint) == (
+    models = d.predictors
+    assert (models.checkpoint, models.vector_checkpoint, models.plan_checkpoint) == (
         shipped["image"],
         shipped["vector"],
         shipped["plan"],
     )
     assert shipped["plan"].is_file() and shipped["plan"] != shipped["image"]
     given = Daemon(sim_settings(), data_dir=tmp_path / "b", preload_model=False, checkpoint="m.pt")
-    assert given.plan_checkpoint == given.checkpoint == "m.pt"
+    assert given.predictors.plan_checkpoint == given.predictors.checkpoint == "m.pt"
 
 
 async def test_a_trial_ended_by_the_shutdown_is_logged_as_it_is_recorded(
@@ -295,7 +289,7 @@ async def test_a_trial_ended_by_the_shutdown_is_logged_as_it_is_recorded(
 async def test_a_trial_task_lets_the_process_end(daemon: Daemon) -> None:
     """SystemExit and KeyboardInterrupt raised by a trial's code are not taken for the
     trial's failure: they leave the trial task (its end still recorded by the daemon)."""
-    from grainctl.daemon import LiveTrial
+    from grainctl.live_trial import LiveTrial
     from grainctl.stepping import FaultLatch
 
     loop = asyncio.get_running_loop()

@@ -16,10 +16,11 @@ import pytest
 
 from firmware_protocol import cansimple as cs
 from grainctl.config import NotifySettings, parse_settings
-from grainctl.daemon import Daemon, RigState
+from grainctl.daemon import Daemon
 from grainctl.errors import ConfigError
 from grainctl.events import EventBus
 from grainctl.notify import Notifier, sign, verify
+from grainctl.rigstate import RigState
 from grainctl.store import TrialStatus, TrialStore
 from grainctl.trials.runner import TrialRequest
 from tests.grainctl.api.support import sim_settings
@@ -303,7 +304,7 @@ async def test_the_daemon_sends_a_signed_trial_completed_and_is_not_held_by_dead
             live = d.trial
             assert live is not None and live.task is not None
             await asyncio.wait_for(asyncio.shield(live.task), WAIT_S)
-            trial = await d.get_trial(trial_id)
+            trial = await d.dashboard.get_trial(trial_id)
             assert trial["status"] == "completed" and d.state is RigState.IDLE
             (got,) = await rx.wait(1, "trial.completed")
             doc = verified(got)

@@ -11,17 +11,10 @@ from typing import Any
 
 import pytest
 
-from grainctl.daemon import Conflict, Daemon, NotFound
-from grainctl.queue import (
-    MAX_ENTRIES,
-    QUEUE_FILE,
-    EntryInvalid,
-    QueueFileError,
-    QueueRunner,
-    TrialQueue,
-    check_batch,
-    expand_batch,
-)
+from grainctl.daemon import Daemon
+from grainctl.errors import Conflict, NotFound
+from grainctl.queue import QUEUE_FILE, QueueFileError, QueueRunner, TrialQueue
+from grainctl.queue_bodies import MAX_ENTRIES, EntryInvalid, check_batch, expand_batch
 from grainctl.store import TrialStore
 from tests.grainctl.api.support import sim_settings
 from tests.grainctl.test_notify import SECRET, Receiver, verified

@@ -258,7 +258,7 @@ def test_corrupt_checkpoint_refuses_the_trial_and_nothing_moves(tmp_path: Path) 
     bad = tmp_path / "corrupt.pt"
     bad.write_bytes(b"PK\x03\x04" + b"\x00garbage" * 64)
     with lab(tmp_path / "data") as rig:
-        rig.daemon.checkpoint = bad
+        rig.daemon.predictors.checkpoint = bad
         lines = len(rig.grbl.received_lines())
         at = rig.grbl.position_mm
         r = rig.post(

@@ -16,8 +16,8 @@ from fastapi.testclient import TestClient
 
 import grainctl
 from grainctl.api import create_app
-from grainctl.daemon import DEFAULT_CHECKPOINTS
 from grainctl.history import CSV_FIELDS
+from grainctl.predictors import DEFAULT_CHECKPOINTS
 from grainctl.provenance import settings_sha256
 from grainctl.store import TrialStore
 from tests.grainctl.api.support import AUTH, TOKEN, sim_settings, wait_trial_end
