@@ -1,6 +1,6 @@
 """The durable trial store (SQLite WAL + 16-bit PNG depth frames) and its release export."""
 
-from grainctl.store.db import SCHEMA_VERSION, IntegrityReport, TrialStore
+from grainctl.store.db import TrialStore
 from grainctl.store.errors import (
     IllegalTransition,
     StoreError,
@@ -16,6 +16,7 @@ from grainctl.store.export import (
     release_centre_from_pixel,
 )
 from grainctl.store.frames import FileOps
+from grainctl.store.integrity import IntegrityReport
 from grainctl.store.records import (
     TERMINAL,
     TRANSITIONS,
@@ -25,6 +26,7 @@ from grainctl.store.records import (
     TrialRecord,
     TrialStatus,
 )
+from grainctl.store.schema import SCHEMA_VERSION
 
 __all__ = [
     "SCHEMA_VERSION",

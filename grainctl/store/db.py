@@ -25,21 +25,19 @@ from __future__ import annotations
 
 import errno
 import fcntl
-import json
 import logging
 import math
 import os
 import sqlite3
-import threading
 import time
-from collections.abc import Callable, Iterator, Mapping, Sequence
-from contextlib import contextmanager
-from dataclasses import dataclass, field
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 
+from grainctl.store import integrity
+from grainctl.store.connections import Connections
 from grainctl.store.errors import (
     IllegalTransition,
     StoreError,
@@ -51,7 +49,6 @@ from grainctl.store.errors import (
 )
 from grainctl.store.filters import TrialFilter
 from grainctl.store.frames import (
-    TEMP_SUFFIX,
     DepthLike,
     FileOps,
     encode_png,
@@ -61,203 +58,38 @@ from grainctl.store.frames import (
     to_mm,
     write_atomic,
 )
+from grainctl.store.integrity import IntegrityReport
 from grainctl.store.records import (
-    LIVE,
     TERMINAL,
-    ObstaclePos,
     StepRecord,
     TrialKind,
     TrialRecord,
     TrialStatus,
     allowed,
-    jsonable,
+)
+from grainctl.store.schema import (
+    DB_NAME,
+    FRAMES_DIR,
+    LOCK_NAME,
+    PROVENANCE_COLS,
+    SCHEMA_VERSION,
+    STEP_COLS,
+    TRIAL_COLS,
+    TRIAL_COLS_OLD,
+    add_provenance_columns,
+    checked_obstacles,
+    create_schema,
+    dumps,
+    mark_interrupted,
+    provenance_columns,
+    step_from_row,
+    trial_from_row,
+    where_clause,
 )
 
 logger = logging.getLogger(__name__)
 
-SCHEMA_VERSION = 1
-DB_NAME = "trials.sqlite"
-FRAMES_DIR = "frames"
-LOCK_NAME = "store.lock"
-
-_STATUSES = ", ".join(f"'{s}'" for s in TrialStatus)
-_KINDS = ", ".join(f"'{k}'" for k in TrialKind)
-_SCHEMA = f"""
-CREATE TABLE trials (
-    id INTEGER PRIMARY KEY AUTOINCREMENT,
-    kind TEXT NOT NULL CHECK (kind IN ({_KINDS})),
-    method TEXT NOT NULL,
-    task TEXT,
-    config TEXT NOT NULL,
-    targets TEXT NOT NULL,
-    seed INTEGER,
-    status TEXT NOT NULL CHECK (status IN ({_STATUSES})),
-    success INTEGER CHECK (success IN (0, 1)),
-    reason TEXT,
-    created_at REAL NOT NULL,
-    started_at REAL,
-    ended_at REAL,
-    CHECK ((status = 'completed') = (success IS NOT NULL))
-);
-CREATE INDEX trials_by_status ON trials (status, id);
-CREATE TABLE steps (
-    trial_id INTEGER NOT NULL REFERENCES trials (id),
-    idx INTEGER NOT NULL CHECK (idx >= 0),
-    started_at REAL,
-    ended_at REAL,
-    recorded_at REAL NOT NULL,
-    action_index INTEGER CHECK (action_index >= 0),
-    action_x_mm REAL,
-    action_y_mm REAL,
-    obstacles_before TEXT NOT NULL,
-    obstacles_after TEXT NOT NULL,
-    predictions TEXT NOT NULL,
-    frame_path TEXT UNIQUE,
-    frame_sha256 TEXT,
-    ground_truth TEXT NOT NULL,
-    PRIMARY KEY (trial_id, idx)
-);
-"""
-
-_TRIAL_COLS = (
-    "id, kind, method, task, config, targets, seed, status, success, reason, created_at, "
-    "started_at, ended_at, (SELECT COUNT(*) FROM steps WHERE steps.trial_id = trials.id)"
-)
-# Columns added to ``trials`` after schema 1, nullable (what ran each trial): added at
-# open when missing, so older stores gain them (their trials read None) and an older
-# grainctl, which names its columns, still reads newer stores.
-PROVENANCE_COLS = (
-    "checkpoint",
-    "checkpoint_sha256",
-    "settings_sha256",
-    "config_sha256",
-    "code_version",
-)
-_TRIAL_COLS_NOW = _TRIAL_COLS + ", " + ", ".join(PROVENANCE_COLS)
-# a read-only store opened before the columns were added
-_TRIAL_COLS_OLD = _TRIAL_COLS + ", " + ", ".join("NULL" for _ in PROVENANCE_COLS)
-_STEP_COLS = (
-    "trial_id, idx, started_at, ended_at, recorded_at, action_index, action_x_mm, "
-    "action_y_mm, obstacles_before, obstacles_after, predictions, frame_path, frame_sha256, "
-    "ground_truth"
-)
-
 Fault = Literal["full", "readonly"]
-
-
-@dataclass(frozen=True)
-class IntegrityReport:
-    """Result of :meth:`TrialStore.check_integrity`.
-
-    ``problems`` are damage (database errors, committed steps whose frame is missing,
-    unreadable or altered); ``warnings`` are leftovers of interrupted writes (orphan
-    frames with no committed step, temp files), which lose nothing. ``ok`` means no
-    problems."""
-
-    root: str
-    n_trials: int
-    n_steps: int
-    n_frames_checked: int
-    sqlite: tuple[str, ...] = field(default_factory=tuple)
-    missing_frames: tuple[str, ...] = field(default_factory=tuple)
-    bad_frames: tuple[str, ...] = field(default_factory=tuple)
-    orphan_frames: tuple[str, ...] = field(default_factory=tuple)
-    partial_files: tuple[str, ...] = field(default_factory=tuple)
-
-    @property
-    def problems(self) -> tuple[str, ...]:
-        return (
-            tuple(f"database: {m}" for m in self.sqlite)
-            + tuple(f"missing frame: {m}" for m in self.missing_frames)
-            + tuple(f"bad frame: {m}" for m in self.bad_frames)
-        )
-
-    @property
-    def warnings(self) -> tuple[str, ...]:
-        return tuple(f"orphan frame (no committed step): {p}" for p in self.orphan_frames) + tuple(
-            f"partial file of an interrupted write: {p}" for p in self.partial_files
-        )
-
-    @property
-    def ok(self) -> bool:
-        return not self.problems
-
-
-def _dumps(value: Any) -> str:
-    return json.dumps(jsonable(value), allow_nan=False, separators=(",", ":"))
-
-
-def _obstacles(values: Sequence[Any]) -> list[ObstaclePos]:
-    out = [ObstaclePos.coerce(v) for v in values]
-    ids = [o.id for o in out]
-    if len(set(ids)) != len(ids):
-        raise ValueError(f"obstacle ids repeat: {ids}")
-    return out
-
-
-def _trial_from_row(row: Sequence[Any]) -> TrialRecord:
-    return TrialRecord(
-        id=int(row[0]),
-        kind=str(row[1]),
-        method=str(row[2]),
-        task=row[3],
-        config=json.loads(row[4]),
-        targets=json.loads(row[5]),
-        seed=row[6],
-        status=TrialStatus(row[7]),
-        success=None if row[8] is None else bool(row[8]),
-        reason=row[9],
-        created_at=float(row[10]),
-        started_at=row[11],
-        ended_at=row[12],
-        n_steps=int(row[13]),
-        **dict(zip(PROVENANCE_COLS, row[14:19], strict=True)),
-    )
-
-
-def _where(status: str | None, filters: TrialFilter | None) -> tuple[str, tuple[Any, ...]]:
-    """The ``WHERE`` clause of one status and a filter (both optional) over ``trials``."""
-    where, args = filters.where() if filters is not None else ("", ())
-    if status is None:
-        return where, args
-    term = "status = ?"
-    where = f"{where} AND {term}" if where else f"WHERE {term}"
-    return where, (*args, str(TrialStatus(status)))
-
-
-def _provenance_columns(conn: sqlite3.Connection) -> bool:
-    """Whether ``trials`` has every column of :data:`PROVENANCE_COLS`."""
-    have = {str(r[1]) for r in conn.execute("PRAGMA table_info(trials)").fetchall()}
-    return set(PROVENANCE_COLS) <= have
-
-
-def _add_provenance_columns(conn: sqlite3.Connection) -> list[str]:
-    """Add the missing :data:`PROVENANCE_COLS` to ``trials`` (inside the caller's
-    transaction); the columns added."""
-    have = {str(r[1]) for r in conn.execute("PRAGMA table_info(trials)").fetchall()}
-    added = [c for c in PROVENANCE_COLS if c not in have]
-    for column in added:
-        conn.execute(f"ALTER TABLE trials ADD COLUMN {column} TEXT")
-    return added
-
-
-def _step_from_row(row: Sequence[Any]) -> StepRecord:
-    pos = None if row[6] is None or row[7] is None else (float(row[6]), float(row[7]))
-    return StepRecord(
-        trial_id=int(row[0]),
-        index=int(row[1]),
-        started_at=row[2],
-        ended_at=row[3],
-        recorded_at=float(row[4]),
-        action_index=row[5],
-        action_pos_mm=pos,
-        obstacles_before=tuple(ObstaclePos.coerce(o) for o in json.loads(row[8])),
-        obstacles_after=tuple(ObstaclePos.coerce(o) for o in json.loads(row[9])),
-        predictions=json.loads(row[10]),
-        frame_path=row[11],
-        frame_sha256=row[12],
-        ground_truth=json.loads(row[13]),
-    )
 
 
 class TrialStore:
@@ -273,15 +105,9 @@ class TrialStore:
         self.root = Path(root)
         self.readonly = readonly
         self._ops = file_ops or FileOps()
-        self._wlock = threading.RLock()
-        self._writer: sqlite3.Connection | None = None
+        self._db = Connections(self.root, self.db_path)
         self._lock_fd: int | None = None
-        self._local = threading.local()
-        self._readers: list[sqlite3.Connection] = []
-        self._readers_lock = threading.Lock()
-        self._closed = False
-        self._default_max_pages = 0
-        self._trial_cols = _TRIAL_COLS_NOW
+        self._trial_cols = TRIAL_COLS
         self.recovered: tuple[int, ...] = ()
         # (kind, method) -> the provenance of a new trial created without one (a
         # command's own store sets it: what runs its trials); runs in create_trial's thread
@@ -294,16 +120,13 @@ class TrialStore:
         # a trial's row as committed by create_trial or set_status; runs in the writing
         # thread, after the commit (a daemon publishes its live trial's changes)
         self.on_commit: Callable[[TrialRecord], None] | None = None
-        # committed write transactions so far: equal versions, equal contents (a
-        # reader's cache key; this process is the store's only writer)
-        self.version = 0
         try:
             if readonly:
                 if not self.db_path.is_file():
                     raise StoreError(f"{self.db_path}: no trial store here")
-                self._check_schema(self._reader())
-                if not _provenance_columns(self._reader()):
-                    self._trial_cols = _TRIAL_COLS_OLD
+                self._check_schema(self._db.reader())
+                if not provenance_columns(self._db.reader()):
+                    self._trial_cols = TRIAL_COLS_OLD
             else:
                 self._open_writer()
         except BaseException:
@@ -318,9 +141,15 @@ class TrialStore:
     def frames_dir(self) -> Path:
         return self.root / FRAMES_DIR
 
+    @property
+    def version(self) -> int:
+        """Committed write transactions so far: equal versions, equal contents (a
+        reader's cache key; this process is the store's only writer)."""
+        return self._db.version
+
     def __repr__(self) -> str:
         mode = "readonly" if self.readonly else "writer"
-        return f"TrialStore({str(self.root)!r}, {mode}{', closed' if self._closed else ''})"
+        return f"TrialStore({str(self.root)!r}, {mode}{', closed' if self._db.closed else ''})"
 
     def __enter__(self) -> TrialStore:
         return self
@@ -345,42 +174,18 @@ class TrialStore:
                 f"{self.root}: trial store is open for writing by another process"
             ) from None
         created = not self.db_path.exists()
-        try:
-            conn = sqlite3.connect(
-                self.db_path, isolation_level=None, check_same_thread=False, timeout=5.0
-            )
-        except sqlite3.Error as err:
-            raise from_sqlite_error(err, f"opening {self.db_path}") from None
-        self._writer = conn
-        try:
-            mode = conn.execute("PRAGMA journal_mode=WAL").fetchone()[0]
-            if str(mode).lower() != "wal":
-                raise StoreError(f"{self.db_path}: cannot use WAL journal (got {mode!r})")
-            conn.execute("PRAGMA synchronous=FULL")
-            conn.execute("PRAGMA foreign_keys=ON")
-            self._default_max_pages = int(conn.execute("PRAGMA max_page_count").fetchone()[0])
-        except sqlite3.Error as err:
-            raise from_sqlite_error(err, f"opening {self.db_path}") from None
+        self._db.open_writer()
         if created:
             try:
                 self._ops.fsync_dir(self.root)
             except OSError as err:
                 raise from_os_error(err, f"syncing folder {self.root}") from None
-        with self._tx("creating the schema") as c:
-            version = int(c.execute("PRAGMA user_version").fetchone()[0])
-            if version == 0:
-                for stmt in _SCHEMA.split(";"):
-                    if stmt.strip():
-                        c.execute(stmt)
-                c.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
-                logger.info("%s: new trial store (schema %d)", self.root, SCHEMA_VERSION)
-            elif version != SCHEMA_VERSION:
-                raise StoreError(
-                    f"{self.db_path}: schema version {version}, this grainctl reads "
-                    f"{SCHEMA_VERSION}"
-                )
-        with self._tx("adding the provenance columns") as c:
-            added = _add_provenance_columns(c)
+        with self._db.tx("creating the schema") as c:
+            version = create_schema(c, self.db_path)
+        if version == 0:
+            logger.info("%s: new trial store (schema %d)", self.root, SCHEMA_VERSION)
+        with self._db.tx("adding the provenance columns") as c:
+            added = add_provenance_columns(c)
         if added and version != 0:
             logger.info("%s: trials gained the columns %s", self.root, ", ".join(added))
         self.recovered = self._recover()
@@ -396,116 +201,20 @@ class TrialStore:
             )
 
     def _recover(self) -> tuple[int, ...]:
-        now = time.time()
-        live = tuple(str(s) for s in LIVE)
-        marks = ",".join("?" * len(live))
-        with self._tx("marking unfinished trials interrupted") as c:
-            rows = c.execute(
-                f"SELECT id, status FROM trials WHERE status IN ({marks}) ORDER BY id", live
-            ).fetchall()
-            for trial_id, status in rows:
-                reason = (
-                    f"the process stopped while the trial was {status}; marked interrupted "
-                    f"when the store was next opened ({time.strftime('%Y-%m-%d %H:%M:%S')})"
-                )
-                c.execute(
-                    "UPDATE trials SET status = ?, success = NULL, reason = ?, "
-                    "ended_at = ? WHERE id = ?",
-                    (str(TrialStatus.INTERRUPTED), reason, now, trial_id),
-                )
+        with self._db.tx("marking unfinished trials interrupted") as c:
+            rows = mark_interrupted(c)
         for trial_id, status in rows:
             logger.warning("trial %d was left %s: now interrupted", trial_id, status)
-        return tuple(int(r[0]) for r in rows)
+        return tuple(trial_id for trial_id, _ in rows)
 
     def close(self) -> None:
         """Close every connection and release the write lock. Safe to call twice."""
-        if self._closed:
+        if self._db.closed:
             return
-        self._closed = True
-        with self._readers_lock:
-            readers, self._readers = self._readers, []
-        for conn in readers:
-            try:
-                conn.close()
-            except sqlite3.Error as err:
-                logger.warning("closing a reader of %s: %s", self.db_path, err)
-        with self._wlock:
-            if self._writer is not None:
-                try:
-                    self._writer.close()
-                except sqlite3.Error as err:
-                    logger.warning("closing %s: %s", self.db_path, err)
-                self._writer = None
+        self._db.close()
         if self._lock_fd is not None:
             os.close(self._lock_fd)
             self._lock_fd = None
-
-    # ------------------------------------------------------------------ connections
-
-    def _check_open(self) -> None:
-        if self._closed:
-            raise StoreError(f"{self.root}: trial store is closed")
-
-    @contextmanager
-    def _tx(self, what: str) -> Iterator[sqlite3.Connection]:
-        """One write transaction (``BEGIN IMMEDIATE`` .. ``COMMIT``) under the writer lock."""
-        self._check_open()
-        if self.readonly or self._writer is None:
-            raise StoreReadOnly(f"{self.root}: trial store opened read-only; cannot {what}")
-        with self._wlock:
-            conn = self._writer
-            try:
-                conn.execute("BEGIN IMMEDIATE")
-                yield conn
-                conn.execute("COMMIT")
-                self.version += 1
-            except sqlite3.Error as err:
-                self._rollback(conn)
-                raise from_sqlite_error(err, what) from None
-            except BaseException:
-                self._rollback(conn)
-                raise
-
-    def _rollback(self, conn: sqlite3.Connection) -> None:
-        if conn.in_transaction:
-            try:
-                conn.execute("ROLLBACK")
-            except sqlite3.Error as err:
-                logger.warning("rollback on %s failed: %s", self.db_path, err)
-
-    def _reader(self) -> sqlite3.Connection:
-        self._check_open()
-        conn: sqlite3.Connection | None = getattr(self._local, "conn", None)
-        if conn is not None:
-            return conn
-        uri = self.db_path.resolve().as_uri() + "?mode=ro"
-        try:
-            conn = sqlite3.connect(uri, uri=True, isolation_level=None, check_same_thread=False)
-            conn.execute("PRAGMA query_only=ON")
-        except sqlite3.Error as err:
-            raise from_sqlite_error(err, f"opening {self.db_path} for reading") from None
-        with self._readers_lock:
-            if self._closed:
-                conn.close()
-                raise StoreError(f"{self.root}: trial store is closed")
-            self._readers.append(conn)
-        self._local.conn = conn
-        return conn
-
-    @contextmanager
-    def _snapshot(self, what: str) -> Iterator[sqlite3.Connection]:
-        """A read transaction: every query inside sees the same committed state."""
-        conn = self._reader()
-        try:
-            conn.execute("BEGIN")
-            yield conn
-            conn.execute("COMMIT")
-        except sqlite3.Error as err:
-            self._rollback(conn)
-            raise from_sqlite_error(err, what) from None
-        except BaseException:
-            self._rollback(conn)
-            raise
 
     # ------------------------------------------------------------------ writes
 
@@ -548,15 +257,15 @@ class TrialStore:
             str(kind_v),
             str(method),
             task,
-            _dumps(dict(config or {})),
-            _dumps(targets if targets is not None else []),
+            dumps(dict(config or {})),
+            dumps(targets if targets is not None else []),
             None if seed is None else int(seed),
             str(st),
             now,
             now if st is TrialStatus.RUNNING else None,
             *(prov.get(c) for c in PROVENANCE_COLS),
         )
-        with self._tx("recording a new trial") as c:
+        with self._db.tx("recording a new trial") as c:
             cur = c.execute(
                 "INSERT INTO trials (kind, method, task, config, targets, seed, status, "
                 f"created_at, started_at, {', '.join(PROVENANCE_COLS)}) "
@@ -590,7 +299,7 @@ class TrialStore:
         if new is not TrialStatus.COMPLETED and success is not None:
             raise ValueError("success is only given when a trial is completed")
         now = time.time()
-        with self._tx(f"setting trial {trial_id} {new}") as c:
+        with self._db.tx(f"setting trial {trial_id} {new}") as c:
             row = c.execute(
                 "SELECT status, started_at FROM trials WHERE id = ?", (trial_id,)
             ).fetchone()
@@ -651,13 +360,13 @@ class TrialStore:
             pos = (float(action_pos_mm[0]), float(action_pos_mm[1]))
             if not all(math.isfinite(v) for v in pos):
                 raise ValueError("action_pos_mm must be finite")
-        before = _dumps(_obstacles(obstacles_before))
-        after = _dumps(_obstacles(obstacles_after))
-        preds = _dumps(predictions)
-        truth = _dumps(ground_truth)
+        before = dumps(checked_obstacles(obstacles_before))
+        after = dumps(checked_obstacles(obstacles_after))
+        preds = dumps(predictions)
+        truth = dumps(ground_truth)
         png = encode_png(to_mm(frame, depth_scale_m)) if frame is not None else None
         now = time.time()
-        with self._tx(f"recording a step of trial {trial_id}") as c:
+        with self._db.tx(f"recording a step of trial {trial_id}") as c:
             row = c.execute("SELECT status FROM trials WHERE id = ?", (trial_id,)).fetchone()
             if row is None:
                 raise TrialNotFound(f"trial {trial_id} not found")
@@ -677,7 +386,7 @@ class TrialStore:
                 write_atomic(path, png, self._ops)
                 digest = sha256(png)
             c.execute(
-                f"INSERT INTO steps ({_STEP_COLS}) VALUES "
+                f"INSERT INTO steps ({STEP_COLS}) VALUES "
                 "(?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (
                     trial_id,
@@ -706,13 +415,13 @@ class TrialStore:
         it (None). Status updates still fit on a full disk, as they rewrite existing pages."""
         if fault not in (None, "full", "readonly"):
             raise ValueError("fault must be 'full', 'readonly' or None")
-        with self._wlock:
-            self._check_open()
-            conn = self._writer
+        with self._db.wlock:
+            self._db.check_open()
+            conn = self._db.writer
             if conn is None:
                 raise StoreReadOnly(f"{self.root}: trial store opened read-only")
             self._ops.inject({"full": errno.ENOSPC, "readonly": errno.EROFS, None: None}[fault])
-            pages = self._default_max_pages
+            pages = self._db.default_max_pages
             if fault == "full":
                 pages = int(conn.execute("PRAGMA page_count").fetchone()[0])
             conn.execute(f"PRAGMA max_page_count={pages}")
@@ -727,18 +436,18 @@ class TrialStore:
         ).fetchone()
         if row is None:
             raise TrialNotFound(f"trial {trial_id} not found")
-        return _trial_from_row(row)
+        return trial_from_row(row)
 
     def _get_step(self, conn: sqlite3.Connection, trial_id: int, index: int) -> StepRecord:
         row = conn.execute(
-            f"SELECT {_STEP_COLS} FROM steps WHERE trial_id = ? AND idx = ?", (trial_id, index)
+            f"SELECT {STEP_COLS} FROM steps WHERE trial_id = ? AND idx = ?", (trial_id, index)
         ).fetchone()
         if row is None:
             raise StoreError(f"trial {trial_id} has no step {index}")
-        return _step_from_row(row)
+        return step_from_row(row)
 
     def get_trial(self, trial_id: int) -> TrialRecord:
-        with self._snapshot(f"reading trial {trial_id}") as c:
+        with self._db.snapshot(f"reading trial {trial_id}") as c:
             return self._get_trial(c, trial_id)
 
     def list_trials(
@@ -755,13 +464,13 @@ class TrialStore:
             raise ValueError("offset must be >= 0")
         if limit < 0:
             raise ValueError("limit must be >= 0")
-        where, args = _where(status, filters)
-        with self._snapshot("listing trials") as c:
+        where, args = where_clause(status, filters)
+        with self._db.snapshot("listing trials") as c:
             rows = c.execute(
                 f"SELECT {self._trial_cols} FROM trials {where} ORDER BY id DESC LIMIT ? OFFSET ?",
                 (*args, limit, offset),
             ).fetchall()
-        return [_trial_from_row(r) for r in rows]
+        return [trial_from_row(r) for r in rows]
 
     def last_steps(self, trial_ids: Sequence[int]) -> dict[int, StepRecord]:
         """The last committed step of each trial that has one."""
@@ -769,14 +478,14 @@ class TrialStore:
         if not ids:
             return {}
         marks = ",".join("?" * len(ids))
-        with self._snapshot("reading last steps") as c:
+        with self._db.snapshot("reading last steps") as c:
             rows = c.execute(
-                f"SELECT {_STEP_COLS} FROM steps WHERE (trial_id, idx) IN "
+                f"SELECT {STEP_COLS} FROM steps WHERE (trial_id, idx) IN "
                 f"(SELECT trial_id, MAX(idx) FROM steps WHERE trial_id IN ({marks}) "
                 "GROUP BY trial_id)",
                 ids,
             ).fetchall()
-        return {int(r[0]): _step_from_row(r) for r in rows}
+        return {int(r[0]): step_from_row(r) for r in rows}
 
     def excavations(self, trial_ids: Sequence[int]) -> dict[int, int]:
         """Steps with an action (excavations; the final observation is none) per trial."""
@@ -784,7 +493,7 @@ class TrialStore:
         if not ids:
             return {}
         marks = ",".join("?" * len(ids))
-        with self._snapshot("counting excavations") as c:
+        with self._db.snapshot("counting excavations") as c:
             rows = c.execute(
                 f"SELECT trial_id, COUNT(*) FROM steps WHERE action_index IS NOT NULL "
                 f"AND trial_id IN ({marks}) GROUP BY trial_id",
@@ -795,21 +504,21 @@ class TrialStore:
         return counts
 
     def count_trials(self, status: str | None = None, *, filters: TrialFilter | None = None) -> int:
-        where, args = _where(status, filters)
-        with self._snapshot("counting trials") as c:
+        where, args = where_clause(status, filters)
+        with self._db.snapshot("counting trials") as c:
             return int(c.execute(f"SELECT COUNT(*) FROM trials {where}", args).fetchone()[0])
 
     def steps(self, trial_id: int) -> list[StepRecord]:
         """Every committed step of a trial, by index."""
-        with self._snapshot(f"reading the steps of trial {trial_id}") as c:
+        with self._db.snapshot(f"reading the steps of trial {trial_id}") as c:
             self._get_trial(c, trial_id)
             rows = c.execute(
-                f"SELECT {_STEP_COLS} FROM steps WHERE trial_id = ? ORDER BY idx", (trial_id,)
+                f"SELECT {STEP_COLS} FROM steps WHERE trial_id = ? ORDER BY idx", (trial_id,)
             ).fetchall()
-        return [_step_from_row(r) for r in rows]
+        return [step_from_row(r) for r in rows]
 
     def step(self, trial_id: int, index: int) -> StepRecord:
-        with self._snapshot(f"reading trial {trial_id} step {index}") as c:
+        with self._db.snapshot(f"reading trial {trial_id} step {index}") as c:
             return self._get_step(c, trial_id, index)
 
     def frame_file(self, step: StepRecord) -> Path:
@@ -828,60 +537,7 @@ class TrialStore:
         """Check the database and every committed step's frame (present, and with
         ``decode``, matching its checksum and decoding); list orphan and partial files.
         Reports only: nothing is repaired or deleted."""
-        self._check_open()
-        frames: set[str] = set()
-        partial: list[str] = []
-        if self.frames_dir.is_dir():
-            for dirpath, _dirs, files in os.walk(self.frames_dir):
-                for name in files:
-                    rel = (Path(dirpath) / name).relative_to(self.root).as_posix()
-                    if name.endswith(TEMP_SUFFIX):
-                        partial.append(rel)
-                    else:
-                        frames.add(rel)
-        with self._snapshot("checking integrity") as c:
-            sqlite_msgs = [str(r[0]) for r in c.execute("PRAGMA integrity_check").fetchall()]
-            sqlite_msgs = [m for m in sqlite_msgs if m != "ok"]
-            sqlite_msgs += [
-                f"step of missing trial {r[2]} in table {r[0]}"
-                for r in c.execute("PRAGMA foreign_key_check").fetchall()
-            ]
-            n_trials = int(c.execute("SELECT COUNT(*) FROM trials").fetchone()[0])
-            rows = c.execute(
-                "SELECT trial_id, idx, frame_path, frame_sha256 FROM steps ORDER BY trial_id, idx"
-            ).fetchall()
-        missing: list[str] = []
-        bad: list[str] = []
-        referenced: set[str] = set()
-        checked = 0
-        for trial_id, idx, rel, digest in rows:
-            if rel is None:
-                continue
-            referenced.add(rel)
-            where = f"trial {trial_id} step {idx}: {rel}"
-            path = self.root / rel
-            if not path.is_file():
-                missing.append(where)
-                continue
-            if decode:
-                checked += 1
-                try:
-                    read_frame(path, digest)
-                except StoreError as err:
-                    bad.append(f"{where}: {err}")
-        report = IntegrityReport(
-            root=str(self.root),
-            n_trials=n_trials,
-            n_steps=len(rows),
-            n_frames_checked=checked,
-            sqlite=tuple(sqlite_msgs),
-            missing_frames=tuple(missing),
-            bad_frames=tuple(bad),
-            orphan_frames=tuple(sorted(frames - referenced)),
-            partial_files=tuple(sorted(partial)),
+        self._db.check_open()
+        return integrity.check(
+            self.root, self.frames_dir, lambda: self._db.snapshot("checking integrity"), decode
         )
-        for line in report.problems:
-            logger.error("%s: %s", self.root, line)
-        for line in report.warnings:
-            logger.warning("%s: %s", self.root, line)
-        return report

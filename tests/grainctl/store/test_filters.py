@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 
 from grainctl.store import ObstaclePos, TrialStore
-from grainctl.store.db import _SCHEMA, DB_NAME, PROVENANCE_COLS, SCHEMA_VERSION
 from grainctl.store.filters import FilterError, TrialFilter, parse_time
+from grainctl.store.schema import DB_NAME, PROVENANCE_COLS, SCHEMA_SQL, SCHEMA_VERSION
 
 PROV = {
     "checkpoint": "m.pt",
@@ -123,7 +123,7 @@ def _old_store(root: Path) -> None:
     (root / "frames").mkdir()
     conn = sqlite3.connect(root / DB_NAME)
     conn.execute("PRAGMA journal_mode=WAL")
-    for stmt in _SCHEMA.split(";"):
+    for stmt in SCHEMA_SQL.split(";"):
         if stmt.strip():
             conn.execute(stmt)
     conn.execute(f"PRAGMA user_version={SCHEMA_VERSION}")

@@ -370,3 +370,27 @@ def test_closed_store_refuses_and_close_is_idempotent(store_root: Path) -> None:
         s.list_trials()
     with TrialStore(store_root) as again:  # the write lock was released
         assert again.count_trials() == 0
+
+
+def test_trial_writes_reach_on_commit_and_an_outside_stop_sets_the_end(store: TrialStore) -> None:
+    """``on_commit`` sees each committed trial row; ``end_override`` replaces the end a
+    terminal write asks for (of its trial only), never a step of the life cycle."""
+    seen: list[tuple[int, str]] = []
+    store.on_commit = lambda record: seen.append((record.id, str(record.status)))
+    stopped = store.create_trial("manipulate", "grain", status=TrialStatus.PENDING)
+    other = store.create_trial("manipulate", "grain")
+    store.end_override = lambda tid: ("estopped", "e-stop") if tid == stopped.id else None
+    store.set_status(stopped.id, "running")
+    end = store.set_status(stopped.id, "completed", success=True, reason="reached")
+    assert (end.status, end.success, end.reason) == ("estopped", None, "e-stop")
+    assert store.set_status(other.id, "aborted", reason="operator").status == "aborted"
+    assert seen == [
+        (stopped.id, "pending"),
+        (other.id, "running"),
+        (stopped.id, "running"),
+        (stopped.id, "estopped"),
+        (other.id, "aborted"),
+    ]
+    with pytest.raises(IllegalTransition):  # a refused write commits nothing
+        store.set_status(other.id, "running")
+    assert len(seen) == 5
