@@ -3,7 +3,7 @@ it at open (the schema created, columns added since, trials a dead process left 
 marked ``interrupted``).
 
 The functions that change the database run inside the caller's write transaction
-(:class:`grainctl.store.db.TrialStore` holds the connections).
+(:class:`grainctl.store.db.TrialStore` opens them).
 """
 
 from __future__ import annotations
