@@ -17,7 +17,6 @@ from typing import TYPE_CHECKING, Any
 from drivers.faults import CameraPlaybackEnded, DeviceFault
 from grainctl.collect import CollectError, CollectOptions, Collector, FaultLatch
 from grainctl.collect_plan import build_plan
-from grainctl.config import Settings
 from grainctl.errors import Conflict, GrainctlError
 from grainctl.perception import Calibration
 from grainctl.predictors import Predictors
@@ -168,7 +167,7 @@ async def manipulate_run(
     """A manipulation request's trial: the request checked against this rig (the task,
     the tank, the workspace), then its policy (a learned one's model loaded off the
     event loop), then its runner."""
-    settings: Settings = rig.settings
+    settings = rig.settings
     mode = settings.rig.mode
     if spec_of(request.task).quadruped != (mode == "quadruped"):
         raise InvalidRequest(

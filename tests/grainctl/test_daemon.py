@@ -121,6 +121,16 @@ async def test_abort_while_awaiting_reset(daemon: Daemon) -> None:
     assert daemon.state is RigState.IDLE and daemon.trial is None
 
 
+async def test_a_collection_request_runs_again_whatever_the_store_holds(daemon: Daemon) -> None:
+    """The same request twice is two trials: a request is never the resumption of the
+    plan it makes (the CLI's collection skips the entries it finds completed)."""
+    first = await _ended(daemon, await daemon.start_trial(CollectRequest(max_steps=1)))
+    second = await _ended(daemon, await daemon.start_trial(CollectRequest(max_steps=1)))
+    assert first["id"] != second["id"]
+    assert (first["status"], second["status"]) == ("completed", "completed")
+    assert first["config"]["collect"]["plan"] == second["config"]["collect"]["plan"]
+
+
 async def test_shutdown_during_a_trial_records_it_aborted(tmp_path: Path) -> None:
     d = Daemon(sim_settings(), data_dir=tmp_path, preload_model=False)
     await d.start()
