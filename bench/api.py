@@ -108,8 +108,8 @@ def _pct(values: list[float], q: float) -> float:
 
 
 def _settings() -> Any:
-    from grainctl.collect import sim_settings
     from grainctl.config import load_settings
+    from grainctl.trials.profiles import sim_settings
 
     # the default backend: the simulator as the daemon's child process
     return sim_settings(load_settings(), SPEEDUP)

@@ -23,7 +23,7 @@
   stays at the excavation (its arm hides what lies under it). ``id_error_cm_median`` /
   ``_max``: the tracked centres' error over the parked trials' steps.
 - ``collect_steps_per_s``: a short collection through the drivers on the simulated rig,
-  recorder on (:func:`grainctl.collect.measure_collect_steps_per_s`), with its phases.
+  recorder on (:func:`measure_collect_steps_per_s`), with its phases.
 
 ``python -m bench.perception --json [--quick]`` prints the dict.
 """
@@ -31,25 +31,31 @@
 from __future__ import annotations
 
 import argparse
+import asyncio
 import json
 import logging
 import math
 import statistics
 import sys
+import tempfile
 import time
 from collections import defaultdict
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from drivers.sim.granular import GranularWorld
-from grainctl.collect import measure_collect_steps_per_s
+from grainctl.config import load_settings
 from grainctl.perception.calibration import Calibration, calibrate
 from grainctl.perception.config import PerceptionConfig
 from grainctl.perception.observe import Grid, Observation, gantry_mask, observe
 from grainctl.perception.sim import render_frame
 from grainctl.perception.tracking import assign
+from grainctl.trials.collect import collect
+from grainctl.trials.plan import PlanConfig
+from grainctl.trials.profiles import sim_settings
 from rigspec.obstacles import KINDS, shape_of
 
 logger = logging.getLogger(__name__)
@@ -264,6 +270,34 @@ def identity(
         "id_steps": steps,
         "error_cm_median": statistics.median(errs) if errs else None,
         "error_cm_max": max(errs) if errs else None,
+    }
+
+
+def measure_collect_steps_per_s(quick: bool = False) -> dict[str, Any]:
+    """The collection on the simulated rig, full stack (emulators, drivers, perception,
+    store with fsyncs), into a temporary store. ``collect_steps_per_s`` counts
+    excavations over the whole wall time (rig start and calibration included)."""
+
+    settings = sim_settings(load_settings(), None)
+    trials, steps = (2, 5) if quick else (6, 10)
+    with tempfile.TemporaryDirectory(prefix="grainctl-collect-") as tmp:
+        t0 = time.monotonic()
+        result = asyncio.run(
+            collect(settings, PlanConfig(trials=trials, steps=steps, seed=1), Path(tmp) / "store")
+        )
+        wall = time.monotonic() - t0
+    s = result.summary()
+    return {
+        "collect_steps_per_s": result.steps / wall,
+        "collect_steps_per_s_in_trials": s["steps_per_s"],
+        "collect_steps": result.steps,
+        "collect_wall_s": wall,
+        "collect_speedup": settings.sim.speedup,
+        "collect_phase_ms_per_step": {
+            k: 1000.0 * v / max(result.steps, 1) for k, v in sorted(result.phase_s.items())
+        },
+        "collect_obstacle_error_cm_median": s["obstacle_error_cm_median"],
+        "collect_obstacle_error_cm_max": s["obstacle_error_cm_max"],
     }
 
 

@@ -77,8 +77,8 @@ def rss_growth_halves(
 
 
 def _settings() -> Any:
-    from grainctl.collect import sim_settings
     from grainctl.config import load_settings
+    from grainctl.trials.profiles import sim_settings
 
     return sim_settings(load_settings(), SPEEDUP)
 

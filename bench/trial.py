@@ -60,8 +60,7 @@ async def _run(quick: bool, speedup: float | None) -> dict[str, Any]:
     from grainctl.rig import Rig
     from grainctl.stepping import FaultLatch
     from grainctl.store import TrialStore
-    from grainctl.trials.evaluate import EVAL_SIM_SPEEDUP
-    from grainctl.trials.profiles import trial_sim_settings
+    from grainctl.trials.profiles import SIM_SPEEDUP, sim_settings
     from grainctl.trials.runner import TrialRequest, TrialRunner, calibrate_on_rig
 
     class Recording:
@@ -83,8 +82,8 @@ async def _run(quick: bool, speedup: float | None) -> dict[str, Any]:
     ckpt = next((p for p in CHECKPOINTS if p.is_file()), None)
     if ckpt is None:
         raise FileNotFoundError(f"no small checkpoint: {', '.join(map(str, CHECKPOINTS))}")
-    x = EVAL_SIM_SPEEDUP if speedup is None else speedup
-    settings = trial_sim_settings(load_settings(), x)
+    x = SIM_SPEEDUP if speedup is None else speedup
+    settings = sim_settings(load_settings(), x)
     plan = [("single", 1, 6)] if quick else [("single", 1, 10), ("single", 2, 10), ("multi", 3, 8)]
     timings: list[dict[str, float]] = []
     counts: dict[str, int] = {}

@@ -17,7 +17,6 @@ BENCHES = ("devices", "sim", "perception", "model", "api", "trial", "heldout", "
 # its heavy dependencies (torch, the rig) only inside its handlers.
 PLUGINS = (
     "grainctl.model.cli",
-    "grainctl.collect",
     "grainctl.client",
     "grainctl.queue_cli",
     "grainctl.trials.cli",

@@ -14,7 +14,7 @@ Faults and e-stops latch: leaving them takes :meth:`Daemon.reset`, which succeed
 only when no fault is active and never starts motion.
 
 Trials: at most one runs, as a background task, through the same code as the CLI
-(:class:`grainctl.collect.Collector` for ``collect``, the manipulation runner of
+(:class:`grainctl.trials.collect.Collector` for ``collect``, the manipulation runner of
 :mod:`grainctl.trials.runner` for ``manipulate``). The trial's own code records its
 life cycle in the store; the daemon watches those writes (to publish them and to learn
 the trial's id) and decides the outcome of what it ends itself: an abort records the
@@ -51,14 +51,6 @@ import numpy as np
 # Everything a request or a trial may need is imported here, at start: an import on the
 # event loop (compiling a module, say) could hold it past the legs' watchdog.
 from drivers.faults import CameraPlaybackEnded, DeviceFault
-from grainctl.collect import (
-    CollectError,
-    CollectOptions,
-    Collector,
-    FaultLatch,
-    calibration_frame,
-)
-from grainctl.collect_plan import build_plan
 from grainctl.config import Settings, config_base
 from grainctl.errors import Conflict, GrainctlError, NotFound, Unavailable
 from grainctl.events import EventBus
@@ -82,6 +74,7 @@ from grainctl.requests import CollectRequest, InvalidRequest
 from grainctl.resources import SHIPPED_MODELS
 from grainctl.rig import Rig
 from grainctl.rigstate import RigState
+from grainctl.stepping import FaultLatch
 from grainctl.store import (
     StepRecord,
     StoreError,
@@ -93,6 +86,9 @@ from grainctl.store import (
 from grainctl.store.filters import TrialFilter
 from grainctl.store.records import jsonable
 from grainctl.trial_media import Media, MediaError, build_media, plot_png
+from grainctl.trials.calibrate import calibration_frame
+from grainctl.trials.collect import CollectError, CollectOptions, Collector
+from grainctl.trials.plan import build_plan
 from grainctl.trials.runner import TrialError, TrialRunner, leg_positions
 from grainctl.trials.tasks import (
     TASKS,
@@ -103,8 +99,8 @@ from grainctl.trials.tasks import (
 
 if TYPE_CHECKING:
     from drivers.realsense import DepthFrame
-    from grainctl.collect_plan import PlanEntry
     from grainctl.queue import QueueRunner
+    from grainctl.trials.plan import PlanEntry
 
 logger = logging.getLogger(__name__)
 

@@ -30,7 +30,6 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
-from grainctl.collect import legs_pixel_mask
 from grainctl.daemon import Daemon, trial_summary
 from grainctl.errors import Conflict, NotFound, Unavailable
 from grainctl.store import (
@@ -43,6 +42,7 @@ from grainctl.store import (
 )
 from grainctl.store.export import CentreMap
 from grainctl.store.filters import FilterError, TrialFilter
+from grainctl.trials.calibrate import legs_pixel_mask
 
 logger = logging.getLogger(__name__)
 

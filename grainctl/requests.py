@@ -2,9 +2,8 @@
 
 :class:`TrialBody` is the HTTP body; :func:`collect_request` and
 :func:`manipulate_request` turn it into the request the collection
-(:class:`CollectRequest`) or the manipulation runner
-(:class:`grainctl.trials.runner.TrialRequest`) validates and runs. Errors name the
-field (:class:`InvalidRequest`).
+(:class:`CollectRequest`) or the manipulation runner (:class:`TrialRequest`)
+validates and runs. Errors name the field (:class:`InvalidRequest`).
 """
 
 from __future__ import annotations
@@ -17,10 +16,13 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from grainctl.collect_plan import GROUPS, PAPER_GROUP_TRIALS, PlanConfig
-from grainctl.trials.runner import MAX_STEPS, TrialRequest
-from grainctl.trials.tasks import MAX_OBSTACLES, spec_of
+from grainctl.policy.methods import METHODS
+from grainctl.trials.plan import GROUPS, PAPER_GROUP_TRIALS, PlanConfig
+from grainctl.trials.tasks import MAX_OBSTACLES, XY, Workspace, check_kind, spec_of
 from rigspec.obstacles import KINDS, shape_of
+
+DEFAULT_MAX_STEPS = 20
+MAX_STEPS = 500  # excavations of one trial, at most (the API's schema states the same)
 
 
 class InvalidRequest(ValueError):
@@ -31,9 +33,118 @@ class InvalidRequest(ValueError):
         self.field = field
 
 
+# --- the manipulation runner's request -----------------------------------------------
+
+
+def _xy(value: Any, name: str) -> XY:
+    try:
+        u, v = (float(c) for c in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be (u_cm, v_cm)") from None
+    if not (math.isfinite(u) and math.isfinite(v)):
+        raise ValueError(f"{name} must be finite")
+    return (u, v)
+
+
+@dataclass(frozen=True)
+class TrialRequest:
+    """What to run. ``obstacles`` (simulator: placed as ``(kind, u_cm, v_cm)``) and
+    ``targets`` (per obstacle, ``p`` or ``(p, q)``, slope cm) are drawn from ``seed`` when
+    None; ``k`` defaults to the task's. Field errors raise ValueError naming the field."""
+
+    task: str = "single"
+    method: str = "grain"
+    k: int | None = None
+    obstacles: tuple[tuple[str, float, float], ...] | None = None
+    targets: tuple[tuple[XY, ...], ...] | None = None
+    max_steps: int = DEFAULT_MAX_STEPS
+    seed: int = 0
+
+    @classmethod
+    def methods(cls) -> tuple[str, ...]:
+        """The methods a request may name."""
+        return METHODS
+
+    def __post_init__(self) -> None:
+        spec = spec_of(self.task)
+        methods = self.methods()
+        if self.method not in methods:
+            raise ValueError(f"method must be one of {', '.join(methods)}, not {self.method!r}")
+        k = self.k
+        if k is None:
+            given = self.obstacles if self.obstacles is not None else self.targets
+            k = len(given) if given is not None else spec.k
+        if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= MAX_OBSTACLES:
+            raise ValueError(f"k must be an integer within 1-{MAX_OBSTACLES}")
+        object.__setattr__(self, "k", k)
+        if isinstance(self.max_steps, bool) or not isinstance(self.max_steps, int):
+            raise ValueError("max_steps must be an integer")
+        if not 1 <= self.max_steps <= MAX_STEPS:
+            raise ValueError(f"max_steps must be within 1-{MAX_STEPS}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError("seed must be an integer >= 0")
+        if self.obstacles is not None:
+            obs = []
+            if len(self.obstacles) != k:
+                raise ValueError(f"obstacles must hold k = {k} placements")
+            for i, o in enumerate(self.obstacles):
+                try:
+                    kind, u, v = o
+                except (TypeError, ValueError):
+                    raise ValueError(f"obstacles[{i}] must be (kind, u_cm, v_cm)") from None
+                try:
+                    check_kind(str(kind))
+                except ValueError as err:
+                    raise ValueError(f"obstacles[{i}]: {err}") from None
+                uu, vv = _xy((u, v), f"obstacles[{i}]")
+                if uu < 0.0 or vv < 0.0:  # the far walls are the rig's (check_tank)
+                    raise ValueError(f"obstacles[{i}] must lie inside the tank (u, v >= 0 cm)")
+                obs.append((str(kind), uu, vv))
+            object.__setattr__(self, "obstacles", tuple(obs))
+        if self.targets is not None:
+            if len(self.targets) != k:
+                raise ValueError(f"targets must hold one entry per obstacle (k = {k})")
+            tg = []
+            for i, ts in enumerate(self.targets):
+                if not isinstance(ts, (tuple, list)) or not 1 <= len(ts) <= 2:
+                    raise ValueError(f"targets[{i}] must hold 1 or 2 targets (p, or p then q)")
+                if len(ts) == 2 and all(isinstance(c, (int, float)) for c in ts):
+                    raise ValueError(f"targets[{i}] must be a list of (u_cm, v_cm) targets")
+                tg.append(tuple(_xy(t, f"targets[{i}][{j}]") for j, t in enumerate(ts)))
+            object.__setattr__(self, "targets", tuple(tg))
+
+    def check_tank(self, tank_cm: tuple[float, float]) -> None:
+        """ValueError naming the first placed obstacle outside the tank ``tank_cm``
+        (across, downhill cm: the rig's ``perception.tank_cm``)."""
+        tu, tv = tank_cm
+        for i, (_, u, v) in enumerate(self.obstacles or ()):
+            if not (0.0 <= u <= tu and 0.0 <= v <= tv):
+                raise ValueError(
+                    f"obstacles[{i}] must lie inside the tank (u within 0-{tu:g}, "
+                    f"v within 0-{tv:g} cm)"
+                )
+
+    def check_workspace(self, space: Workspace) -> None:
+        """ValueError naming the first target outside ``space``."""
+        for i, ts in enumerate(self.targets or ()):
+            for j, (u, v) in enumerate(ts):
+                if not space.contains((u, v)):
+                    raise ValueError(
+                        f"targets[{i}][{j}] = ({u:.2f}, {v:.2f}) cm lies outside the workspace "
+                        f"({space.describe()})"
+                    )
+
+    def to_json(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+# --- the collection's request ---------------------------------------------------------
+
+
 @dataclass(frozen=True)
 class CollectRequest:
-    """One trial of the paper's collection protocol, run by :class:`grainctl.collect.Collector`.
+    """One trial of the paper's collection protocol, run by
+    :class:`grainctl.trials.collect.Collector`.
 
     ``method`` is the plan group (``same_location``, ``same_start``, ``vary_both``; None
     draws it as the paper's proportions do for the seed); ``max_steps`` excavations;

@@ -9,7 +9,7 @@ latched on their own. Times given in the rig's seconds are, on the wire-level si
 rig, read off its clock (:class:`drivers.sim.clock.SimClock`, which stands still while
 the world computes an avalanche: a settle ends once the avalanche of the dig before it
 has run, however loaded the machine); on the direct rig they are divided by its
-speedup. :func:`durably` runs a store write so that a cancellation cannot cut it short.
+speedup.
 
 Fault checking: every wait and motion first raises the first fault any device latched
 (:class:`FaultLatch`, or a device's own ``fault``), even one no command has met yet.
@@ -23,14 +23,13 @@ import dataclasses
 import logging
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 
 from drivers.faults import DeviceFault
-from grainctl.errors import GrainctlError
 from grainctl.perception import observe
 from rigspec.tank import gantry_to_slope
 
@@ -87,32 +86,6 @@ class FaultLatch:
         devices fail their commands (a gantry move "interrupted by stop()"), and one of
         those can reach the trial first; the first fault is the cause."""
         return self.fault if self.fault is not None else fault
-
-
-async def durably(fn: Callable[..., _T], *args: Any, **kwargs: Any) -> _T:
-    """Run a store write in a worker thread; if the caller is cancelled meanwhile, the
-    write still completes (or fails) before the cancellation goes on."""
-    write = asyncio.ensure_future(asyncio.to_thread(fn, *args, **kwargs))
-    try:
-        return await asyncio.shield(write)
-    except asyncio.CancelledError:
-        with contextlib.suppress(Exception):
-            await write
-        raise
-
-
-async def end_trial(store: Any, trial_id: int, status: str, reason: str) -> None:
-    """Record how a trial ended; a store that refuses is logged, never raised (the
-    trial is over either way, and the next start reads it ``interrupted``)."""
-
-    try:
-        record = await durably(store.set_status, trial_id, status, reason=reason)
-    except GrainctlError as err:
-        logger.error("trial %d: cannot record %s (%s): %s", trial_id, status, reason, err)
-        return
-    # as recorded: a daemon's store may record another end (an e-stop's, a shutdown's)
-    status, reason = str(getattr(record, "status", status)), getattr(record, "reason", reason)
-    logger.warning("trial %d %s: %s", trial_id, status, reason)
 
 
 def travel_s(dist_mm: float, v_mm_s: float, accel_mm_s2: float = GANTRY_ACCEL_MM_S2) -> float:

@@ -175,7 +175,7 @@ def test_no_import_cycle() -> None:
 
 
 def test_cycle_finder_finds_a_cycle() -> None:
-    a, b = "grainctl.collect", "grainctl.trials.runner"
+    a, b = "grainctl.trials.collect", "grainctl.trials.runner"
     assert _cycles([Edge(a, b, 1, True), Edge(b, a, 1, True)]) == [sorted([a, b])]
 
 

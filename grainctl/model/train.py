@@ -42,6 +42,7 @@ from grainctl.model.checkpoint import Checkpoint, CheckpointError, load_checkpoi
 from grainctl.model.common import pinball_loss
 from grainctl.model.evaluate import evaluate
 from grainctl.model.precision import PRECISIONS, inference_path
+from grainctl.progress import ProgressBar, bar
 from grainctl.representations import Preprocessing
 
 logger = logging.getLogger(__name__)
@@ -209,27 +210,20 @@ class _Dist:
 
 
 class Progress:
-    """A one-line progress bar with running losses on a terminal, a line per epoch otherwise."""
+    """Training's :class:`grainctl.progress.ProgressBar`: the epoch's batches with the
+    running loss on a terminal, a line per epoch (on a terminal or not)."""
 
     def __init__(self, enabled: bool, stream: TextIO = sys.stderr) -> None:
-        self.enabled = enabled
-        self.stream = stream
-        self.tty = enabled and stream.isatty()
+        self.bar = ProgressBar(stream=stream, every_s=None) if enabled else None
 
     def batch(self, epoch: int, epochs: int, done: int, total: int, loss: float) -> None:
-        if not self.tty:
-            return
-        width = 24
-        fill = round(width * done / max(total, 1))
-        bar = "#" * fill + "." * (width - fill)
-        self.stream.write(f"\repoch {epoch}/{epochs} [{bar}] {done}/{total} loss {loss:.3f} cm ")
-        self.stream.flush()
+        if self.bar is not None:
+            where = f"{bar(done, total, 24)} {done}/{total}"
+            self.bar.show(f"epoch {epoch}/{epochs} {where} loss {loss:.3f} cm")
 
     def epoch(self, text: str) -> None:
-        if not self.enabled:
-            return
-        self.stream.write(("\r" if self.tty else "") + text + "\n")
-        self.stream.flush()
+        if self.bar is not None:
+            self.bar.print(text)
 
 
 def shift_across(

@@ -1,6 +1,7 @@
 """Manipulation policies: which excavation next, given the obstacles and their targets.
 
-Methods (:data:`METHODS`, built by :func:`make_policy`):
+Methods (:data:`METHODS`, registered in :mod:`grainctl.policy.methods`, built by
+:func:`make_policy`):
 
 - ``grain``: the paper's greedy policy (Eq. 2 / 3) over an image-action model;
 - ``vector``: the same over the vector-action ablation model;
@@ -31,23 +32,12 @@ from grainctl.policy.base import (
 from grainctl.policy.baseline import BaselinePolicy
 from grainctl.policy.errors import PolicyError
 from grainctl.policy.greedy import GreedyPolicy
+from grainctl.policy.methods import METHOD_MODEL, METHODS, MODEL_ACTION_INPUT
 from grainctl.policy.plan import ModelOutcomes, PlanConfig, PlanPolicy
 from grainctl.policy.plus import GrainPlusPolicy
 
 if TYPE_CHECKING:
     from grainctl.policy.predictor import ModelPredictor
-
-METHODS = ("grain", "vector", "baseline", "grain-plus", "grain-plan")
-# which shipped model each learned method takes: the image-action model, the vector
-# ablation, or the planner's (a distribution over outcomes where one is shipped)
-METHOD_MODEL = {"grain": "image", "vector": "vector", "grain-plus": "image", "grain-plan": "plan"}
-# the action input of the model each learned method takes
-MODEL_ACTION_INPUT = {
-    "grain": "image",
-    "vector": "vector",
-    "grain-plus": "image",
-    "grain-plan": "image",
-}
 
 
 def make_policy(

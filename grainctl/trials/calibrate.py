@@ -1,7 +1,7 @@
-"""The empty slope's frame and the calibration made from it, and the technician's prompt.
+"""The empty slope's frame and the calibration made from it, and the technician's prompts.
 
 Shared by the manipulation runner (:mod:`grainctl.trials.runner`), the collection
-(:mod:`grainctl.collect`) and the daemon: a trial on an uncalibrated rig starts from
+(:mod:`grainctl.trials.collect`) and the daemon: a trial on an uncalibrated rig starts from
 here.
 """
 
@@ -12,12 +12,13 @@ import math
 import os
 import sys
 import time
+from pathlib import Path
 from typing import IO, TYPE_CHECKING
 
 import numpy as np
 
 from grainctl.errors import CollectError
-from grainctl.perception import calibrate
+from grainctl.perception import calibrate, calibrate_command
 from grainctl.stepping import AT_MM, HOME_MM, fixed_leg_pixel_mask
 from grainctl.trials.profiles import leg_positions
 
@@ -26,6 +27,7 @@ if TYPE_CHECKING:
     from grainctl.config import Settings
     from grainctl.perception import Calibration
     from grainctl.rig import Rig
+    from grainctl.trials.plan import PlanEntry
 
 
 async def prompt_line(message: str, stream: IO[str] | None = None) -> str:
@@ -61,6 +63,17 @@ async def prompt_line(message: str, stream: IO[str] | None = None) -> str:
         return await done
     finally:
         loop.remove_reader(fd)
+
+
+async def stdin_confirm_reset(index: int, entry: PlanEntry) -> bool:
+    """The CLI's technician dialogue for one reset: describe it, wait for Enter."""
+    where = ", ".join(f"{k} at u = {u:.1f} cm, v = {v:.1f} cm" for k, u, v in entry.obstacles)
+    line = await prompt_line(
+        f"\nTrial {index + 1} ({entry.group}): smooth the slope (18 deg), place {where} "
+        f"(v downhill from the top edge, u from the left edge).\n"
+        "Press Enter when done, or type q and Enter to stop: "
+    )
+    return line.lower() not in ("q", "quit", "stop")
 
 
 async def calibration_frame(rig: Rig, *, ask: bool = True) -> DepthFrame:
@@ -100,3 +113,11 @@ async def calibrate_on_rig(rig: Rig, *, ask: bool = True) -> Calibration:
     """Calibrate from a frame of the empty slope (:func:`calibration_frame`)."""
     frame = await calibration_frame(rig, ask=ask)
     return await asyncio.to_thread(calibrate, frame, rig.settings.perception)
+
+
+async def calibrate_rig(settings: Settings, out: Path) -> Calibration:
+    """``grainctl calibrate``: one frame of the empty slope -> calibration.json + .png."""
+
+    async with Rig(settings) as rig:
+        frame = await calibration_frame(rig)
+    return await asyncio.to_thread(calibrate_command, frame, settings.perception, out)

@@ -1,6 +1,6 @@
 """``grainctl evaluate``: the paper's manipulation table, reproduced on the simulated rig.
 
-For each task the simulated rig is opened once (speedup :data:`EVAL_SIM_SPEEDUP` by
+For each task the simulated rig is opened once (speedup :data:`SIM_SPEEDUP` by
 default) and calibrated on the empty slope; then ``trials`` trials per method run in
 an order drawn from the seed (a list holding every method ``trials`` times, shuffled,
 as the paper draws the method per trial), each with its own placement drawn from its
@@ -39,7 +39,6 @@ import json
 import logging
 import math
 import statistics
-import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -51,7 +50,10 @@ import numpy as np
 from drivers.faults import DeviceFault
 from grainctl.errors import EvaluateError
 from grainctl.policy import METHOD_MODEL, make_policy
+from grainctl.policy.methods import METHOD_LABELS as _LABELS
+from grainctl.policy.methods import METHODS
 from grainctl.policy.plan import PlanConfig
+from grainctl.progress import ProgressBar, bar
 from grainctl.provenance import trial_provenance
 from grainctl.resources import SHIPPED_MODELS
 from grainctl.rig import DIRECT_SPEEDUP, DirectRig, Rig
@@ -60,13 +62,12 @@ from grainctl.store import TrialStore
 from grainctl.store.records import jsonable
 from grainctl.trials.feasible import Feasibility
 from grainctl.trials.oracle import oracle_for
-from grainctl.trials.profiles import quadruped_settings, trial_sim_settings
+from grainctl.trials.profiles import SIM_SPEEDUP, quadruped_settings, sim_settings
 from grainctl.trials.runner import (
     RunnerOptions,
     TrialRequest,
     TrialRunner,
     calibrate_on_rig,
-    known_methods,
 )
 from grainctl.trials.tasks import SPECS, TASKS
 from rigspec.tank import TANK_CM
@@ -84,15 +85,7 @@ logger = logging.getLogger(__name__)
 DEFAULT_CHECKPOINT = SHIPPED_MODELS["grain-sim-small"]
 DEFAULT_PLAN_CHECKPOINT = SHIPPED_MODELS["grain-sim-quantile"]
 DEFAULT_VECTOR_CHECKPOINT = SHIPPED_MODELS["grain-sim-vector"]
-EVAL_SIM_SPEEDUP = 50.0
-METHOD_LABELS = {
-    "grain": "GRAIN",
-    "vector": "Vector representation",
-    "baseline": "Baseline",
-    "grain-plus": "GRAIN+",
-    "grain-plan": "GRAIN-plan",
-    "oracle": "Oracle (perfect model)",
-}
+METHOD_LABELS = {**_LABELS, "oracle": "Oracle (perfect model)"}
 # methods only the evaluation offers: they read the simulator
 EVAL_ONLY_METHODS = ("oracle",)
 
@@ -102,7 +95,7 @@ class EvalRequest(TrialRequest):
 
     @classmethod
     def methods(cls) -> tuple[str, ...]:
-        return known_methods() + EVAL_ONLY_METHODS
+        return METHODS + EVAL_ONLY_METHODS
 
 
 PLAN_SAMPLES = ("all", "median")
@@ -123,7 +116,7 @@ class EvaluateConfig:
     # mean median, which is the planner's objective with a point model)
     plan_depth: int = 2
     plan_samples: str = "all"
-    speedup: float = EVAL_SIM_SPEEDUP
+    speedup: float = SIM_SPEEDUP
     plots: bool = True
     # the world excavated directly (grainctl.rig.DirectRig: no device emulators, nothing in
     # the background), bit-reproducible per seed; else the wire-level simulated rig
@@ -145,9 +138,9 @@ class EvaluateConfig:
         if not self.methods:
             raise ValueError("methods must name at least one method")
         for m in self.methods:
-            if m not in known_methods() + EVAL_ONLY_METHODS:
+            if m not in METHODS + EVAL_ONLY_METHODS:
                 raise ValueError(
-                    f"methods: {m!r} is not one of {', '.join(known_methods() + EVAL_ONLY_METHODS)}"
+                    f"methods: {m!r} is not one of {', '.join(METHODS + EVAL_ONLY_METHODS)}"
                 )
         if len(set(self.methods)) != len(self.methods):
             raise ValueError("methods must not repeat")
@@ -183,7 +176,8 @@ def schedule(config: EvaluateConfig, task: str) -> list[tuple[str, int]]:
 
 
 class EvalProgress:
-    """A one-line progress bar with running success counts per method (stderr)."""
+    """The evaluation's counts on a :class:`grainctl.progress.ProgressBar`: trials done,
+    running success counts per method, seconds per trial."""
 
     def __init__(
         self,
@@ -194,8 +188,7 @@ class EvalProgress:
         tty: bool | None = None,
         width: int = 20,
     ) -> None:
-        self.stream = stream if stream is not None else sys.stderr
-        self.tty = self.stream.isatty() if tty is None else tty
+        self.bar = ProgressBar(stream=stream, tty=tty, every_s=0.0)
         self.total = total
         self.width = width
         self.done = 0
@@ -208,34 +201,23 @@ class EvalProgress:
         self.task = task
         self.ok = dict.fromkeys(self.ok, 0)
         self.ran = dict.fromkeys(self.ran, 0)
-        self._show()
+        self.bar.show(self.line())
 
     def trial_done(self, method: str, success: bool) -> None:
         self.done += 1
         self.ran[method] += 1
         self.ok[method] += int(success)
-        self._show()
+        self.bar.show(self.line())
 
     def line(self) -> str:
-        frac = self.done / self.total if self.total else 1.0
-        fill = round(frac * self.width)
-        bar = "#" * fill + "." * (self.width - fill)
         counts = " ".join(f"{m} {self.ok[m]}/{self.ran[m]}" for m in self.ok)
         el = time.monotonic() - self._t0
         rate = f"{el / self.done:.1f} s/trial" if self.done else "-- s/trial"
-        return f"evaluate {self.task} [{bar}] {self.done}/{self.total} | {counts} | {rate}"
-
-    def _show(self) -> None:
-        if self.tty:
-            self.stream.write("\r" + self.line() + "\x1b[K")
-        else:
-            self.stream.write(self.line() + "\n")
-        self.stream.flush()
+        progress = f"{bar(self.done, self.total, self.width)} {self.done}/{self.total}"
+        return f"evaluate {self.task} {progress} | {counts} | {rate}"
 
     def close(self) -> None:
-        if self.tty:
-            self.stream.write("\n")
-            self.stream.flush()
+        self.bar.close()
 
 
 # --- measures ---------------------------------------------------------------------------
@@ -567,7 +549,7 @@ async def _evaluate_task(
 ) -> None:
 
     store_dir = out / "store"
-    s = trial_sim_settings(settings, DIRECT_SPEEDUP if config.fast else config.speedup)
+    s = sim_settings(settings, DIRECT_SPEEDUP if config.fast else config.speedup)
     if not config.fast:
         # The full-stack evaluation keeps the emulators in this interpreter: the oracle
         # reads the world itself and the runner waits on the simulator's clock (which

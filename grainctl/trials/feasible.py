@@ -24,7 +24,7 @@ from grainctl.errors import GrainctlError
 from grainctl.rig import DIRECT_SPEEDUP, DirectRig
 from grainctl.store import TrialStore
 from grainctl.trials.oracle import oracle_for
-from grainctl.trials.profiles import quadruped_settings, trial_sim_settings
+from grainctl.trials.profiles import quadruped_settings, sim_settings
 from grainctl.trials.runner import TrialRunner, calibrate_on_rig
 from grainctl.trials.tasks import Placement, sample_placement, spec_of
 
@@ -82,7 +82,7 @@ class Feasibility:
         """The directly excavated rig of ``task`` (gantry or quadruped), calibrated."""
 
         await self._close_rig()
-        s = trial_sim_settings(self.settings, DIRECT_SPEEDUP)
+        s = sim_settings(self.settings, DIRECT_SPEEDUP)
         if spec_of(task).quadruped:
             s = quadruped_settings(s)
         rig = DirectRig(s)

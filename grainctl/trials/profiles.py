@@ -1,4 +1,6 @@
-"""Settings profiles of the trials: the quadruped rig, and the simulator's defaults.
+"""Settings profiles of the trials: the quadruped rig, and the simulated rig's profile
+(:func:`sim_settings`, the one profile of the evaluation, the collection and the
+benchmarks).
 
 The quadruped (``rig.mode = "quadruped"``): no gantry; the two front legs are ODrive
 nodes 0 and 1 on one CAN bus, standing at two of the gantry's grid locations (the
@@ -37,11 +39,11 @@ __all__ = [
     "leg_positions",
     "quadruped_legs_cm",
     "quadruped_settings",
-    "trial_sim_settings",
+    "sim_settings",
 ]
 
-TRIAL_SIM_SPEEDUP = 50.0  # see grainctl.trials.evaluate
-TRIAL_SIM_ENCODER_TIMEOUT_S = 0.5  # as the collection's (grainctl.collect.sim_settings)
+SIM_SPEEDUP = 50.0  # the simulated trials' and the collection's default time speedup
+SIM_ENCODER_TIMEOUT_S = 0.5  # s, the legs' encoder deadline there (see sim_settings)
 
 
 def quadruped_legs_cm(settings: Settings) -> tuple[tuple[float, float], ...]:
@@ -69,19 +71,19 @@ def quadruped_settings(settings: Settings) -> Settings:
     )
 
 
-def trial_sim_settings(settings: Settings, speedup: float | None = None) -> Settings:
-    """The trials' settings for the simulated rig (others are returned as given): time
-    runs ``speedup`` (default :data:`TRIAL_SIM_SPEEDUP`) times faster, and a legs' encoder
-    deadline left at the driver's default is relaxed as for the collection."""
+def sim_settings(settings: Settings, speedup: float | None = None) -> Settings:
+    """The settings of trials and collection on the simulated rig (others are returned as
+    given): time runs ``speedup`` (default :data:`SIM_SPEEDUP`) times faster, and a legs'
+    encoder deadline left at the driver's default is relaxed to
+    :data:`SIM_ENCODER_TIMEOUT_S`: the emulated ODrive computes each dig of the simulated
+    slope in its own thread, which on a busy machine can pause its encoder stream past
+    0.1 s and fail a trial that no real ODrive would."""
     if not settings.rig.on_simulator:
         return settings
-
-    x = TRIAL_SIM_SPEEDUP if speedup is None else float(speedup)
+    x = SIM_SPEEDUP if speedup is None else float(speedup)
     update: dict[str, Any] = {"sim": dataclasses.replace(settings.sim, speedup=x)}
     if settings.legs.encoder_timeout_s == OdriveConfig().encoder_timeout_s:
-        update["legs"] = dataclasses.replace(
-            settings.legs, encoder_timeout_s=TRIAL_SIM_ENCODER_TIMEOUT_S
-        )
+        update["legs"] = dataclasses.replace(settings.legs, encoder_timeout_s=SIM_ENCODER_TIMEOUT_S)
     return settings.model_copy(update=update)
 
 

@@ -46,15 +46,13 @@ import dataclasses
 import inspect
 import logging
 import math
-import statistics
 import time
 from collections.abc import Awaitable, Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from drivers.faults import CameraPlaybackEnded, DeviceFault
 from grainctl.errors import TrialError
 from grainctl.perception import assign
 from grainctl.policy.base import (
@@ -63,31 +61,32 @@ from grainctl.policy.base import (
     DecisionInput,
     Policy,
     StepSummary,
-    movements,
-    still,
 )
+from grainctl.requests import DEFAULT_MAX_STEPS as DEFAULT_MAX_STEPS
+from grainctl.requests import MAX_STEPS as MAX_STEPS  # grainctl.api.queue imports it here
+from grainctl.requests import TrialRequest as TrialRequest
 from grainctl.stepping import (
     HOME_MM,
     FaultLatch,
     RigSteps,
     View,
-    durably,
-    end_trial,
     fixed_leg_pixel_mask,
     seen,
 )
 from grainctl.store import TrialStatus
 from grainctl.trials.calibrate import calibrate_on_rig as calibrate_on_rig
-from grainctl.trials.profiles import leg_positions
+from grainctl.trials.lifecycle import TrialLife
+from grainctl.trials.outcome import TrialOutcome as TrialOutcome
+from grainctl.trials.outcome import mae_pred_of_steps, mean, pred_errors
+from grainctl.trials.outcome import outcome_from_store as outcome_from_store
+from grainctl.trials.profiles import leg_positions as leg_positions
+from grainctl.trials.rules import RunState
 from grainctl.trials.tasks import (
     LEG_LANE_HALF_CM,
-    MAX_OBSTACLES,
     REST_UPHILL_CM,
     XY,
     Placement,
     TaskSampling,
-    Workspace,
-    check_kind,
     gantry_workspace,
     quadruped_workspace,
     sample_placement,
@@ -104,128 +103,12 @@ if TYPE_CHECKING:
 
 logger = logging.getLogger(__name__)
 
-DEFAULT_MAX_STEPS = 20
-MAX_STEPS = 500  # excavations of one trial, at most (the API's schema states the same)
 SUCCESS_CM = 2.5  # the paper's threshold: the obstacle's radius
 _PULL_CM = 16.0  # obstacles this far above a dig in its column may slide down to the leg
-FALLBACK_METHODS = ("grain", "vector", "baseline", "grain-plus", "grain-plan")
 
 StepHook = Callable[
     ["TrialRecord", "StepRecord", "Decision | None", "Observation"], "Awaitable[None] | None"
 ]
-
-
-def known_methods() -> tuple[str, ...]:
-    try:
-        from grainctl.policy import METHODS
-    except ImportError:
-        return FALLBACK_METHODS
-    return tuple(METHODS)
-
-
-# --- the request ------------------------------------------------------------------------
-
-
-def _xy(value: Any, name: str) -> XY:
-    try:
-        u, v = (float(c) for c in value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be (u_cm, v_cm)") from None
-    if not (math.isfinite(u) and math.isfinite(v)):
-        raise ValueError(f"{name} must be finite")
-    return (u, v)
-
-
-@dataclass(frozen=True)
-class TrialRequest:
-    """What to run. ``obstacles`` (simulator: placed as ``(kind, u_cm, v_cm)``) and
-    ``targets`` (per obstacle, ``p`` or ``(p, q)``, slope cm) are drawn from ``seed`` when
-    None; ``k`` defaults to the task's. Field errors raise ValueError naming the field."""
-
-    task: str = "single"
-    method: str = "grain"
-    k: int | None = None
-    obstacles: tuple[tuple[str, float, float], ...] | None = None
-    targets: tuple[tuple[XY, ...], ...] | None = None
-    max_steps: int = DEFAULT_MAX_STEPS
-    seed: int = 0
-
-    @classmethod
-    def methods(cls) -> tuple[str, ...]:
-        """The methods a request may name."""
-        return known_methods()
-
-    def __post_init__(self) -> None:
-        spec = spec_of(self.task)
-        methods = self.methods()
-        if self.method not in methods:
-            raise ValueError(f"method must be one of {', '.join(methods)}, not {self.method!r}")
-        k = self.k
-        if k is None:
-            given = self.obstacles if self.obstacles is not None else self.targets
-            k = len(given) if given is not None else spec.k
-        if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= MAX_OBSTACLES:
-            raise ValueError(f"k must be an integer within 1-{MAX_OBSTACLES}")
-        object.__setattr__(self, "k", k)
-        if isinstance(self.max_steps, bool) or not isinstance(self.max_steps, int):
-            raise ValueError("max_steps must be an integer")
-        if not 1 <= self.max_steps <= MAX_STEPS:
-            raise ValueError(f"max_steps must be within 1-{MAX_STEPS}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise ValueError("seed must be an integer >= 0")
-        if self.obstacles is not None:
-            obs = []
-            if len(self.obstacles) != k:
-                raise ValueError(f"obstacles must hold k = {k} placements")
-            for i, o in enumerate(self.obstacles):
-                try:
-                    kind, u, v = o
-                except (TypeError, ValueError):
-                    raise ValueError(f"obstacles[{i}] must be (kind, u_cm, v_cm)") from None
-                try:
-                    check_kind(str(kind))
-                except ValueError as err:
-                    raise ValueError(f"obstacles[{i}]: {err}") from None
-                uu, vv = _xy((u, v), f"obstacles[{i}]")
-                if uu < 0.0 or vv < 0.0:  # the far walls are the rig's (check_tank)
-                    raise ValueError(f"obstacles[{i}] must lie inside the tank (u, v >= 0 cm)")
-                obs.append((str(kind), uu, vv))
-            object.__setattr__(self, "obstacles", tuple(obs))
-        if self.targets is not None:
-            if len(self.targets) != k:
-                raise ValueError(f"targets must hold one entry per obstacle (k = {k})")
-            tg = []
-            for i, ts in enumerate(self.targets):
-                if not isinstance(ts, (tuple, list)) or not 1 <= len(ts) <= 2:
-                    raise ValueError(f"targets[{i}] must hold 1 or 2 targets (p, or p then q)")
-                if len(ts) == 2 and all(isinstance(c, (int, float)) for c in ts):
-                    raise ValueError(f"targets[{i}] must be a list of (u_cm, v_cm) targets")
-                tg.append(tuple(_xy(t, f"targets[{i}][{j}]") for j, t in enumerate(ts)))
-            object.__setattr__(self, "targets", tuple(tg))
-
-    def check_tank(self, tank_cm: tuple[float, float]) -> None:
-        """ValueError naming the first placed obstacle outside the tank ``tank_cm``
-        (across, downhill cm: the rig's ``perception.tank_cm``)."""
-        tu, tv = tank_cm
-        for i, (_, u, v) in enumerate(self.obstacles or ()):
-            if not (0.0 <= u <= tu and 0.0 <= v <= tv):
-                raise ValueError(
-                    f"obstacles[{i}] must lie inside the tank (u within 0-{tu:g}, "
-                    f"v within 0-{tv:g} cm)"
-                )
-
-    def check_workspace(self, space: Workspace) -> None:
-        """ValueError naming the first target outside ``space``."""
-        for i, ts in enumerate(self.targets or ()):
-            for j, (u, v) in enumerate(ts):
-                if not space.contains((u, v)):
-                    raise ValueError(
-                        f"targets[{i}][{j}] = ({u:.2f}, {v:.2f}) cm lies outside the workspace "
-                        f"({space.describe()})"
-                    )
-
-    def to_json(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
 
 
 @dataclass(frozen=True)
@@ -260,108 +143,7 @@ class RunnerOptions:
             raise ValueError("direction must be +1 or -1")
 
 
-# --- the outcome ------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class TrialOutcome:
-    trial_id: int
-    task: str
-    method: str
-    status: str  # a grainctl.store.TrialStatus value
-    success: bool | None  # only when completed
-    steps: int  # excavations
-    stop: str | None  # reached, no_action, still, step_cap (completed trials)
-    reason: str | None
-    targets: tuple[tuple[XY, ...], ...]
-    final_cm: tuple[XY | None, ...]  # perceived final centres, per obstacle
-    final_distances_cm: tuple[float | None, ...]  # to each obstacle's last target
-    mae_pred_cm: float | None  # mean over steps and obstacles (None: no predictions)
-    mae_final_cm: float | None  # mean over obstacles
-    true_final_distances_cm: tuple[float, ...] | None = None  # simulator
-    wall_s: float = 0.0
-    sim_s: float | None = None  # the trial's duration in the rig's seconds (simulator)
-    phase_s: dict[str, float] = field(default_factory=dict)
-    phase_counts: dict[str, int] = field(default_factory=dict)  # how often each phase ran
-    step_timing_ms: tuple[dict[str, float], ...] = ()  # per excavation, wall ms by phase
-    pred_errors_cm: tuple[float, ...] = ()  # every prediction of a chosen action vs after
-
-    def to_json(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-
-def _mean(values: Sequence[float]) -> float | None:
-    return float(statistics.fmean(values)) if values else None
-
-
-def _pred_errors(step: StepRecord) -> list[float]:
-    """Distances between the chosen action's predictions and the perceived centres after."""
-    doc = step.predictions
-    if step.action_index is None or not isinstance(doc, dict):
-        return []
-    dec = doc.get("decision") or {}
-    preds = dec.get("predictions")
-    col = doc.get("chosen")
-    if not isinstance(preds, dict) or not isinstance(col, int):
-        return []
-    after = {o.id: (o.x_cm, o.y_cm) for o in step.obstacles_after}
-    out = []
-    for key, rows in preds.items():
-        ident = int(key)
-        if ident in after and isinstance(rows, list) and 0 <= col < len(rows):
-            p = rows[col]
-            out.append(math.dist((float(p[0]), float(p[1])), after[ident]))
-    return out
-
-
-def mae_pred_of_steps(steps: Sequence[StepRecord]) -> float | None:
-    errs = [e for s in steps for e in _pred_errors(s)]
-    return _mean(errs)
-
-
-def outcome_from_store(store: TrialStore, trial_id: int) -> dict[str, Any]:
-    """The measures of a recorded manipulate trial, recomputed from its steps:
-    ``{steps, mae_pred_cm, final_distances_cm, mae_final_cm, success}``."""
-    trial = store.get_trial(trial_id)
-    steps = store.steps(trial_id)
-    targets = trial.targets or []
-    final = steps[-1] if steps else None
-    ids = (final.predictions or {}).get("obstacle_ids") if final is not None else None
-    dists: list[float | None] = []
-    if final is not None and isinstance(ids, list):
-        seen = {o.id: (o.x_cm, o.y_cm) for o in final.obstacles_before}
-        for ident, ts in zip(ids, targets, strict=False):
-            p = seen.get(ident)
-            dists.append(None if p is None or not ts else math.dist(p, tuple(ts[-1])))
-    known = [d for d in dists if d is not None]
-    return {
-        "steps": sum(1 for s in steps if s.action_index is not None),
-        "mae_pred_cm": mae_pred_of_steps(steps),
-        "final_distances_cm": dists,
-        "mae_final_cm": _mean(known),
-        "success": trial.success,
-    }
-
-
 # --- the runner -------------------------------------------------------------------------
-
-
-@dataclass
-class _Run:
-    """What a trial gathered so far (kept for the outcome whatever ends it)."""
-
-    request: TrialRequest
-    trial: TrialRecord
-    targets: tuple[tuple[XY, ...], ...]
-    ids: list[int] = field(default_factory=list)  # track id per obstacle
-    stage: list[int] = field(default_factory=list)  # index of the target pursued
-    last_pos: dict[int, XY] = field(default_factory=dict)
-    history: list[StepSummary] = field(default_factory=list)
-    steps: list[StepRecord] = field(default_factory=list)
-    timing: list[dict[str, float]] = field(default_factory=list)
-    truth: list[Any] | None = None
-    stop: str | None = None
-    t0: float = 0.0
 
 
 class TrialRunner:
@@ -392,6 +174,7 @@ class TrialRunner:
         self.options = options or RunnerOptions()
         self.on_step = on_step
         self.faults = faults or FaultLatch()
+        self.life = TrialLife(rig, store, self.faults)
         self.sampling = sampling or TaskSampling()
         self.quadruped = rig.gantry is None
         o = self.options
@@ -457,8 +240,7 @@ class TrialRunner:
         self.ops.phase_s = {}
         self.ops.motion_s = {}
         self.ops.counts = {}
-        trial = await durably(
-            self.store.create_trial,
+        trial = await self.life.create(
             "manipulate",
             request.method,
             task=request.task,
@@ -467,42 +249,19 @@ class TrialRunner:
             seed=request.seed,
             status=TrialStatus.RUNNING,
         )
-        run = _Run(request, trial, tuple(tuple(t) for t in targets), t0=t0)
+        run = RunState(request, trial, tuple(tuple(t) for t in targets), t0=t0)
         try:
             self.policy.reset(request.seed)
             await self._steps(run, placement, first)
-            success = self._success(run)
-            await durably(
-                self.store.set_status,
-                trial.id,
-                TrialStatus.COMPLETED,
-                success=success,
-                reason=run.stop,
-            )
+            success = run.success(self.options.success_cm)
+            await self.life.complete(trial.id, success=success, reason=run.stop)
             return self._outcome(run, str(TrialStatus.COMPLETED), success, run.stop)
-        except CameraPlaybackEnded as err:
-            # the recording played is over: no fault, the rig just stops
-            await self.rig.stop()
-            reason = f"{type(err).__name__}: {err}"
-            await self._end(trial.id, TrialStatus.ABORTED, reason)
-            return self._outcome(run, str(TrialStatus.ABORTED), None, reason)
-        except DeviceFault as err:
-            await self.rig.emergency_stop()
-            fault = self.faults.cause(err)
-            reason = f"{type(fault).__name__}: {fault}"
-            await self._end(trial.id, TrialStatus.FAULT, reason)
-            return self._outcome(run, str(TrialStatus.FAULT), None, reason)
-        except (asyncio.CancelledError, KeyboardInterrupt):
-            await self.rig.stop()
-            await self._end(trial.id, TrialStatus.ABORTED, "stopped by the operator")
-            raise
         except BaseException as exc:
-            await self.rig.stop()
-            await self._end(trial.id, TrialStatus.ABORTED, f"{type(exc).__name__}: {exc}")
-            raise
-
-    async def _end(self, trial_id: int, status: str, reason: str) -> None:
-        await end_trial(self.store, trial_id, status, reason)
+            end = await self.life.end(trial.id, exc)
+            if not end.by_device:
+                raise
+            # a fault, or the end of the recording played: the trial's outcome
+            return self._outcome(run, str(end.status), None, end.reason)
 
     def _placement(self, request: TrialRequest) -> Placement | None:
         """The simulator's placement (given or drawn); None on hardware."""
@@ -582,7 +341,7 @@ class TrialRunner:
         g = self.rig.gantry
         return None if g is None else (float(g.position_mm[0]), float(g.position_mm[1]))
 
-    async def _steps(self, run: _Run, placement: Placement | None, first: View | None) -> None:
+    async def _steps(self, run: RunState, placement: Placement | None, first: View | None) -> None:
         req = run.request
         assert req.k is not None
         k = req.k
@@ -607,9 +366,9 @@ class TrialRunner:
         run.truth = view.truth
         stop: Decision | None = None  # why the trial ends: the policy's stop, or a rule's
         while True:
-            positions = self._positions(run, view)
-            targets = self._targets(run, positions)
-            ended = self._rule_stop(run, req.max_steps)
+            positions = run.positions(view)
+            targets = run.pursued(positions, o.success_cm)
+            ended = run.rule_stop(o, req.max_steps)
             if ended is not None:
                 run.stop, why = ended
                 stop = Decision(None, (), None, f"stop: {why}")
@@ -636,7 +395,7 @@ class TrialRunner:
             await self._clear_view(cand, positions, decision)
             after = await self.ops.look(view, self._at())
             run.truth = after.truth
-            after_pos = self._positions(run, after)
+            after_pos = run.positions(after)
             step = await self._record(
                 run, view, after, decision, cand, dig_mm, positions, targets, started
             )
@@ -712,68 +471,9 @@ class TrialRunner:
             raise TrialError("cannot match the perceived obstacles to the placement")
         return [tracks[pairs[i]].id for i in range(k)]
 
-    def _positions(self, run: _Run, view: View) -> dict[int, XY]:
-        """Perceived centres of the trial's obstacles (held tracks included; an obstacle
-        perception lost stays where it was last seen)."""
-        now = view.obs.centres_cm()
-        for ident in run.ids:
-            if ident in now:
-                run.last_pos[ident] = (float(now[ident][0]), float(now[ident][1]))
-        return {ident: run.last_pos[ident] for ident in run.ids if ident in run.last_pos}
-
-    def _targets(self, run: _Run, positions: dict[int, XY]) -> dict[int, XY]:
-        """The target every tracked obstacle has now, placed ones included: a sequential
-        obstacle within ``success_cm`` of ``p`` goes on to ``q``."""
-        tol = self.options.success_cm
-        out: dict[int, XY] = {}
-        for i, ident in enumerate(run.ids):
-            ts = run.targets[i]
-            p = positions.get(ident)
-            if p is None:
-                continue
-            while run.stage[i] < len(ts) - 1 and math.dist(p, ts[run.stage[i]]) < tol:
-                run.stage[i] += 1
-                logger.info(
-                    "trial %d: obstacle %d reached target %d", run.trial.id, i, run.stage[i]
-                )
-            out[ident] = ts[run.stage[i]]
-        return out
-
-    def _rule_stop(self, run: _Run, max_steps: int) -> tuple[str, str] | None:
-        """``(stop, why)`` when one of the runner's own rules ends the trial now."""
-        o = self.options
-        if self._success(run):
-            return "reached", f"every obstacle is within {o.success_cm:g} cm of its target"
-        if len(run.history) >= max_steps:
-            return "step_cap", (
-                f"the trial's cap of {max_steps} excavation{'s' if max_steps != 1 else ''}"
-            )
-        if self._still(run):
-            return "still", (
-                f"the obstacles moved at most {o.still_cm:g} cm in total over the last "
-                f"{o.still_steps} excavations"
-            )
-        return None
-
-    def _still(self, run: _Run) -> bool:
-        """Rule (ii): every obstacle moved at most ``still_cm`` in total over the last
-        ``still_steps`` excavations."""
-        o = self.options
-        moves = [movements(s) for s in run.history[-o.still_steps :]]
-        return still(moves, run.ids, o.still_cm, o.still_steps)
-
-    def _success(self, run: _Run) -> bool:
-        tol = self.options.success_cm
-        for i, ident in enumerate(run.ids):
-            p = run.last_pos.get(ident)
-            ts = run.targets[i]
-            if p is None or run.stage[i] < len(ts) - 1 or math.dist(p, ts[-1]) >= tol:
-                return False
-        return True
-
     async def _record(
         self,
-        run: _Run,
+        run: RunState,
         before: View,
         after: View | None,
         decision: Decision | None,
@@ -803,8 +503,7 @@ class TrialRunner:
             doc["chosen"] = self.candidates.index(cand)
         else:
             doc["stop"] = run.stop
-        step = await durably(
-            self.store.add_step,
+        step = await self.life.record(
             run.trial.id,
             before.frame,
             action_index=None if cand is None else cand.index,
@@ -830,7 +529,7 @@ class TrialRunner:
             await result
 
     def _outcome(
-        self, run: _Run, status: str, success: bool | None, reason: str | None
+        self, run: RunState, status: str, success: bool | None, reason: str | None
     ) -> TrialOutcome:
         final: list[XY | None] = []
         dists: list[float | None] = []
@@ -861,14 +560,14 @@ class TrialRunner:
             final_cm=tuple(final),
             final_distances_cm=tuple(dists),
             mae_pred_cm=mae_pred_of_steps(run.steps),
-            mae_final_cm=_mean(known) if len(known) == len(dists) and known else None,
+            mae_final_cm=mean(known) if len(known) == len(dists) and known else None,
             true_final_distances_cm=true_d,
             wall_s=wall,
             sim_s=sim_s,
             phase_s=phases,
             phase_counts=dict(self.ops.counts),
             step_timing_ms=tuple(run.timing),
-            pred_errors_cm=tuple(e for st in run.steps for e in _pred_errors(st)),
+            pred_errors_cm=tuple(e for st in run.steps for e in pred_errors(st)),
         )
 
 

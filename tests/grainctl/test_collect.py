@@ -18,30 +18,26 @@ import pytest
 
 from drivers.faults import GantryAlarm, LegAxisError
 from firmware_protocol import cansimple as cs
-from grainctl.collect import (
-    COLLECT_SIM_ENCODER_TIMEOUT_S,
-    COLLECT_SIM_SPEEDUP,
-    CollectError,
-    CollectOptions,
-    Collector,
-    CollectResult,
-    FaultLatch,
-    Progress,
-    aside_mm,
-    calibration_frame,
-    collect,
-    completed_entries,
-    footprint_clear,
-    sim_settings,
-)
-from grainctl.collect_plan import GROUPS, PlanConfig, apportion, build_plan
 from grainctl.config import Settings, parse_settings
 from grainctl.data.release import read_release
+from grainctl.errors import CollectError
 from grainctl.perception import Calibration, calibrate
 from grainctl.perception.config import PerceptionConfig
 from grainctl.provenance import code_version, settings_sha256
 from grainctl.rig import Rig
+from grainctl.stepping import FaultLatch, aside_mm, footprint_clear
 from grainctl.store import TrialStatus, TrialStore
+from grainctl.trials.calibrate import calibration_frame
+from grainctl.trials.cli import CollectProgress
+from grainctl.trials.collect import (
+    CollectOptions,
+    Collector,
+    CollectResult,
+    collect,
+    completed_entries,
+)
+from grainctl.trials.plan import GROUPS, PlanConfig, apportion, build_plan
+from grainctl.trials.profiles import SIM_ENCODER_TIMEOUT_S, SIM_SPEEDUP, sim_settings
 
 ROOT = Path(__file__).resolve().parents[2]
 # Fast simulated rig: time runs 100x, the gantry's feed is its maximum rate. The legs'
@@ -161,8 +157,8 @@ def test_aside_moves_the_gantry_off_an_obstacle_it_would_hide() -> None:
 
 def test_sim_settings_of_the_collection() -> None:
     s = sim_settings(parse_settings({}))
-    assert s.sim.speedup == COLLECT_SIM_SPEEDUP
-    assert s.legs.encoder_timeout_s == COLLECT_SIM_ENCODER_TIMEOUT_S
+    assert s.sim.speedup == SIM_SPEEDUP
+    assert s.legs.encoder_timeout_s == SIM_ENCODER_TIMEOUT_S
     s = sim_settings(parse_settings({"legs": {"encoder_timeout_s": 0.2}}), 20.0)
     assert s.sim.speedup == 20.0 and s.legs.encoder_timeout_s == 0.2  # set in the config
     hw = parse_settings({"rig": {"backend": "hardware"}, "legs": {"interface": "socketcan"}})
@@ -174,7 +170,7 @@ def test_sim_settings_of_the_collection() -> None:
 
 def test_progress_line_counts_and_eta() -> None:
     out = io.StringIO()
-    p = Progress(4, 10, stream=out, tty=False, every_s=0.0)
+    p = CollectProgress(4, 10, stream=out, tty=False, every_s=0.0)
     p.skip(1)
     p.trial_started(2)
     for _ in range(5):
@@ -186,7 +182,7 @@ def test_progress_line_counts_and_eta() -> None:
     lines = out.getvalue().splitlines()
     assert len(lines) >= 6 and "\r" not in out.getvalue()
     tty = io.StringIO()
-    q = Progress(1, 2, stream=tty, tty=True)
+    q = CollectProgress(1, 2, stream=tty, tty=True)
     q.trial_started(1)
     q.close()
     assert tty.getvalue().startswith("\r") and tty.getvalue().endswith("\n")

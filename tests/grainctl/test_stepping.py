@@ -18,10 +18,10 @@ from grainctl.stepping import (
     FaultLatch,
     RigSteps,
     blank_pixels,
-    durably,
     fixed_leg_pixel_mask,
     travel_s,
 )
+from grainctl.trials.lifecycle import durably
 
 SIM: dict[str, Any] = {
     "sim": {"speedup": 100.0},

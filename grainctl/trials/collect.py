@@ -1,6 +1,6 @@
-"""``grainctl collect``: the paper's data-collection protocol on the rig, resumable.
+"""The paper's data-collection protocol on the rig, resumable (``grainctl collect``).
 
-The plan (:mod:`grainctl.collect_plan`) says, for every trial, where the obstacle
+The plan (:mod:`grainctl.trials.plan`) says, for every trial, where the obstacle
 starts and where each excavation digs. For each trial of the plan not yet completed in
 the store:
 
@@ -18,7 +18,8 @@ the store:
    the world's ground truth) before anything else moves. The last frame is recorded
    as a final step without action.
 3. The trial is completed; a device fault ends it ``fault`` with the reason, e-stops the
-   rig and stops the collection; Ctrl-C (or SIGTERM) ends it ``aborted`` and exits.
+   rig and stops the collection; Ctrl-C (or SIGTERM) ends it ``aborted`` and exits (the
+   ends of :mod:`grainctl.trials.lifecycle`).
 
 Where the frames are taken: by default with the leg over the location it is about to
 dig (``park_mm`` None), as in the release, whose depth images show the gantry's arm
@@ -46,59 +47,42 @@ simulated seconds, i.e. divided by the speedup in wall time.
 
 from __future__ import annotations
 
-import argparse
 import asyncio
-import contextlib
 import dataclasses
-import json
 import logging
 import math
-import signal
 import statistics
-import sys
-import tempfile
 import time
-from collections.abc import Awaitable, Callable, Sequence
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
-from drivers.faults import DeviceFault
-from drivers.odrive import OdriveConfig
-from grainctl.collect_plan import PlanConfig, build_plan
-from grainctl.config import config_base, load_settings
-from grainctl.errors import CollectError, GrainctlError, TrialError
-from grainctl.perception import Calibration, assign, calibrate, calibrate_command
+import numpy as np
+
+from grainctl.errors import CollectError, TrialError
+from grainctl.perception import Calibration, assign, calibrate
 from grainctl.provenance import trial_provenance
-from grainctl.rig import DIRECT_SPEEDUP, DirectRig, Rig
-from grainctl.stepping import AT_MM as _AT_MM
-from grainctl.stepping import HOME_MM as HOME_MM
-from grainctl.stepping import FaultLatch as FaultLatch
-from grainctl.stepping import RigSteps, end_trial
-from grainctl.stepping import View as _View
-from grainctl.stepping import aside_mm as aside_mm
-from grainctl.stepping import durably as _durably
-from grainctl.stepping import footprint_clear as footprint_clear
-from grainctl.stepping import seen as _seen_in
+from grainctl.rig import DirectRig, Rig
+from grainctl.stepping import AT_MM, HOME_MM, FaultLatch, RigSteps, View, seen
 from grainctl.store import ExportConfig, TrialStatus, TrialStore, export_release
 from grainctl.store.export import LABEL_CSV
-from grainctl.trials.calibrate import calibration_frame, legs_pixel_mask, prompt_line
-from grainctl.trials.profiles import QUADRUPED_LEG_LOCATIONS, leg_positions, quadruped_settings
+from grainctl.trials.calibrate import calibration_frame, legs_pixel_mask, stdin_confirm_reset
+from grainctl.trials.lifecycle import TrialLife, Withdrawn
+from grainctl.trials.plan import build_plan
+from grainctl.trials.profiles import leg_positions
 from rigspec.obstacles import shape_of
 
 if TYPE_CHECKING:
-    from grainctl.collect_plan import Plan, PlanConfig, PlanEntry
     from grainctl.config import Settings
-    from grainctl.perception import Calibration
-    from grainctl.rig import Rig
-    from grainctl.store import StepRecord, TrialRecord, TrialStore
+    from grainctl.store import StepRecord, TrialRecord
+    from grainctl.trials.plan import Plan, PlanConfig, PlanEntry
 
 logger = logging.getLogger(__name__)
 
-COLLECT_SIM_SPEEDUP = 50.0  # the collection's default on the simulated rig
-COLLECT_SIM_ENCODER_TIMEOUT_S = 0.5  # see sim_settings
 PAPER_INTERVAL_S = 12.0  # between consecutive excavations on the paper's rig
 _LEG_AT_LOCATION_CM = 0.5  # a quadruped leg this close to a grid location digs there
+DECLINED = "the technician stopped the collection"
 
 ConfirmReset = Callable[[int, "PlanEntry"], Awaitable[bool | None]]
 StepHook = Callable[["TrialRecord", "StepRecord"], None]
@@ -135,95 +119,14 @@ class CollectOptions:
 # --- progress ------------------------------------------------------------------------
 
 
-def _hms(seconds: float) -> str:
-    s = max(0, round(seconds))
-    h, rem = divmod(s, 3600)
-    m, s = divmod(rem, 60)
-    return f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s"
+class Progress(Protocol):
+    """What the collector reports as it goes (the CLI's bar,
+    :class:`grainctl.trials.collect_cli.CollectProgress`)."""
 
-
-class Progress:
-    """A one-line progress bar on ``stream`` (stderr): refreshed in place on a terminal,
-    a plain line every ``every_s`` otherwise."""
-
-    def __init__(
-        self,
-        trials: int,
-        steps: int,
-        *,
-        stream: IO[str] | None = None,
-        tty: bool | None = None,
-        every_s: float = 10.0,
-        width: int = 24,
-    ) -> None:
-        self.stream = stream if stream is not None else sys.stderr
-        self.tty = self.stream.isatty() if tty is None else tty
-        self.total = trials * steps
-        self.trials = trials
-        self.steps = steps
-        self.every_s = every_s
-        self.width = width
-        self.done = 0  # excavations recorded, skipped trials included
-        self.done_here = 0  # recorded by this run
-        self.trial = 0  # 1-based number of the trial running
-        self.step = 0
-        self._t0: float | None = None
-        self._last = -math.inf
-        self._shown = False
-
-    def skip(self, trials: int) -> None:
-        """``trials`` of the plan were already completed."""
-        self.done += trials * self.steps
-
-    def trial_started(self, number: int) -> None:
-        self.trial, self.step = number, 0
-        if self._t0 is None:
-            self._t0 = time.monotonic()
-        self._show()
-
-    def step_done(self) -> None:
-        self.done += 1
-        self.done_here += 1
-        self.step += 1
-        self._show()
-
-    def rate(self) -> float | None:
-        """Excavations per second since this run's first trial began."""
-        if self._t0 is None or self.done_here == 0:
-            return None
-        return self.done_here / max(time.monotonic() - self._t0, 1e-9)
-
-    def line(self) -> str:
-        frac = self.done / self.total if self.total else 1.0
-        fill = round(frac * self.width)
-        bar = "#" * fill + "." * (self.width - fill)
-        rate = self.rate()
-        speed = f"{rate:.2f} steps/s" if rate else "-- steps/s"
-        eta = f"ETA {_hms((self.total - self.done) / rate)}" if rate else "ETA --"
-        return (
-            f"collect [{bar}] {self.done}/{self.total} steps | trial {self.trial}/{self.trials}"
-            f" step {self.step}/{self.steps} | {speed} | {eta}"
-        )
-
-    def _show(self, force: bool = False) -> None:
-        now = time.monotonic()
-        if self.tty:
-            if not force and now - self._last < 0.2:
-                return
-            self.stream.write("\r" + self.line() + "\x1b[K")
-            self._shown = True
-        else:
-            if not force and now - self._last < self.every_s:
-                return
-            self.stream.write(self.line() + "\n")
-        self._last = now
-        self.stream.flush()
-
-    def close(self) -> None:
-        self._show(force=True)
-        if self.tty and self._shown:
-            self.stream.write("\n")
-            self.stream.flush()
+    def skip(self, trials: int) -> None: ...  # trials of the plan completed before
+    def trial_started(self, number: int) -> None: ...  # 1-based
+    def step_done(self) -> None: ...
+    def close(self) -> None: ...
 
 
 # --- result ----------------------------------------------------------------------------
@@ -321,6 +224,7 @@ class Collector:
         self.progress = progress
         self.on_step = on_step
         self.faults = faults or FaultLatch()
+        self.life = TrialLife(rig, store, self.faults)
         self.sim = rig.simulator is not None
         if rig.simulator is not None and not rig.simulator.granular:
             raise CollectError("collect on the simulated rig needs sim.world = 'granular'")
@@ -406,7 +310,7 @@ class Collector:
                 if self.progress is not None:
                     self.progress.trial_started(entry.index + 1)
                 await self._trial(entry)
-        except _Declined:
+        except Withdrawn:
             raise CollectError(
                 "collection stopped by the technician; run the same command again to resume"
             ) from None
@@ -427,8 +331,7 @@ class Collector:
             "settings": self._settings_doc,
             "calibration": self._calib_doc,
         }
-        trial = await _durably(
-            self.store.create_trial,
+        trial = await self.life.create(
             "collect",
             entry.group,
             task=f"plan {self.plan.digest[:12]} entry {entry.index}",
@@ -440,48 +343,34 @@ class Collector:
         self.result.trial_ids.append(trial.id)
         try:
             await self._reset(trial, entry)
-            trial = await _durably(self.store.set_status, trial.id, TrialStatus.RUNNING)
+            trial = await self.life.status(trial.id, TrialStatus.RUNNING)
             await (self._leg_steps(trial, entry) if self.leg_at else self._steps(trial, entry))
             if self.ask and self.rig.gantry is not None:
-                await self._move(self.options.reset_position_mm)
-            await _durably(self.store.set_status, trial.id, TrialStatus.COMPLETED, success=True)
+                await self.ops.move(self.options.reset_position_mm)
+            await self.life.complete(trial.id, success=True)
             self.result.completed.append(trial.id)
-        except DeviceFault as err:
-            await self.rig.emergency_stop()
-            fault = self.faults.cause(err)
-            await self._end(trial.id, TrialStatus.FAULT, f"{type(fault).__name__}: {fault}")
-            raise CollectError(
-                f"collection stopped: trial {trial.id} (plan entry {entry.index}) ended in a "
-                f"fault: {fault}; everything was stopped. Fix the cause and run the same "
-                "command again to resume."
-            ) from fault
-        except (asyncio.CancelledError, KeyboardInterrupt):
-            await self.rig.stop()
-            await self._end(trial.id, TrialStatus.ABORTED, "stopped by the operator")
-            raise
-        except _Declined:
-            await self._end(trial.id, TrialStatus.ABORTED, "the technician stopped the collection")
-            raise
         except BaseException as exc:
-            await self.rig.stop()
-            await self._end(trial.id, TrialStatus.ABORTED, f"{type(exc).__name__}: {exc}")
+            end = await self.life.end(trial.id, exc)
+            if end.by_device:
+                raise CollectError(
+                    f"collection stopped: trial {trial.id} (plan entry {entry.index}) ended "
+                    f"{end.status}: {end.reason}; everything was stopped. Fix the cause and "
+                    "run the same command again to resume."
+                ) from end.fault or exc
             raise
-
-    async def _end(self, trial_id: int, status: str, reason: str) -> None:
-        await end_trial(self.store, trial_id, status, reason)
 
     async def _reset(self, trial: TrialRecord, entry: PlanEntry) -> None:
 
         t = time.monotonic()
         if self.ask:
             await self.rig.release_legs()  # a technician's hands are in the tank
-            await _durably(self.store.set_status, trial.id, TrialStatus.AWAITING_RESET)
+            await self.life.status(trial.id, TrialStatus.AWAITING_RESET)
             assert self.confirm_reset is not None
             go = await self.confirm_reset(entry.index, entry)
             if go is False:
-                raise _Declined()
-            self._check()
-            self._phase("reset", t)
+                raise Withdrawn(DECLINED)
+            self.ops.check()
+            self.ops.phase("reset", t)
         if self.sim:
             await self.ops.reset_world(entry.world_seed, entry.obstacles)
 
@@ -492,25 +381,25 @@ class Collector:
         k = len(entry.obstacles)
         self.ops.expected = k
         self.ops.last_dig = None
-        view: _View | None = None
+        view: View | None = None
         for action in entry.actions:
             started = time.time()
             dig_at = self.plan.location_mm(action)
             look_at = park if park is not None else dig_at
             if view is None or (
-                math.dist(_at(view), look_at) > _AT_MM and not self._keep_aside(view, look_at)
+                math.dist(_at(view), look_at) > AT_MM and not self.ops.keep_aside(view, look_at)
             ):
-                await self._move(look_at)
-                view = await self._look(view, look_at, expected=k)
+                await self.ops.move(look_at)
+                view = await self.ops.look(view, look_at, expected=k)
             before = view
-            await self._move(dig_at)
+            await self.ops.move(dig_at)
             await self.ops.pace(self.options.interval_s)
             await self.ops.excavate(leg, self.plan.config.direction)
             # a frame taken aside before the dig is taken from there again after it
             after_at = look_at if park is not None else _at(before)
-            await self._move(after_at)
+            await self.ops.move(after_at)
             await self.ops.settle(self.options.settle_s)
-            view = await self._look(before, after_at)
+            view = await self.ops.look(before, after_at)
             await self._record(
                 trial,
                 before,
@@ -530,14 +419,14 @@ class Collector:
         k = len(entry.obstacles)
         self.ops.expected = k
         self.ops.last_dig = None
-        view = await self._look(None, None, expected=k)
+        view = await self.ops.look(None, None, expected=k)
         for action in entry.actions:
             started = time.time()
             before = view
             await self.ops.pace(self.options.interval_s)
             await self.ops.excavate(self.rig.leg(self.leg_at[action]), self.plan.config.direction)
             await self.ops.settle(self.options.settle_s)
-            view = await self._look(before, None)
+            view = await self.ops.look(before, None)
             await self._record(
                 trial, before, action=action, dig_at=None, after=view, started=started
             )
@@ -545,35 +434,19 @@ class Collector:
                 self.progress.step_done()
         await self._record(trial, view, action=None, dig_at=None, after=None, started=time.time())
 
-    def _look(
-        self, prev: _View | None, at_mm: tuple[float, float] | None, expected: int | None = None
-    ) -> Awaitable[_View]:
-        """A frame of the scene as it is now, observed with the gantry at ``at_mm``; when
-        the gantry hides (or is about to hide) an obstacle there, it first moves aside."""
-        return self.ops.look(prev, at_mm, expected)
-
-    def _keep_aside(self, view: _View, look_at: tuple[float, float]) -> bool:
-        return self.ops.keep_aside(view, look_at)
-
-    def _check(self) -> None:
-        self.ops.check()
-
-    def _move(self, target: tuple[float, float]) -> Awaitable[None]:
-        return self.ops.move(target)
-
     async def _record(
         self,
         trial: TrialRecord,
-        before: _View,
+        before: View,
         *,
         action: int | None,
         dig_at: tuple[float, float] | None,
-        after: _View | None,
+        after: View | None,
         started: float,
     ) -> None:
         t = time.monotonic()
-        seen_before = self._seen(before)
-        seen_after = self._seen(after) if after is not None else []
+        seen_before = seen(before)
+        seen_after = seen(after) if after is not None else []
         truth: dict[str, Any] | None = None
         if before.truth is not None:
             truth = {"before": before.truth}
@@ -581,8 +454,7 @@ class Collector:
                 truth["after"] = after.truth
         for v in (before, after) if after is not None else (before,):
             self._score(v)
-        step = await _durably(
-            self.store.add_step,
+        step = await self.life.record(
             trial.id,
             before.frame,
             action_index=action,
@@ -593,75 +465,32 @@ class Collector:
             started_at=started,
             ended_at=time.time(),
         )
-        self._phase("record", t)
+        self.ops.phase("record", t)
         if action is not None:
             self.result.steps += 1
         if self.on_step is not None:
             self.on_step(trial, step)
 
-    def _seen(self, view: _View) -> list[tuple[int, float, float]]:
-        """Obstacles detected in this frame (tracks held from earlier frames left out)."""
-        return _seen_in(view)
-
-    def _score(self, view: _View) -> None:
-        seen = self._seen(view)
-        if len(seen) < self.ops.expected:
+    def _score(self, view: View) -> None:
+        found = seen(view)
+        if len(found) < self.ops.expected:
             self.result.undetected += 1
-        if view.truth is None or not seen or not view.truth:
+        if view.truth is None or not found or not view.truth:
             return
-        import numpy as np
-
         truth = [(float(p.u_cm), float(p.v_cm)) for p in view.truth]
         d = np.hypot(
-            np.array([a for a, _ in truth])[:, None] - np.array([s[1] for s in seen])[None, :],
-            np.array([b for _, b in truth])[:, None] - np.array([s[2] for s in seen])[None, :],
+            np.array([a for a, _ in truth])[:, None] - np.array([s[1] for s in found])[None, :],
+            np.array([b for _, b in truth])[:, None] - np.array([s[2] for s in found])[None, :],
         )
         self.result.error_cm.extend(float(d[i, j]) for i, j in assign(d))
 
-    def _phase(self, name: str, since: float) -> None:
-        self.ops.phase(name, since)
 
-
-def _at(view: _View) -> tuple[float, float]:
+def _at(view: View) -> tuple[float, float]:
     assert view.at_mm is not None  # the collection's frames are taken on the gantry rig
     return view.at_mm
 
 
-class _Declined(Exception):
-    """The technician declined a reset: the collection stops."""
-
-
 # --- the whole command -----------------------------------------------------------------
-
-
-async def stdin_confirm_reset(index: int, entry: PlanEntry, plan: Plan | None = None) -> bool:
-    """The CLI's technician dialogue for one reset: describe it, wait for Enter."""
-    where = ", ".join(f"{k} at u = {u:.1f} cm, v = {v:.1f} cm" for k, u, v in entry.obstacles)
-    line = await prompt_line(
-        f"\nTrial {index + 1} ({entry.group}): smooth the slope (18 deg), place {where} "
-        f"(v downhill from the top edge, u from the left edge).\n"
-        "Press Enter when done, or type q and Enter to stop: "
-    )
-    return line.lower() not in ("q", "quit", "stop")
-
-
-def sim_settings(settings: Settings, speedup: float | None = None) -> Settings:
-    """The collection's settings for the simulated rig (others are returned as given):
-    time runs ``speedup`` (default :data:`COLLECT_SIM_SPEEDUP`) times faster, and a legs'
-    encoder deadline left at the driver's default is relaxed to
-    :data:`COLLECT_SIM_ENCODER_TIMEOUT_S`: the emulated ODrive computes each dig of the
-    simulated slope in its own thread, which on a busy machine can pause its encoder
-    stream past 0.1 s and fail a trial that no real ODrive would."""
-    if not settings.rig.on_simulator:
-        return settings
-    x = COLLECT_SIM_SPEEDUP if speedup is None else float(speedup)
-    update: dict[str, Any] = {"sim": dataclasses.replace(settings.sim, speedup=x)}
-
-    if settings.legs.encoder_timeout_s == OdriveConfig().encoder_timeout_s:
-        update["legs"] = dataclasses.replace(
-            settings.legs, encoder_timeout_s=COLLECT_SIM_ENCODER_TIMEOUT_S
-        )
-    return settings.model_copy(update=update)
 
 
 async def collect(
@@ -680,8 +509,8 @@ async def collect(
 ) -> CollectResult:
     """Open the store and the rig, calibrate, run the plan, export: the whole command.
 
-    ``settings`` are used as given (see :func:`sim_settings` for the collection's
-    simulator defaults). ``fast``: the simulated world excavated directly
+    ``settings`` are used as given (see :func:`grainctl.trials.profiles.sim_settings`
+    for the simulated rig's profile). ``fast``: the simulated world excavated directly
     (:class:`grainctl.rig.DirectRig`), the same steps and records, reproducible per seed.
     Returns the result; raises :class:`CollectError` on a fault.
     """
@@ -710,10 +539,7 @@ async def collect(
                 ask = confirm_reset
                 asks = (options or CollectOptions()).confirm_resets
                 if ask is None and (rig.simulator is None if asks is None else asks):
-
-                    async def ask(index: int, entry: PlanEntry) -> bool:
-                        return await stdin_confirm_reset(index, entry, plan)
-
+                    ask = stdin_confirm_reset
                 collector = Collector(
                     rig,
                     store,
@@ -759,230 +585,3 @@ async def collect(
         if n_live:
             logger.warning("%d trials still running in the store", n_live)
     return result
-
-
-async def calibrate_rig(settings: Settings, out: Path) -> Calibration:
-    """``grainctl calibrate``: one frame of the empty slope -> calibration.json + .png."""
-
-    async with Rig(settings) as rig:
-        frame = await calibration_frame(rig)
-    return await asyncio.to_thread(calibrate_command, frame, settings.perception, out)
-
-
-# --- CLI -------------------------------------------------------------------------------
-
-
-def _xy(text: str) -> tuple[float, float]:
-    try:
-        x, y = (float(p) for p in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected X,Y in mm, got {text!r}") from None
-    return (x, y)
-
-
-def _load(args: argparse.Namespace) -> tuple[Settings, Path]:
-
-    settings = load_settings(args.config)
-    base = config_base(args.config)
-    return settings, base
-
-
-def _run_main(coro: Awaitable[Any]) -> Any:
-    """``asyncio.run`` where SIGTERM cancels like Ctrl-C does."""
-
-    async def main() -> Any:
-        loop = asyncio.get_running_loop()
-        task = asyncio.current_task()
-        assert task is not None
-        with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
-            loop.add_signal_handler(signal.SIGTERM, task.cancel)
-        try:
-            return await coro
-        finally:
-            with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
-                loop.remove_signal_handler(signal.SIGTERM)
-
-    return asyncio.run(main())
-
-
-def _cmd_collect(args: argparse.Namespace) -> int:
-
-    settings, base = _load(args)
-    if args.quadruped:
-        settings = quadruped_settings(settings)
-    if args.fast and args.speedup is not None:
-        raise CollectError("--fast excavates the world directly: --speedup does not apply")
-    settings = sim_settings(settings, DIRECT_SPEEDUP if args.fast else args.speedup)
-    if args.speedup is not None and not settings.rig.on_simulator:
-        raise CollectError("--speedup applies to the simulated rig only")
-    try:
-        plan_config = PlanConfig(
-            trials=args.trials,
-            steps=args.steps,
-            seed=args.seed,
-            obstacle=args.obstacle,
-            obstacles=args.obstacles,
-            locations=QUADRUPED_LEG_LOCATIONS if settings.rig.mode == "quadruped" else (),
-        )
-        options = CollectOptions(interval_s=args.interval, settle_s=args.settle, park_mm=args.park)
-    except ValueError as err:
-        raise CollectError(f"collect: {err}") from None
-    out = args.out if args.out is not None else settings.data_dir(base)
-    progress = None if args.no_progress else Progress(plan_config.trials, plan_config.steps)
-    if not getattr(args, "verbose", False):
-        # a line per trial transition and per excavation would bury the progress bar
-        for name in ("grainctl.store", "drivers.odrive"):
-            logging.getLogger(name).setLevel(logging.WARNING)
-    try:
-        result = _run_main(
-            collect(
-                settings,
-                plan_config,
-                Path(out),
-                options=options,
-                export=args.export,
-                calibration=args.calibration,
-                progress=progress,
-                fast=args.fast,
-            )
-        )
-    except (KeyboardInterrupt, asyncio.CancelledError):
-        print(
-            "grainctl: collection stopped; the trial under way was recorded aborted. "
-            "Run the same command again to resume.",
-            file=sys.stderr,
-        )
-        return 130
-    print(json.dumps(result.summary(), indent=2, sort_keys=True))
-    return 0
-
-
-def _cmd_calibrate(args: argparse.Namespace) -> int:
-    settings, base = _load(args)
-    out = args.out if args.out is not None else settings.data_dir(base)
-    calib = _run_main(calibrate_rig(sim_settings(settings, None), Path(out)))
-    print(
-        json.dumps(
-            {
-                "out_dir": str(out),
-                "distance_mm": round(calib.distance_mm, 2),
-                "tilt_deg": round(calib.tilt_deg, 3),
-                "fit_rms_mm": round(calib.fit_rms_mm, 3),
-                "inlier_fraction": round(calib.inlier_fraction, 4),
-            },
-            indent=2,
-        )
-    )
-    return 0
-
-
-def register(subparsers: Any) -> None:
-    """Add ``collect`` and ``calibrate`` to the ``grainctl`` parser."""
-    p = subparsers.add_parser(
-        "collect",
-        help="run the paper's data-collection protocol (resumable)",
-        description="Run the paper's data-collection protocol (100 trials x 10 excavations "
-        "by default) on the configured rig into the trial store; run it again with the same "
-        "options to resume.",
-    )
-    p.add_argument(
-        "--config", type=Path, default=None, help="TOML config (default: the built-in defaults)"
-    )
-    p.add_argument("--trials", type=int, default=100, help="trials in the plan (default 100)")
-    p.add_argument("--steps", type=int, default=10, help="excavations per trial (default 10)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the plan (default 0)")
-    p.add_argument("--out", type=Path, default=None, help="trial store (default: the data dir)")
-    p.add_argument(
-        "--speedup",
-        type=float,
-        default=None,
-        help=f"simulated rig only: time speedup (default {COLLECT_SIM_SPEEDUP:g})",
-    )
-    p.add_argument("--export", type=Path, default=None, help="write the release format here")
-    p.add_argument(
-        "--calibration", type=Path, default=None, help="calibration.json from grainctl calibrate"
-    )
-    p.add_argument(
-        "--park",
-        type=_xy,
-        default=None,
-        metavar="X,Y",
-        help="take frames with the gantry parked here (mm; e.g. 0,0) instead of over the dig",
-    )
-    p.add_argument(
-        "--interval",
-        type=float,
-        default=PAPER_INTERVAL_S,
-        help=f"s between excavations (default {PAPER_INTERVAL_S:g}, the paper's)",
-    )
-    p.add_argument("--settle", type=float, default=2.0, help="s to settle before a frame")
-    p.add_argument("--obstacle", default="hemisphere", help="obstacle kind (default hemisphere)")
-    p.add_argument("--obstacles", type=int, default=1, help="obstacles per trial (default 1)")
-    p.add_argument(
-        "--quadruped",
-        action="store_true",
-        help="the config's rig as the quadruped (its two front legs dig where they stand; "
-        "a config with rig.mode = 'quadruped' needs no flag)",
-    )
-    p.add_argument(
-        "--fast",
-        action="store_true",
-        help="simulated rig: excavate the world directly (no device emulators), the same "
-        "steps and records, reproducible per seed and much faster",
-    )
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(func=_cmd_collect)
-
-    p = subparsers.add_parser("calibrate", help="calibrate the camera on the empty slope")
-    p.add_argument(
-        "--config", type=Path, default=None, help="TOML config (default: the built-in defaults)"
-    )
-    p.add_argument("--out", type=Path, default=None, help="folder (default: the data dir)")
-    p.set_defaults(func=_cmd_calibrate)
-
-
-# --- benchmark -------------------------------------------------------------------------
-
-
-def measure_collect_steps_per_s(quick: bool = False) -> dict[str, Any]:
-    """The collection on the simulated rig, full stack (emulators, drivers, perception,
-    store with fsyncs), into a temporary store. ``collect_steps_per_s`` counts
-    excavations over the whole wall time (rig start and calibration included)."""
-
-    settings = sim_settings(load_settings(), None)
-    trials, steps = (2, 5) if quick else (6, 10)
-    with tempfile.TemporaryDirectory(prefix="grainctl-collect-") as tmp:
-        t0 = time.monotonic()
-        result = asyncio.run(
-            collect(settings, PlanConfig(trials=trials, steps=steps, seed=1), Path(tmp) / "store")
-        )
-        wall = time.monotonic() - t0
-    s = result.summary()
-    return {
-        "collect_steps_per_s": result.steps / wall,
-        "collect_steps_per_s_in_trials": s["steps_per_s"],
-        "collect_steps": result.steps,
-        "collect_wall_s": wall,
-        "collect_speedup": settings.sim.speedup,
-        "collect_phase_ms_per_step": {
-            k: 1000.0 * v / max(result.steps, 1) for k, v in sorted(result.phase_s.items())
-        },
-        "collect_obstacle_error_cm_median": s["obstacle_error_cm_median"],
-        "collect_obstacle_error_cm_max": s["obstacle_error_cm_max"],
-    }
-
-
-def _main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="grainctl")
-    register(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, stream=sys.stderr)
-    try:
-        return int(args.func(args))
-    except GrainctlError as err:
-        print(f"grainctl: error: {err}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    sys.exit(_main())
