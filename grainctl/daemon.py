@@ -522,11 +522,11 @@ class Daemon:
         rig = self.rig
         if (
             rig is None
-            or rig.simulator is None
+            or not rig.scene.resets_itself
             or rig.camera is None
             or self.state is not RigState.IDLE
         ):
-            if rig is not None and rig.simulator is None:
+            if rig is not None and not rig.scene.resets_itself:
                 logger.warning(
                     "no calibration in %s: trials are refused until grainctl calibrate "
                     "has written %s",
@@ -1055,7 +1055,7 @@ class Daemon:
     def _collect_runner(self, live: LiveTrial, request: CollectRequest) -> Callable[[], Any]:
         rig, calib = self.rig, self.calibration
         assert rig is not None and calib is not None and self.store is not None
-        if request.obstacles and rig.simulator is None:
+        if request.obstacles and not rig.scene.resets_itself:
             raise InvalidRequest("obstacles", "obstacle placement is for the simulated rig only")
         request.check_tank(self.settings.perception.tank_cm)
         try:

@@ -89,8 +89,9 @@ def final_error_cm(trial: TrialRecord, last: StepRecord | None) -> float | None:
     when not recorded."""
     if last is None or trial.kind != "manipulate" or not isinstance(trial.targets, list):
         return None
-    ids = last.predictions.get("obstacle_ids") if isinstance(last.predictions, dict) else None
-    if not isinstance(ids, list) or not ids:
+    rec = last.decision
+    ids = rec.obstacle_ids if rec is not None else None
+    if not ids:
         return None
     seen = {o.id: (o.x_cm, o.y_cm) for o in last.obstacles_before}
     dists = []

@@ -13,6 +13,9 @@ operations are :attr:`Rig.simulator` in every form. With ``camera.playback`` the
 plays a recording instead: the scene is the recorded one, so the rig is seen as a real
 one (``sim`` and ``simulator`` are None; on "sim-in-process" the gantry's and legs'
 emulators still run, in ``emulators``).
+
+The application sees the backend only through :attr:`Rig.scene`
+(:mod:`grainctl.scene`), chosen here once the devices are open.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ from drivers.realsense import RealSenseCamera
 from drivers.sim.rig import SimRig
 from drivers.sim.world import DepthCameraModel, FlatWorld, World
 from grainctl.config import Settings
+from grainctl.scene import Scene, SimScene, TechnicianScene
 from grainctl.sim_link import (
     SIM_DEVICE,
     LocalSimControl,
@@ -87,6 +91,7 @@ class Rig:
         # (``sim``) or in another one (``rig.backend = "sim"``, ``rig.sim_socket``)
         self.simulator: SimControl | None = None
         self.sim_child: SimChild | None = None  # the simulator process this rig started
+        self.scene: Scene = TechnicianScene()  # see open()
         self._twin: ShmDepthTwin | None = None
         self._data_dir = data_dir
         self.gantry: GrblGantry | None = None
@@ -162,9 +167,21 @@ class Rig:
             if gantry_cfg is not None:
                 self.gantry = GrblGantry(gantry_cfg)
                 await self.gantry.open()
+            self._choose_scene()
         except BaseException:
             await self.close()
             raise
+
+    def _choose_scene(self) -> None:
+        """The one place where the backend decides what the application sees."""
+        if self.simulator is not None:
+            self.scene = SimScene(
+                self.simulator,
+                clock=getattr(self.sim, "clock", None),
+                world=getattr(self.sim, "world", None),
+            )
+        else:
+            self.scene = TechnicianScene()
 
     async def _link(self, control: Path) -> ShmDepthTwin | None:
         """Connect to a simulator process's control socket; the camera twin fed by its
@@ -278,3 +295,4 @@ class DirectRig(Rig):
         self.legs = DirectLegs(sim.world, s.legs)  # type: ignore[assignment]
         if self.has_gantry:
             self.gantry = DirectGantry(sim.world, s.gantry)  # type: ignore[assignment]
+        self._choose_scene()

@@ -223,10 +223,10 @@ class RigSteps:
         self.phase_s: dict[str, float] = phase_s if phase_s is not None else {}
         self.motion_s: dict[str, float] = {}
         self.counts: dict[str, int] = {}  # how often each phase ran
-        self.scale = 1.0 / rig.simulator.speedup if rig.simulator is not None else 1.0
+        self.scale = 1.0 / (rig.scene.speedup or 1.0)
         # the in-process simulated rig's clock (simulated seconds); None on hardware, on
         # the direct rig and for a simulator process, whose rig seconds are wall / scale
-        self.clock: SimClock | None = getattr(rig.sim, "clock", None)
+        self.clock: SimClock | None = rig.scene.clock
         self.expected = 0
         self.asides = 0
         self.last_dig: float | None = None  # rig_now() at the start of the last excavation
@@ -329,13 +329,13 @@ class RigSteps:
         self.phase("dig", t, None if self.clock is None else self.rig_now() - start)
         return result
 
-    # --- the simulated world ---------------------------------------------------------
+    # --- the scene -------------------------------------------------------------------
 
     async def reset_world(self, seed: int, obstacles: Sequence[tuple[str, float, float]]) -> None:
-        """Simulator only: a freshly smoothed slope with ``obstacles`` (kind, u, v cm)."""
-        assert self.rig.simulator is not None
+        """The scene reset with ``obstacles`` (kind, u, v cm): on the simulator a freshly
+        smoothed slope with them; on hardware the technician's (nothing to do)."""
         t = time.monotonic()
-        await self.rig.simulator.reset_world(seed, obstacles)
+        await self.rig.scene.reset(seed, obstacles)
         self.last_dig = None
         self.phase("reset", t)
 
@@ -345,23 +345,11 @@ class RigSteps:
         """A frame of the scene as it is now, and on the simulator the world's truth."""
         assert self.rig.camera is not None
         t = time.monotonic()
-        truth: list[Any] | None = None
-        if self.rig.simulator is not None:
-            # The world settles any avalanche still running when asked for its poses; a
-            # frame numbered past the last one rendered was rendered after that.
-            truth, sent = await self.rig.simulator.truth()
-            while True:
-                frame = await self._next_frame()
-                if frame.frame_number > sent:
-                    break
-        else:
-            ready = time.monotonic() + self.frame_latency_s
-            while True:
-                frame = await self._next_frame()
-                if frame.received_monotonic >= ready:
-                    break
+        now = await self.rig.scene.settle(self.frame_latency_s)
+        while not now.fresh(frame := await self._next_frame()):
+            pass
         self.phase("frame", t)
-        return frame, truth
+        return frame, now.truth
 
     async def _next_frame(self) -> DepthFrame:
         assert self.rig.camera is not None

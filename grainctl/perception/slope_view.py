@@ -26,6 +26,7 @@ import numpy as np
 from grainctl.perception.calibration import Calibration
 from grainctl.perception.errors import PerceptionError
 from grainctl.perception.observe import Grid, rectify
+from grainctl.store.decision import DecisionRecord
 from rigspec.tank import TANK_CM
 
 PX_PER_CM = 10.0  # a 60 cm tank is 600 px; a 2.5 cm obstacle's circle is 50 px across
@@ -275,29 +276,16 @@ def points(values: Any) -> tuple[Point, ...]:
 def predicted_spread(predictions: Any) -> dict[int, XY]:
     """The spread (cm, across and downhill) of each obstacle's predicted outcome for the
     chosen excavation, from a step's recorded ``predictions`` when its decision carries
-    one (``{"decision": {"spread": {id: [[su, sv] per candidate]}}, "chosen": column}``)."""
-    if not isinstance(predictions, Mapping):
-        return {}
-    decision = predictions.get("decision")
-    spread = decision.get("spread") if isinstance(decision, Mapping) else None
-    col = predictions.get("chosen")
-    if not isinstance(spread, Mapping) or not isinstance(col, int):
-        return {}
-    out = {}
-    for k, rows in spread.items():
-        with contextlib.suppress(TypeError, ValueError, IndexError):
-            out[int(k)] = (float(rows[col][0]), float(rows[col][1]))
-    return out
+    one (:class:`grainctl.store.decision.DecisionRecord`)."""
+    rec = DecisionRecord.read(predictions)
+    return rec.chosen_spread() if rec is not None else {}
 
 
 def trial_ids(predictions: Any) -> list[int] | None:
     """The track ids of a manipulation trial's obstacles (None: every track)."""
-    ids = predictions.get("obstacle_ids") if isinstance(predictions, Mapping) else None
-    if not isinstance(ids, list):
-        return None
-    with contextlib.suppress(TypeError, ValueError):
-        return [int(i) for i in ids]
-    return None
+    rec = DecisionRecord.read(predictions)
+    ids = rec.obstacle_ids if rec is not None else None
+    return None if ids is None else list(ids)
 
 
 def trajectories(steps: Sequence[Any], upto: int | None = None) -> dict[int, list[XY]]:
@@ -328,32 +316,19 @@ def trajectories(steps: Sequence[Any], upto: int | None = None) -> dict[int, lis
 
 def predicted_outcomes(predictions: Any) -> tuple[Point, ...]:
     """Each obstacle's predicted centre after the chosen excavation, with its spread when
-    recorded, from a step's ``predictions`` (the manipulation runner's ``{"decision":
-    {"predictions": {id: [[x, y] per candidate]}}, "chosen": column}``)."""
-    if not isinstance(predictions, Mapping):
+    recorded, from a step's ``predictions``
+    (:class:`grainctl.store.decision.DecisionRecord`)."""
+    rec = DecisionRecord.read(predictions)
+    if rec is None:
         return ()
-    decision = predictions.get("decision")
-    per = decision.get("predictions") if isinstance(decision, Mapping) else None
-    col = predictions.get("chosen")
-    if not isinstance(per, Mapping) or not isinstance(col, int):
-        return ()
-    spread = predicted_spread(predictions)
-    out = []
-    for k, rows in per.items():
-        with contextlib.suppress(TypeError, ValueError, IndexError):
-            ident = int(k)
-            xy = rows[col]
-            out.append(Point(float(xy[0]), float(xy[1]), ident, spread.get(ident)))
-    return tuple(out)
+    spread = rec.chosen_spread()
+    return tuple(
+        Point(u, v, ident, spread.get(ident)) for ident, (u, v) in rec.chosen_predictions().items()
+    )
 
 
 def step_targets(predictions: Any) -> tuple[Point, ...]:
-    """The targets a manipulation step had (``{"targets": {id: [x, y]}}``)."""
-    doc = predictions.get("targets") if isinstance(predictions, Mapping) else None
-    if not isinstance(doc, Mapping):
-        return ()
-    out = []
-    for k, xy in doc.items():
-        with contextlib.suppress(TypeError, ValueError, IndexError):
-            out.append(Point(float(xy[0]), float(xy[1]), int(k)))
-    return tuple(out)
+    """The targets a manipulation step had (its record's ``targets``)."""
+    rec = DecisionRecord.read(predictions)
+    targets = rec.targets if rec is not None else None
+    return tuple(Point(u, v, ident) for ident, (u, v) in (targets or {}).items())

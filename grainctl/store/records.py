@@ -11,6 +11,8 @@ from typing import Any
 
 import numpy as np
 
+from grainctl.store.decision import DecisionRecord
+
 
 class TrialStatus(StrEnum):
     PENDING = "pending"
@@ -134,6 +136,12 @@ class StepRecord:
     frame_path: str | None
     frame_sha256: str | None
     ground_truth: Any
+
+    @property
+    def decision(self) -> DecisionRecord | None:
+        """``predictions`` as the typed record (None: a step without a decision record,
+        a collection's); ValueError for a malformed one."""
+        return DecisionRecord.read(self.predictions)
 
     def to_json(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)

@@ -9,16 +9,14 @@ from __future__ import annotations
 
 import asyncio
 import math
-import os
-import sys
-import time
 from pathlib import Path
-from typing import IO, TYPE_CHECKING
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from grainctl.errors import CollectError
 from grainctl.perception import calibrate, calibrate_command
+from grainctl.rig import Rig
+from grainctl.scene import prompt_line
 from grainctl.stepping import AT_MM, HOME_MM, fixed_leg_pixel_mask
 from grainctl.trials.profiles import leg_positions
 
@@ -26,43 +24,7 @@ if TYPE_CHECKING:
     from drivers.realsense import DepthFrame
     from grainctl.config import Settings
     from grainctl.perception import Calibration
-    from grainctl.rig import Rig
     from grainctl.trials.plan import PlanEntry
-
-
-async def prompt_line(message: str, stream: IO[str] | None = None) -> str:
-    """Print ``message`` and read one line from stdin without blocking the event loop
-    (and so that Ctrl-C can interrupt it). EOF reads as ``""``."""
-    out = stream if stream is not None else sys.stderr
-    out.write(message)
-    out.flush()
-    loop = asyncio.get_running_loop()
-    try:
-        fd = sys.stdin.fileno()
-    except (AttributeError, OSError, ValueError):
-        return ""
-    buf = bytearray()
-    done: asyncio.Future[str] = loop.create_future()
-
-    def readable() -> None:
-        try:
-            chunk = os.read(fd, 4096)
-        except BlockingIOError:
-            return
-        except OSError:
-            chunk = b""
-        buf.extend(chunk)
-        if (not chunk or b"\n" in buf) and not done.done():
-            done.set_result(buf.split(b"\n", 1)[0].decode("utf-8", "replace").strip())
-
-    try:
-        loop.add_reader(fd, readable)
-    except (PermissionError, OSError, ValueError):
-        return (await asyncio.to_thread(sys.stdin.readline)).strip()
-    try:
-        return await done
-    finally:
-        loop.remove_reader(fd)
 
 
 async def stdin_confirm_reset(index: int, entry: PlanEntry) -> bool:
@@ -84,24 +46,10 @@ async def calibration_frame(rig: Rig, *, ask: bool = True) -> DepthFrame:
     if rig.gantry is not None and math.dist(rig.gantry.position_mm, HOME_MM) > AT_MM:
         await rig.gantry.move_to(*HOME_MM)
         await rig.gantry.wait_idle()
-    if rig.simulator is not None:
-        numbered = await rig.simulator.reset_empty()
-        while True:
-            frame = await rig.camera.next_frame()
-            if frame.frame_number > numbered:
-                return frame
-    if ask:
-        line = await prompt_line(
-            "\nCalibration: smooth the slope, take every obstacle out of the tank, and "
-            "press Enter (q to stop): "
-        )
-        if line.lower() in ("q", "quit", "stop"):
-            raise CollectError("calibration cancelled by the technician")
-    ready = time.monotonic() + 0.1
-    while True:
-        frame = await rig.camera.next_frame()
-        if frame.received_monotonic >= ready:
-            return frame
+    empty = await rig.scene.clear(ask)
+    while not empty.fresh(frame := await rig.camera.next_frame()):
+        pass
+    return frame
 
 
 def legs_pixel_mask(settings: Settings, calib: Calibration) -> np.ndarray:

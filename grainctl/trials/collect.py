@@ -225,15 +225,14 @@ class Collector:
         self.on_step = on_step
         self.faults = faults or FaultLatch()
         self.life = TrialLife(rig, store, self.faults)
-        self.sim = rig.simulator is not None
-        if rig.simulator is not None and not rig.simulator.granular:
+        if not rig.scene.granular:
             raise CollectError("collect on the simulated rig needs sim.world = 'granular'")
         ask = self.options.confirm_resets
-        self.ask = (not self.sim) if ask is None else ask
+        self.ask = (not rig.scene.resets_itself) if ask is None else ask
         if self.ask and confirm_reset is None:
             raise CollectError("collect needs a way to confirm each reset (confirm_reset)")
         self.confirm_reset = confirm_reset
-        self.scale = 1.0 / rig.simulator.speedup if rig.simulator is not None else 1.0
+        self.scale = 1.0 / (rig.scene.speedup or 1.0)
         grid = [(float(x), float(y)) for x, y in calib.grid_gantry_mm()]
         if len(grid) != len(plan.grid_mm) or any(
             math.dist(a, b) > 0.01 for a, b in zip(grid, plan.grid_mm, strict=True)
@@ -371,8 +370,8 @@ class Collector:
                 raise Withdrawn(DECLINED)
             self.ops.check()
             self.ops.phase("reset", t)
-        if self.sim:
-            await self.ops.reset_world(entry.world_seed, entry.obstacles)
+        # the simulated world places the obstacles now; the technician already did
+        await self.ops.reset_world(entry.world_seed, entry.obstacles)
 
     async def _steps(self, trial: TrialRecord, entry: PlanEntry) -> None:
         assert self.rig.gantry is not None
@@ -538,7 +537,7 @@ async def collect(
                     calib = await asyncio.to_thread(calibrate, frame, settings.perception)
                 ask = confirm_reset
                 asks = (options or CollectOptions()).confirm_resets
-                if ask is None and (rig.simulator is None if asks is None else asks):
+                if ask is None and (not rig.scene.resets_itself if asks is None else asks):
                     ask = stdin_confirm_reset
                 collector = Collector(
                     rig,

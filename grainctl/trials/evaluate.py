@@ -326,20 +326,16 @@ def trajectory_png(
     preds: list[tuple[float, float]] = []
     ids: list[int] = []
     for s in steps:
-        doc = s.predictions if isinstance(s.predictions, dict) else {}
-        ids = list(doc.get("obstacle_ids") or ids)
-        pos = doc.get("positions") or {}
+        rec = s.decision
+        if rec is None:
+            continue
+        ids = list(rec.obstacle_ids or ids)
+        pos = rec.positions or {}
         for i, ident in enumerate(ids):
-            p = pos.get(str(ident))
+            p = pos.get(ident)
             if p is not None and i < len(paths):
-                paths[i].append((float(p[0]), float(p[1])))
-        dec = doc.get("decision") or {}
-        rows = dec.get("predictions")
-        col = doc.get("chosen")
-        if isinstance(rows, dict) and isinstance(col, int):
-            for r in rows.values():
-                if 0 <= col < len(r):
-                    preds.append((float(r[col][0]), float(r[col][1])))
+                paths[i].append(p)
+        preds.extend(rec.chosen_predictions().values())
     pts = [p for path in paths for p in path] + [t for ts in outcome.targets for t in ts]
     pts += [(u, v) for _, u, v in candidates] + preds
     us = [p[0] for p in pts] or [TANK_CM / 2]

@@ -99,9 +99,10 @@ def oracle_policy(
 
 def oracle_for(rig: Rig | None, calib: Calibration) -> Policy:
     """The oracle policy on ``rig``'s simulated world (gantry or quadruped)."""
-    if rig is None or rig.sim is None:
+    world = rig.scene.world if rig is not None else None
+    if rig is None or world is None:
         raise EvaluateError("the oracle needs the simulated rig's world")
     if rig.gantry is None:
-        return oracle_policy(rig.sim.world, leg_digger)
+        return oracle_policy(world, leg_digger)
     grid = [(float(x), float(y)) for x, y in calib.grid_gantry_mm()]
-    return oracle_policy(rig.sim.world, gantry_digger(grid, rig.settings.legs.node_ids[0]))
+    return oracle_policy(world, gantry_digger(grid, rig.settings.legs.node_ids[0]))

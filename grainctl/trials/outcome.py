@@ -54,22 +54,11 @@ def mean(values: Sequence[float]) -> float | None:
 
 def pred_errors(step: StepRecord) -> list[float]:
     """Distances between the chosen action's predictions and the perceived centres after."""
-    doc = step.predictions
-    if step.action_index is None or not isinstance(doc, dict):
-        return []
-    dec = doc.get("decision") or {}
-    preds = dec.get("predictions")
-    col = doc.get("chosen")
-    if not isinstance(preds, dict) or not isinstance(col, int):
+    rec = step.decision
+    if step.action_index is None or rec is None:
         return []
     after = {o.id: (o.x_cm, o.y_cm) for o in step.obstacles_after}
-    out = []
-    for key, rows in preds.items():
-        ident = int(key)
-        if ident in after and isinstance(rows, list) and 0 <= col < len(rows):
-            p = rows[col]
-            out.append(math.dist((float(p[0]), float(p[1])), after[ident]))
-    return out
+    return [math.dist(p, after[i]) for i, p in rec.chosen_predictions().items() if i in after]
 
 
 def mae_pred_of_steps(steps: Sequence[StepRecord]) -> float | None:
@@ -84,9 +73,10 @@ def outcome_from_store(store: TrialStore, trial_id: int) -> dict[str, Any]:
     steps = store.steps(trial_id)
     targets = trial.targets or []
     final = steps[-1] if steps else None
-    ids = (final.predictions or {}).get("obstacle_ids") if final is not None else None
+    rec = final.decision if final is not None else None
+    ids = rec.obstacle_ids if rec is not None else None
     dists: list[float | None] = []
-    if final is not None and isinstance(ids, list):
+    if final is not None and ids is not None:
         seen = {o.id: (o.x_cm, o.y_cm) for o in final.obstacles_before}
         for ident, ts in zip(ids, targets, strict=False):
             p = seen.get(ident)

@@ -74,6 +74,7 @@ from grainctl.stepping import (
     seen,
 )
 from grainctl.store import TrialStatus
+from grainctl.store.decision import DecisionRecord
 from grainctl.trials.calibrate import calibrate_on_rig as calibrate_on_rig
 from grainctl.trials.lifecycle import TrialLife
 from grainctl.trials.outcome import TrialOutcome as TrialOutcome
@@ -202,7 +203,7 @@ class TrialRunner:
             )
             self.workspace = gantry_workspace([c.at_cm for c in self.candidates], tank)
             self.grid_mm = [(float(x), float(y)) for x, y in calib.grid_gantry_mm()]
-        if rig.simulator is not None and not rig.simulator.granular:
+        if not rig.scene.granular:
             raise TrialError("trials on the simulated rig need sim.world = 'granular'")
         self._settings_doc = rig.settings.model_dump(mode="json", exclude={"api"})
         self._calib_doc = calib.to_dict()
@@ -265,7 +266,7 @@ class TrialRunner:
 
     def _placement(self, request: TrialRequest) -> Placement | None:
         """The simulator's placement (given or drawn); None on hardware."""
-        if self.rig.simulator is None:
+        if not self.rig.scene.resets_itself:
             return None
         spec = spec_of(request.task)
         assert request.k is not None
@@ -319,7 +320,7 @@ class TrialRunner:
         placement: Placement | None,
         targets: Sequence[Sequence[XY]],
     ) -> dict[str, Any]:
-        speedup = self.rig.simulator.speedup if self.rig.simulator is not None else None
+        speedup = self.rig.scene.speedup
         return {
             "manipulate": {
                 "request": request.to_json(),
@@ -490,19 +491,17 @@ class TrialRunner:
             truth = {"before": before.truth}
             if after is not None:
                 truth["after"] = after.truth
-        doc: dict[str, Any] = {
-            "obstacle_ids": list(run.ids),
-            "positions": {str(k): list(v) for k, v in positions.items()},
-            "targets": {str(k): list(v) for k, v in targets.items()},
-            "stage": list(run.stage),
-        }
-        if decision is not None:  # the one that chose ``cand``, or why the trial ends
-            doc["decision"] = decision.to_json()
-            doc["candidates"] = [[c.index, *c.at_cm] for c in self.candidates]
-        if cand is not None:
-            doc["chosen"] = self.candidates.index(cand)
-        else:
-            doc["stop"] = run.stop
+        record = DecisionRecord.of_step(
+            obstacle_ids=run.ids,
+            positions=positions,
+            targets=targets,
+            stage=run.stage,
+            # the decision that chose ``cand``, or why the trial ends
+            decision=None if decision is None else decision.to_json(),
+            candidates=None if decision is None else [(c.index, *c.at_cm) for c in self.candidates],
+            chosen=None if cand is None else self.candidates.index(cand),
+            stop=None if cand is not None else run.stop,
+        )
         step = await self.life.record(
             run.trial.id,
             before.frame,
@@ -510,7 +509,7 @@ class TrialRunner:
             action_pos_mm=dig_mm,
             obstacles_before=seen(before),
             obstacles_after=seen(after) if after is not None else [],
-            predictions=doc,
+            predictions=record.to_json(),
             ground_truth=truth,
             started_at=started,
             ended_at=time.time(),
@@ -545,7 +544,7 @@ class TrialRunner:
             )
         wall = time.monotonic() - run.t0
         phases = dict(self.ops.phase_s)
-        sim_s = self.ops.rig_seconds(wall) if self.rig.simulator is not None else None
+        sim_s = self.ops.rig_seconds(wall) if self.rig.scene.speedup is not None else None
         known = [d for d in dists if d is not None]
         return TrialOutcome(
             trial_id=run.trial.id,
