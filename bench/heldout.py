@@ -37,7 +37,8 @@ from pathlib import Path
 from typing import Any
 
 from grainctl.data import load_dataset
-from grainctl.model.train import LABEL_FRAMES, TrainConfig, train
+from grainctl.model.train import train
+from grainctl.model.train_config import LABEL_FRAMES, TrainConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 RELEASE = ROOT.parent / "shared" / "data" / "grain-release"

@@ -49,7 +49,8 @@ def _cmd_model_info(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from grainctl.model.train import TrainConfig, train
+    from grainctl.model.train import train
+    from grainctl.model.train_config import TrainConfig
 
     try:
         cfg = TrainConfig.for_preset(

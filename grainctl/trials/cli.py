@@ -53,9 +53,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         EvaluateConfig,
         EvaluateError,
         evaluate,
-        markdown_table,
-        write_report,
     )
+    from grainctl.trials.report import markdown_table, write_report
 
     settings = load_settings(args.config)
     base = config_base(args.config)

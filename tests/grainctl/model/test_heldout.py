@@ -12,7 +12,8 @@ from bench import heldout
 from grainctl.cli import main as grainctl_main
 from grainctl.data.synthetic import synthetic_release
 from grainctl.model.checkpoint import load_checkpoint
-from grainctl.model.train import TrainConfig, train, view_label_map
+from grainctl.model.train import train, view_label_map
+from grainctl.model.train_config import TrainConfig
 from grainctl.representations import Preprocessing
 
 

@@ -16,7 +16,8 @@ from grainctl.data import load_dataset
 from grainctl.data.synthetic import synthetic_release
 from grainctl.model.checkpoint import load_checkpoint
 from grainctl.model.cli import main as model_cli
-from grainctl.model.train import TrainConfig, TrainError, last_path, shift_across, train
+from grainctl.model.train import last_path, shift_across, train
+from grainctl.model.train_config import TrainConfig, TrainError
 
 ROOT = Path(__file__).resolve().parents[3]
 

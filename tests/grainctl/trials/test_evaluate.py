@@ -17,10 +17,9 @@ from grainctl.trials.evaluate import (
     EvaluateError,
     build_policies,
     check_checkpoints,
-    markdown_table,
     schedule,
-    summarize,
 )
+from grainctl.trials.report import markdown_table, summarize
 from grainctl.trials.runner import TrialOutcome
 
 ROOT = Path(__file__).resolve().parents[3]

@@ -9,7 +9,8 @@ import pytest
 
 from grainctl.config import load_settings
 from grainctl.store import TrialStore
-from grainctl.trials.evaluate import EvaluateConfig, evaluate, wilson_interval
+from grainctl.trials.evaluate import EvaluateConfig, evaluate
+from grainctl.trials.report import wilson_interval
 
 
 def _steps(store_dir: Path) -> list[list[tuple[Any, ...]]]:
