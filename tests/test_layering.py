@@ -4,7 +4,9 @@ The graph is built with ``ast`` over the first-party packages: one node per modu
 edge for every import that runs (module level or inside a function; imports under
 ``if TYPE_CHECKING:`` only for the layering rules, never for cycles, since they do not
 run). ``from package import name`` is an edge to ``package.name`` when that is a
-module, else to ``package``.
+module, else to ``package``. Importing a module also runs its packages' ``__init__``:
+an import of ``a.b.c`` is an edge to ``a.b`` and ``a`` too, except from inside them
+(a module's own packages are initialised before it runs).
 """
 
 from __future__ import annotations
@@ -72,6 +74,12 @@ class _Imports(ast.NodeVisitor):
             self.external.add(name.split(".")[0])
         elif owner != self.module:
             self.edges.append(Edge(self.module, owner, line, not self.typing_only))
+            package = owner.rpartition(".")[0]
+            while package:
+                inside = self.module == package or self.module.startswith(package + ".")
+                if package in MODULES and not inside:
+                    self.edges.append(Edge(self.module, package, line, not self.typing_only))
+                package = package.rpartition(".")[0]
 
     def visit_Import(self, node: ast.Import) -> None:
         for alias in node.names:
