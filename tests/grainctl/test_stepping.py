@@ -127,8 +127,7 @@ async def test_a_settle_on_the_simulated_rig_lasts_while_its_clock_stands_still(
 
     clock = SimClock(10.0)
     rig: Any = SimpleNamespace(
-        sim=SimpleNamespace(clock=clock),
-        simulator=SimpleNamespace(speedup=10.0),
+        scene=SimpleNamespace(clock=clock, speedup=10.0),
         gantry=None,
         legs=None,
         camera=None,
