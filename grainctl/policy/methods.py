@@ -5,6 +5,11 @@ validation, the CLI and the dashboard's checks cost no model code.
 A learned method takes a shipped model of a ``model`` kind (``image``: the image-action
 model; ``vector``: the vector-action ablation; ``plan``: the planner's, a distribution
 over outcomes where one is shipped) whose action input is ``action_input``.
+:data:`SHIPPED_FOR` names the shipped model (:data:`grainctl.resources.SHIPPED_MODELS`)
+of each kind per rig: on the simulated rig the models trained on its data; on
+hardware the image-action model fine-tuned on the release, the vector ablation trained
+on simulated data only, and for the planner (until one is trained on the release) the
+image-action ensemble, its members as the samples.
 """
 
 from __future__ import annotations
@@ -31,3 +36,11 @@ METHODS = tuple(m.name for m in REGISTRY)
 METHOD_MODEL = {m.name: m.model for m in REGISTRY if m.model is not None}
 MODEL_ACTION_INPUT = {m.name: m.action_input for m in REGISTRY if m.action_input is not None}
 METHOD_LABELS = {m.name: m.label for m in REGISTRY}
+SHIPPED_FOR = {
+    "sim": {"image": "grain-sim-small", "vector": "grain-sim-vector", "plan": "grain-sim-quantile"},
+    "hardware": {
+        "image": "grain-release-small",
+        "vector": "grain-sim-vector",
+        "plan": "grain-release-small",
+    },
+}

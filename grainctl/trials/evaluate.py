@@ -48,7 +48,7 @@ import numpy as np
 from drivers.faults import DeviceFault
 from grainctl.errors import EvaluateError
 from grainctl.policy import METHOD_MODEL, make_policy
-from grainctl.policy.methods import METHODS
+from grainctl.policy.methods import METHODS, SHIPPED_FOR
 from grainctl.policy.plan import PlanConfig
 from grainctl.progress import ProgressBar, bar
 from grainctl.provenance import trial_provenance
@@ -78,9 +78,9 @@ if TYPE_CHECKING:
 
 logger = logging.getLogger(__name__)
 
-DEFAULT_CHECKPOINT = SHIPPED_MODELS["grain-sim-small"]
-DEFAULT_PLAN_CHECKPOINT = SHIPPED_MODELS["grain-sim-quantile"]
-DEFAULT_VECTOR_CHECKPOINT = SHIPPED_MODELS["grain-sim-vector"]
+DEFAULT_CHECKPOINT = SHIPPED_MODELS[SHIPPED_FOR["sim"]["image"]]
+DEFAULT_PLAN_CHECKPOINT = SHIPPED_MODELS[SHIPPED_FOR["sim"]["plan"]]
+DEFAULT_VECTOR_CHECKPOINT = SHIPPED_MODELS[SHIPPED_FOR["sim"]["vector"]]
 # methods only the evaluation offers: they read the simulator
 EVAL_ONLY_METHODS = ("oracle",)
 
