@@ -91,7 +91,7 @@ class Rig:
         # (``sim``) or in another one (``rig.backend = "sim"``, ``rig.sim_socket``)
         self.simulator: SimControl | None = None
         self.sim_child: SimChild | None = None  # the simulator process this rig started
-        self.scene: Scene = TechnicianScene()  # see open()
+        self.scene: Scene = TechnicianScene()  # until a simulator is attached (_attach)
         self._twin: ShmDepthTwin | None = None
         self._data_dir = data_dir
         self.gantry: GrblGantry | None = None
@@ -145,7 +145,7 @@ class Rig:
                 legs_cfg = self.emulators.legs_config
                 if not s.camera.playback:
                     self.sim = self.emulators
-                    self.simulator = LocalSimControl(self.emulators)
+                    self._attach(LocalSimControl(self.emulators))
                     source = self.emulators.camera_source
             elif s.rig.backend == "sim":
                 # the simulator as a child process, reached as `grainctl sim` + `serve
@@ -167,21 +167,20 @@ class Rig:
             if gantry_cfg is not None:
                 self.gantry = GrblGantry(gantry_cfg)
                 await self.gantry.open()
-            self._choose_scene()
         except BaseException:
             await self.close()
             raise
 
-    def _choose_scene(self) -> None:
-        """The one place where the backend decides what the application sees."""
-        if self.simulator is not None:
-            self.scene = SimScene(
-                self.simulator,
-                clock=getattr(self.sim, "clock", None),
-                world=getattr(self.sim, "world", None),
-            )
-        else:
-            self.scene = TechnicianScene()
+    def _attach(self, control: SimControl) -> None:
+        """The simulated world's operations, and with them the scene the application
+        sees (the one place the backend decides it): set as soon as the simulator is
+        reached, so that a rig whose devices then fail to open still knows its scene."""
+        self.simulator = control
+        self.scene = SimScene(
+            control,
+            clock=getattr(self.sim, "clock", None),
+            world=getattr(self.sim, "world", None),
+        )
 
     async def _link(self, control: Path) -> ShmDepthTwin | None:
         """Connect to a simulator process's control socket; the camera twin fed by its
@@ -192,7 +191,7 @@ class Rig:
         if self.settings.camera.playback:
             await link.close()
             return None
-        self.simulator = link
+        self._attach(link)
         cam = self.settings.camera
         model = DepthCameraModel(width=cam.width, height=cam.height, fps=cam.fps)
         try:
@@ -290,9 +289,8 @@ class DirectRig(Rig):
             raise ValueError("a direct rig is simulated: rig.backend must be 'sim'")
         sim = DirectSim(self._world if self._world is not None else build_world(s), s.sim)
         self.sim = sim  # type: ignore[assignment]
-        self.simulator = LocalSimControl(sim)  # type: ignore[arg-type]
+        self._attach(LocalSimControl(sim))  # type: ignore[arg-type]
         self.camera = DirectCamera(sim.world, s.camera, sim.camera)  # type: ignore[assignment]
         self.legs = DirectLegs(sim.world, s.legs)  # type: ignore[assignment]
         if self.has_gantry:
             self.gantry = DirectGantry(sim.world, s.gantry)  # type: ignore[assignment]
-        self._choose_scene()
