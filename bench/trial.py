@@ -57,11 +57,13 @@ async def _run(quick: bool, speedup: float | None) -> dict[str, Any]:
     from grainctl.policy import make_policy
     from grainctl.policy.base import Decision, DecisionInput, Policy
     from grainctl.policy.predictor import ModelPredictor  # torch, before the legs are armed
+    from grainctl.requests import TrialRequest
     from grainctl.rig import Rig
     from grainctl.stepping import FaultLatch
     from grainctl.store import TrialStore
+    from grainctl.trials.calibrate import calibrate_on_rig
     from grainctl.trials.profiles import SIM_SPEEDUP, sim_settings
-    from grainctl.trials.runner import TrialRequest, TrialRunner, calibrate_on_rig
+    from grainctl.trials.runner import TrialRunner
 
     class Recording:
         """The grain policy, keeping every decision input it was given."""

@@ -52,20 +52,17 @@ from grainctl.policy.methods import METHODS, SHIPPED_FOR
 from grainctl.policy.plan import PlanConfig
 from grainctl.progress import ProgressBar, bar
 from grainctl.provenance import trial_provenance
+from grainctl.requests import TrialRequest
 from grainctl.resources import SHIPPED_MODELS
 from grainctl.rig import DIRECT_SPEEDUP, DirectRig, Rig
 from grainctl.stepping import FaultLatch
 from grainctl.store import TrialStore
+from grainctl.trials.calibrate import calibrate_on_rig
 from grainctl.trials.feasible import Feasibility
 from grainctl.trials.oracle import oracle_for
 from grainctl.trials.profiles import SIM_SPEEDUP, quadruped_settings, sim_settings
 from grainctl.trials.report import plot_trial, summarize
-from grainctl.trials.runner import (
-    RunnerOptions,
-    TrialRequest,
-    TrialRunner,
-    calibrate_on_rig,
-)
+from grainctl.trials.runner import RunnerOptions, TrialRunner
 from grainctl.trials.tasks import SPECS, TASKS
 
 if TYPE_CHECKING:
@@ -74,7 +71,7 @@ if TYPE_CHECKING:
     from grainctl.policy.base import Policy
     from grainctl.rig import Rig
     from grainctl.store import TrialStore
-    from grainctl.trials.runner import TrialOutcome, TrialRunner
+    from grainctl.trials.outcome import TrialOutcome
 
 logger = logging.getLogger(__name__)
 

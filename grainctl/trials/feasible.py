@@ -23,16 +23,17 @@ from typing import TYPE_CHECKING, Any
 from grainctl.errors import GrainctlError
 from grainctl.rig import DIRECT_SPEEDUP, DirectRig
 from grainctl.store import TrialStore
+from grainctl.trials.calibrate import calibrate_on_rig
 from grainctl.trials.oracle import oracle_for
 from grainctl.trials.profiles import quadruped_settings, sim_settings
-from grainctl.trials.runner import TrialRunner, calibrate_on_rig
+from grainctl.trials.runner import TrialRunner
 from grainctl.trials.tasks import Placement, sample_placement, spec_of
 
 if TYPE_CHECKING:
     from grainctl.config import Settings
+    from grainctl.requests import TrialRequest
     from grainctl.rig import Rig
     from grainctl.store import TrialStore
-    from grainctl.trials.runner import TrialRequest, TrialRunner
 
 MAX_DRAWS = 25  # draws tried per trial before the evaluation gives up
 _REDRAW = 64  # draw j > 0 of trial seed s is drawn from seed s * _REDRAW + j

@@ -62,9 +62,8 @@ from grainctl.policy.base import (
     Policy,
     StepSummary,
 )
-from grainctl.requests import DEFAULT_MAX_STEPS as DEFAULT_MAX_STEPS
 from grainctl.requests import MAX_STEPS as MAX_STEPS  # grainctl.api.queue imports it here
-from grainctl.requests import TrialRequest as TrialRequest
+from grainctl.requests import TrialRequest
 from grainctl.stepping import (
     HOME_MM,
     FaultLatch,
@@ -75,12 +74,9 @@ from grainctl.stepping import (
 )
 from grainctl.store import TrialStatus
 from grainctl.store.decision import DecisionRecord
-from grainctl.trials.calibrate import calibrate_on_rig as calibrate_on_rig
 from grainctl.trials.lifecycle import TrialLife
-from grainctl.trials.outcome import TrialOutcome as TrialOutcome
-from grainctl.trials.outcome import mae_pred_of_steps, mean, pred_errors
-from grainctl.trials.outcome import outcome_from_store as outcome_from_store
-from grainctl.trials.profiles import leg_positions as leg_positions
+from grainctl.trials.outcome import TrialOutcome, mae_pred_of_steps, mean, pred_errors
+from grainctl.trials.profiles import leg_positions as leg_positions  # and grainctl.queue
 from grainctl.trials.rules import RunState
 from grainctl.trials.tasks import (
     LEG_LANE_HALF_CM,

@@ -20,8 +20,8 @@ from grainctl.daemon import Daemon, RigState
 from grainctl.errors import ConfigError
 from grainctl.events import EventBus
 from grainctl.notify import Notifier, sign, verify
+from grainctl.requests import TrialRequest
 from grainctl.store import TrialStatus, TrialStore
-from grainctl.trials.runner import TrialRequest
 from tests.grainctl.api.support import sim_settings
 
 SECRET = "test-secret"

@@ -10,8 +10,7 @@ import pytest
 
 from grainctl.daemon import Daemon
 from grainctl.errors import Conflict
-from grainctl.requests import CollectRequest, InvalidRequest
-from grainctl.trials.runner import TrialRequest
+from grainctl.requests import CollectRequest, InvalidRequest, TrialRequest
 from tests.grainctl.api.support import sim_settings
 
 BIG = {"tank_cm": [80.0, 80.0], "roi_cm": [0.0, 0.0, 80.0, 80.0]}  # perception's

@@ -19,8 +19,8 @@ from grainctl.trials.evaluate import (
     check_checkpoints,
     schedule,
 )
+from grainctl.trials.outcome import TrialOutcome
 from grainctl.trials.report import markdown_table, summarize
-from grainctl.trials.runner import TrialOutcome
 
 ROOT = Path(__file__).resolve().parents[3]
 SHIPPED = SHIPPED_MODELS["grain-release-small"]

@@ -16,18 +16,15 @@ import pytest
 from drivers.faults import GantryFault, LegAxisError
 from firmware_protocol import cansimple as cs
 from grainctl.config import Settings, parse_settings
+from grainctl.errors import TrialError
 from grainctl.policy.base import Decision, DecisionInput
+from grainctl.requests import TrialRequest
 from grainctl.rig import Rig
 from grainctl.store import TrialStatus, TrialStore
+from grainctl.trials.calibrate import calibrate_on_rig
+from grainctl.trials.outcome import TrialOutcome, outcome_from_store
 from grainctl.trials.profiles import quadruped_settings
-from grainctl.trials.runner import (
-    TrialError,
-    TrialOutcome,
-    TrialRequest,
-    TrialRunner,
-    calibrate_on_rig,
-    outcome_from_store,
-)
+from grainctl.trials.runner import TrialRunner
 from tests.sim_pool import shared_sim
 
 # Fast simulated rig, as in the collection's tests: time runs 100x, the gantry at its

@@ -7,8 +7,8 @@ import pytest
 
 from grainctl.config import parse_settings
 from grainctl.perception.config import PerceptionConfig
+from grainctl.requests import DEFAULT_MAX_STEPS, TrialRequest
 from grainctl.trials.profiles import quadruped_legs_cm, quadruped_settings
-from grainctl.trials.runner import DEFAULT_MAX_STEPS, TrialRequest
 from grainctl.trials.tasks import (
     REST_UPHILL_CM,
     SPECS,
