@@ -121,7 +121,7 @@ class CollectOptions:
 
 class Progress(Protocol):
     """What the collector reports as it goes (the CLI's bar,
-    :class:`grainctl.trials.collect_cli.CollectProgress`)."""
+    :class:`grainctl.trials.cli.CollectProgress`)."""
 
     def skip(self, trials: int) -> None: ...  # trials of the plan completed before
     def trial_started(self, number: int) -> None: ...  # 1-based

@@ -86,9 +86,8 @@ from grainctl.trials.tasks import (
     TaskSampling,
     gantry_workspace,
     quadruped_workspace,
-    sample_placement,
-    sample_starts,
-    sample_targets_for,
+    request_placement,
+    request_targets,
     spec_of,
 )
 from rigspec.obstacles import shape_of
@@ -264,39 +263,15 @@ class TrialRunner:
         """The simulator's placement (given or drawn); None on hardware."""
         if not self.rig.scene.resets_itself:
             return None
-        spec = spec_of(request.task)
-        assert request.k is not None
-        if request.obstacles is None:
-            if request.targets is None:
-                return sample_placement(
-                    spec, self.workspace, request.seed, k=request.k, config=self.sampling
-                )
-            rng = np.random.default_rng([request.seed, 0x57A7])
-            kind = spec.kind
-            starts = sample_starts(request.targets, self.workspace, rng, kind, self.sampling)
-            return Placement(starts, request.targets)
-        targets = request.targets
-        if targets is None:
-            rng = np.random.default_rng([request.seed, 0x7A26])
-            targets = sample_targets_for(
-                spec,
-                [(u, v) for _, u, v in request.obstacles],
-                self.workspace,
-                rng,
-                kind=request.obstacles[0][0],
-                config=self.sampling,
-            )
-        return Placement(request.obstacles, targets)
+        return request_placement(request, self.workspace, self.sampling)
 
     def _targets_for(self, request: TrialRequest, view: View) -> tuple[tuple[XY, ...], ...]:
         """Hardware: targets reachable from the obstacles seen, ordered across the slope
         (the order :meth:`_identify` gives them)."""
-        spec = spec_of(request.task)
         assert request.k is not None
         seen = sorted((o for o in view.obs.obstacles if o.missed == 0), key=lambda o: o.u_cm)
         starts = [(o.u_cm, o.v_cm) for o in seen[: request.k]]
-        rng = np.random.default_rng([request.seed, 0x7A26])
-        return sample_targets_for(spec, starts, self.workspace, rng, config=self.sampling)
+        return request_targets(request, starts, self.workspace, self.sampling)
 
     async def _first_view(self, request: TrialRequest) -> View:
         assert request.k is not None

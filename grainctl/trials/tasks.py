@@ -43,11 +43,15 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from rigspec.obstacles import KINDS, shape_of
 from rigspec.tank import TANK_CM
+
+if TYPE_CHECKING:
+    from grainctl.requests import TrialRequest
 
 XY = tuple[float, float]
 Box = tuple[float, float, float, float]  # (u0, v0, u1, v1) cm
@@ -356,3 +360,40 @@ def sample_placement(
 def check_kind(kind: str) -> None:
     if kind not in KINDS:
         raise ValueError(f"obstacle kind must be one of {', '.join(KINDS)}, not {kind!r}")
+
+
+# --- a request's draws ------------------------------------------------------------------
+
+
+def request_placement(
+    request: TrialRequest, space: Workspace, sampling: TaskSampling | None = None
+) -> Placement:
+    """The simulator's placement of ``request``: its obstacles and targets where given,
+    the others drawn from its seed (starts for given targets, targets for given starts)."""
+    spec = spec_of(request.task)
+    assert request.k is not None
+    if request.obstacles is None:
+        if request.targets is None:
+            return sample_placement(spec, space, request.seed, k=request.k, config=sampling)
+        rng = np.random.default_rng([request.seed, 0x57A7])
+        starts = sample_starts(request.targets, space, rng, spec.kind, sampling)
+        return Placement(starts, request.targets)
+    targets = request.targets
+    if targets is None:
+        starts_cm = [(u, v) for _, u, v in request.obstacles]
+        kind = request.obstacles[0][0]
+        targets = request_targets(request, starts_cm, space, sampling, kind=kind)
+    return Placement(request.obstacles, targets)
+
+
+def request_targets(
+    request: TrialRequest,
+    starts: Sequence[XY],
+    space: Workspace,
+    sampling: TaskSampling | None = None,
+    *,
+    kind: str | None = None,
+) -> tuple[tuple[XY, ...], ...]:
+    """Targets for obstacles at ``starts`` (slope cm), drawn from the request's seed."""
+    rng = np.random.default_rng([request.seed, 0x7A26])
+    return sample_targets_for(spec_of(request.task), starts, space, rng, kind=kind, config=sampling)
