@@ -14,7 +14,7 @@ Faults and e-stops latch: leaving them takes :meth:`Daemon.reset`, which succeed
 only when no fault is active and never starts motion.
 
 Trials: at most one runs, as a background task, through the same code as the CLI
-(:class:`grainctl.collect.Collector` for ``collect``, the manipulation runner of
+(:class:`grainctl.trials.collect.Collector` for ``collect``, the manipulation runner of
 :mod:`grainctl.trials.runner` for ``manipulate``). The trial's own code records its
 life cycle in the store; the daemon watches those writes through the store's
 ``on_commit`` hook (to publish them and to learn the trial's id) and decides the
@@ -45,7 +45,6 @@ from typing import Any
 # event loop (compiling a module, say) could hold it past the legs' watchdog.
 from drivers.faults import CameraPlaybackEnded, DeviceFault
 from grainctl import presenters
-from grainctl.collect import FaultLatch, calibration_frame
 from grainctl.config import Settings, config_base
 from grainctl.dashboard import Dashboard
 from grainctl.errors import Conflict, GrainctlError
@@ -64,11 +63,12 @@ from grainctl.perception import Calibration, PerceptionError, calibrate
 from grainctl.predictors import Predictors
 from grainctl.provenance import code_version, trial_provenance
 from grainctl.queue import QueueRunner
-from grainctl.requests import CollectRequest, InvalidRequest
+from grainctl.requests import CollectRequest, InvalidRequest, TrialRequest
 from grainctl.rig import Rig
 from grainctl.rigstate import RigState
+from grainctl.stepping import FaultLatch
 from grainctl.store import StepRecord, StoreError, TrialRecord, TrialStore
-from grainctl.trials.runner import TrialRequest
+from grainctl.trials.calibrate import calibration_frame
 from grainctl.trials.tasks import TASKS, spec_of
 
 logger = logging.getLogger(__name__)
@@ -179,11 +179,11 @@ class Daemon:
         rig = self.rig
         if (
             rig is None
-            or rig.simulator is None
+            or not rig.scene.resets_itself
             or rig.camera is None
             or self.state is not RigState.IDLE
         ):
-            if rig is not None and rig.simulator is None:
+            if rig is not None and not rig.scene.resets_itself:
                 logger.warning(
                     "no calibration in %s: trials are refused until grainctl calibrate "
                     "has written %s",

@@ -30,7 +30,6 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
-from grainctl.collect import legs_pixel_mask
 from grainctl.daemon import Daemon
 from grainctl.errors import Conflict, NotFound, Unavailable
 from grainctl.presenters import trial_summary
@@ -44,6 +43,7 @@ from grainctl.store import (
 )
 from grainctl.store.export import CentreMap
 from grainctl.store.filters import FilterError, TrialFilter
+from grainctl.trials.calibrate import legs_pixel_mask
 
 logger = logging.getLogger(__name__)
 
@@ -90,8 +90,9 @@ def final_error_cm(trial: TrialRecord, last: StepRecord | None) -> float | None:
     when not recorded."""
     if last is None or trial.kind != "manipulate" or not isinstance(trial.targets, list):
         return None
-    ids = last.predictions.get("obstacle_ids") if isinstance(last.predictions, dict) else None
-    if not isinstance(ids, list) or not ids:
+    rec = last.decision
+    ids = rec.obstacle_ids if rec is not None else None
+    if not ids:
         return None
     seen = {o.id: (o.x_cm, o.y_cm) for o in last.obstacles_before}
     dists = []

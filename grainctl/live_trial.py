@@ -2,7 +2,7 @@
 the trial's code (checked against the rig first: nothing moves, nothing is recorded
 before), and the end recorded for a trial whose code could not record one.
 
-The trial's code is the CLI's: :class:`grainctl.collect.Collector` for a collection,
+The trial's code is the CLI's: :class:`grainctl.trials.collect.Collector` for a collection,
 :class:`grainctl.trials.runner.TrialRunner` for a manipulation trial.
 """
 
@@ -15,20 +15,22 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 from drivers.faults import CameraPlaybackEnded, DeviceFault
-from grainctl.collect import CollectError, CollectOptions, Collector, FaultLatch
-from grainctl.collect_plan import build_plan
-from grainctl.errors import Conflict, GrainctlError
+from grainctl.errors import Conflict, GrainctlError, TrialError
 from grainctl.perception import Calibration
 from grainctl.predictors import Predictors
-from grainctl.requests import CollectRequest, InvalidRequest
+from grainctl.requests import CollectRequest, InvalidRequest, TrialRequest
 from grainctl.rig import Rig
+from grainctl.stepping import FaultLatch
 from grainctl.store import StepRecord, StoreError, TrialStore
-from grainctl.trials.runner import TrialError, TrialOutcome, TrialRequest, TrialRunner
+from grainctl.trials.collect import CollectError, CollectOptions, Collector
+from grainctl.trials.outcome import TrialOutcome
+from grainctl.trials.plan import build_plan
+from grainctl.trials.runner import TrialRunner
 from grainctl.trials.tasks import spec_of
 from grainctl.views import rig_workspace
 
 if TYPE_CHECKING:
-    from grainctl.collect_plan import PlanEntry
+    from grainctl.trials.plan import PlanEntry
 
 # a trial's code, ready to run
 TrialRun = Callable[[], Awaitable[None]]
@@ -114,7 +116,7 @@ def collect_run(
 ) -> TrialRun:
     """A collection request's trial; ``confirm_reset`` is the reset dialogue."""
     settings = rig.settings
-    if request.obstacles and rig.simulator is None:
+    if request.obstacles and not rig.scene.resets_itself:
         raise InvalidRequest("obstacles", "obstacle placement is for the simulated rig only")
     request.check_tank(settings.perception.tank_cm)
     try:

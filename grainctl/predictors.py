@@ -18,6 +18,7 @@ from grainctl.errors import Conflict, GrainctlError
 from grainctl.perception import Calibration
 from grainctl.policy import METHOD_MODEL, make_policy
 from grainctl.policy.base import Policy
+from grainctl.policy.methods import SHIPPED_FOR
 from grainctl.requests import InvalidRequest
 from grainctl.resources import SHIPPED_MODELS
 
@@ -26,24 +27,11 @@ if TYPE_CHECKING:
 
 logger = logging.getLogger(__name__)
 
-# the dynamics models of the learned policies (grainctl.policy.METHOD_MODEL): ``grain``
-# and ``grain-plus`` the image-action model (trained on the simulated rig's data for the
-# simulated rig, fine-tuned on the release for hardware), ``vector`` the vector-action
-# ablation (trained on simulated data only), ``grain-plan`` the quantile model of the
-# outcome on the simulated rig (on hardware, until one is trained on the release, the
-# image-action ensemble, its members as the samples)
-_MODELS = SHIPPED_MODELS
+# the dynamics models of the learned policies, per backend and model kind, as files
+# (what each is: grainctl.policy.methods.SHIPPED_FOR)
 DEFAULT_CHECKPOINTS: dict[str, dict[str, Path]] = {
-    "sim": {
-        "image": _MODELS["grain-sim-small"],
-        "vector": _MODELS["grain-sim-vector"],
-        "plan": _MODELS["grain-sim-quantile"],
-    },
-    "hardware": {
-        "image": _MODELS["grain-release-small"],
-        "vector": _MODELS["grain-sim-vector"],
-        "plan": _MODELS["grain-release-small"],
-    },
+    rig: {kind: SHIPPED_MODELS[name] for kind, name in kinds.items()}
+    for rig, kinds in SHIPPED_FOR.items()
 }
 
 

@@ -9,7 +9,7 @@ latched on their own. Times given in the rig's seconds are, on the wire-level si
 rig, read off its clock (:class:`drivers.sim.clock.SimClock`, which stands still while
 the world computes an avalanche: a settle ends once the avalanche of the dig before it
 has run, however loaded the machine); on the direct rig they are divided by its
-speedup. :func:`durably` runs a store write so that a cancellation cannot cut it short.
+speedup.
 
 Fault checking: every wait and motion first raises the first fault any device latched
 (:class:`FaultLatch`, or a device's own ``fault``), even one no command has met yet.
@@ -23,14 +23,13 @@ import dataclasses
 import logging
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 
 from drivers.faults import DeviceFault
-from grainctl.errors import GrainctlError
 from grainctl.perception import observe
 from rigspec.tank import gantry_to_slope
 
@@ -87,32 +86,6 @@ class FaultLatch:
         devices fail their commands (a gantry move "interrupted by stop()"), and one of
         those can reach the trial first; the first fault is the cause."""
         return self.fault if self.fault is not None else fault
-
-
-async def durably(fn: Callable[..., _T], *args: Any, **kwargs: Any) -> _T:
-    """Run a store write in a worker thread; if the caller is cancelled meanwhile, the
-    write still completes (or fails) before the cancellation goes on."""
-    write = asyncio.ensure_future(asyncio.to_thread(fn, *args, **kwargs))
-    try:
-        return await asyncio.shield(write)
-    except asyncio.CancelledError:
-        with contextlib.suppress(Exception):
-            await write
-        raise
-
-
-async def end_trial(store: Any, trial_id: int, status: str, reason: str) -> None:
-    """Record how a trial ended; a store that refuses is logged, never raised (the
-    trial is over either way, and the next start reads it ``interrupted``)."""
-
-    try:
-        record = await durably(store.set_status, trial_id, status, reason=reason)
-    except GrainctlError as err:
-        logger.error("trial %d: cannot record %s (%s): %s", trial_id, status, reason, err)
-        return
-    # as recorded: a daemon's store may record another end (an e-stop's, a shutdown's)
-    status, reason = str(getattr(record, "status", status)), getattr(record, "reason", reason)
-    logger.warning("trial %d %s: %s", trial_id, status, reason)
 
 
 def travel_s(dist_mm: float, v_mm_s: float, accel_mm_s2: float = GANTRY_ACCEL_MM_S2) -> float:
@@ -250,10 +223,10 @@ class RigSteps:
         self.phase_s: dict[str, float] = phase_s if phase_s is not None else {}
         self.motion_s: dict[str, float] = {}
         self.counts: dict[str, int] = {}  # how often each phase ran
-        self.scale = 1.0 / rig.simulator.speedup if rig.simulator is not None else 1.0
+        self.scale = 1.0 / (rig.scene.speedup or 1.0)
         # the in-process simulated rig's clock (simulated seconds); None on hardware, on
         # the direct rig and for a simulator process, whose rig seconds are wall / scale
-        self.clock: SimClock | None = getattr(rig.sim, "clock", None)
+        self.clock: SimClock | None = rig.scene.clock
         self.expected = 0
         self.asides = 0
         self.last_dig: float | None = None  # rig_now() at the start of the last excavation
@@ -356,13 +329,13 @@ class RigSteps:
         self.phase("dig", t, None if self.clock is None else self.rig_now() - start)
         return result
 
-    # --- the simulated world ---------------------------------------------------------
+    # --- the scene -------------------------------------------------------------------
 
     async def reset_world(self, seed: int, obstacles: Sequence[tuple[str, float, float]]) -> None:
-        """Simulator only: a freshly smoothed slope with ``obstacles`` (kind, u, v cm)."""
-        assert self.rig.simulator is not None
+        """The scene reset with ``obstacles`` (kind, u, v cm): on the simulator a freshly
+        smoothed slope with them; on hardware the technician's (nothing to do)."""
         t = time.monotonic()
-        await self.rig.simulator.reset_world(seed, obstacles)
+        await self.rig.scene.reset(seed, obstacles)
         self.last_dig = None
         self.phase("reset", t)
 
@@ -372,23 +345,11 @@ class RigSteps:
         """A frame of the scene as it is now, and on the simulator the world's truth."""
         assert self.rig.camera is not None
         t = time.monotonic()
-        truth: list[Any] | None = None
-        if self.rig.simulator is not None:
-            # The world settles any avalanche still running when asked for its poses; a
-            # frame numbered past the last one rendered was rendered after that.
-            truth, sent = await self.rig.simulator.truth()
-            while True:
-                frame = await self._next_frame()
-                if frame.frame_number > sent:
-                    break
-        else:
-            ready = time.monotonic() + self.frame_latency_s
-            while True:
-                frame = await self._next_frame()
-                if frame.received_monotonic >= ready:
-                    break
+        now = await self.rig.scene.settle(self.frame_latency_s)
+        while not now.fresh(frame := await self._next_frame()):
+            pass
         self.phase("frame", t)
-        return frame, truth
+        return frame, now.truth
 
     async def _next_frame(self) -> DepthFrame:
         assert self.rig.camera is not None

@@ -46,15 +46,13 @@ import dataclasses
 import inspect
 import logging
 import math
-import statistics
 import time
 from collections.abc import Awaitable, Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from drivers.faults import CameraPlaybackEnded, DeviceFault
 from grainctl.errors import TrialError
 from grainctl.perception import assign
 from grainctl.policy.base import (
@@ -63,36 +61,33 @@ from grainctl.policy.base import (
     DecisionInput,
     Policy,
     StepSummary,
-    movements,
-    still,
 )
+from grainctl.requests import MAX_STEPS as MAX_STEPS  # grainctl.api.queue imports it here
+from grainctl.requests import TrialRequest
 from grainctl.stepping import (
     HOME_MM,
     FaultLatch,
     RigSteps,
     View,
-    durably,
-    end_trial,
     fixed_leg_pixel_mask,
     seen,
 )
 from grainctl.store import TrialStatus
-from grainctl.trials.calibrate import calibrate_on_rig as calibrate_on_rig
-from grainctl.trials.profiles import leg_positions
+from grainctl.store.decision import DecisionRecord
+from grainctl.trials.lifecycle import TrialLife
+from grainctl.trials.outcome import TrialOutcome, mae_pred_of_steps, mean, pred_errors
+from grainctl.trials.profiles import leg_positions as leg_positions  # and grainctl.queue
+from grainctl.trials.rules import RunState
 from grainctl.trials.tasks import (
     LEG_LANE_HALF_CM,
-    MAX_OBSTACLES,
     REST_UPHILL_CM,
     XY,
     Placement,
     TaskSampling,
-    Workspace,
-    check_kind,
     gantry_workspace,
     quadruped_workspace,
-    sample_placement,
-    sample_starts,
-    sample_targets_for,
+    request_placement,
+    request_targets,
     spec_of,
 )
 from rigspec.obstacles import shape_of
@@ -104,128 +99,12 @@ if TYPE_CHECKING:
 
 logger = logging.getLogger(__name__)
 
-DEFAULT_MAX_STEPS = 20
-MAX_STEPS = 500  # excavations of one trial, at most (the API's schema states the same)
 SUCCESS_CM = 2.5  # the paper's threshold: the obstacle's radius
 _PULL_CM = 16.0  # obstacles this far above a dig in its column may slide down to the leg
-FALLBACK_METHODS = ("grain", "vector", "baseline", "grain-plus", "grain-plan")
 
 StepHook = Callable[
     ["TrialRecord", "StepRecord", "Decision | None", "Observation"], "Awaitable[None] | None"
 ]
-
-
-def known_methods() -> tuple[str, ...]:
-    try:
-        from grainctl.policy import METHODS
-    except ImportError:
-        return FALLBACK_METHODS
-    return tuple(METHODS)
-
-
-# --- the request ------------------------------------------------------------------------
-
-
-def _xy(value: Any, name: str) -> XY:
-    try:
-        u, v = (float(c) for c in value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be (u_cm, v_cm)") from None
-    if not (math.isfinite(u) and math.isfinite(v)):
-        raise ValueError(f"{name} must be finite")
-    return (u, v)
-
-
-@dataclass(frozen=True)
-class TrialRequest:
-    """What to run. ``obstacles`` (simulator: placed as ``(kind, u_cm, v_cm)``) and
-    ``targets`` (per obstacle, ``p`` or ``(p, q)``, slope cm) are drawn from ``seed`` when
-    None; ``k`` defaults to the task's. Field errors raise ValueError naming the field."""
-
-    task: str = "single"
-    method: str = "grain"
-    k: int | None = None
-    obstacles: tuple[tuple[str, float, float], ...] | None = None
-    targets: tuple[tuple[XY, ...], ...] | None = None
-    max_steps: int = DEFAULT_MAX_STEPS
-    seed: int = 0
-
-    @classmethod
-    def methods(cls) -> tuple[str, ...]:
-        """The methods a request may name."""
-        return known_methods()
-
-    def __post_init__(self) -> None:
-        spec = spec_of(self.task)
-        methods = self.methods()
-        if self.method not in methods:
-            raise ValueError(f"method must be one of {', '.join(methods)}, not {self.method!r}")
-        k = self.k
-        if k is None:
-            given = self.obstacles if self.obstacles is not None else self.targets
-            k = len(given) if given is not None else spec.k
-        if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= MAX_OBSTACLES:
-            raise ValueError(f"k must be an integer within 1-{MAX_OBSTACLES}")
-        object.__setattr__(self, "k", k)
-        if isinstance(self.max_steps, bool) or not isinstance(self.max_steps, int):
-            raise ValueError("max_steps must be an integer")
-        if not 1 <= self.max_steps <= MAX_STEPS:
-            raise ValueError(f"max_steps must be within 1-{MAX_STEPS}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise ValueError("seed must be an integer >= 0")
-        if self.obstacles is not None:
-            obs = []
-            if len(self.obstacles) != k:
-                raise ValueError(f"obstacles must hold k = {k} placements")
-            for i, o in enumerate(self.obstacles):
-                try:
-                    kind, u, v = o
-                except (TypeError, ValueError):
-                    raise ValueError(f"obstacles[{i}] must be (kind, u_cm, v_cm)") from None
-                try:
-                    check_kind(str(kind))
-                except ValueError as err:
-                    raise ValueError(f"obstacles[{i}]: {err}") from None
-                uu, vv = _xy((u, v), f"obstacles[{i}]")
-                if uu < 0.0 or vv < 0.0:  # the far walls are the rig's (check_tank)
-                    raise ValueError(f"obstacles[{i}] must lie inside the tank (u, v >= 0 cm)")
-                obs.append((str(kind), uu, vv))
-            object.__setattr__(self, "obstacles", tuple(obs))
-        if self.targets is not None:
-            if len(self.targets) != k:
-                raise ValueError(f"targets must hold one entry per obstacle (k = {k})")
-            tg = []
-            for i, ts in enumerate(self.targets):
-                if not isinstance(ts, (tuple, list)) or not 1 <= len(ts) <= 2:
-                    raise ValueError(f"targets[{i}] must hold 1 or 2 targets (p, or p then q)")
-                if len(ts) == 2 and all(isinstance(c, (int, float)) for c in ts):
-                    raise ValueError(f"targets[{i}] must be a list of (u_cm, v_cm) targets")
-                tg.append(tuple(_xy(t, f"targets[{i}][{j}]") for j, t in enumerate(ts)))
-            object.__setattr__(self, "targets", tuple(tg))
-
-    def check_tank(self, tank_cm: tuple[float, float]) -> None:
-        """ValueError naming the first placed obstacle outside the tank ``tank_cm``
-        (across, downhill cm: the rig's ``perception.tank_cm``)."""
-        tu, tv = tank_cm
-        for i, (_, u, v) in enumerate(self.obstacles or ()):
-            if not (0.0 <= u <= tu and 0.0 <= v <= tv):
-                raise ValueError(
-                    f"obstacles[{i}] must lie inside the tank (u within 0-{tu:g}, "
-                    f"v within 0-{tv:g} cm)"
-                )
-
-    def check_workspace(self, space: Workspace) -> None:
-        """ValueError naming the first target outside ``space``."""
-        for i, ts in enumerate(self.targets or ()):
-            for j, (u, v) in enumerate(ts):
-                if not space.contains((u, v)):
-                    raise ValueError(
-                        f"targets[{i}][{j}] = ({u:.2f}, {v:.2f}) cm lies outside the workspace "
-                        f"({space.describe()})"
-                    )
-
-    def to_json(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
 
 
 @dataclass(frozen=True)
@@ -260,108 +139,7 @@ class RunnerOptions:
             raise ValueError("direction must be +1 or -1")
 
 
-# --- the outcome ------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class TrialOutcome:
-    trial_id: int
-    task: str
-    method: str
-    status: str  # a grainctl.store.TrialStatus value
-    success: bool | None  # only when completed
-    steps: int  # excavations
-    stop: str | None  # reached, no_action, still, step_cap (completed trials)
-    reason: str | None
-    targets: tuple[tuple[XY, ...], ...]
-    final_cm: tuple[XY | None, ...]  # perceived final centres, per obstacle
-    final_distances_cm: tuple[float | None, ...]  # to each obstacle's last target
-    mae_pred_cm: float | None  # mean over steps and obstacles (None: no predictions)
-    mae_final_cm: float | None  # mean over obstacles
-    true_final_distances_cm: tuple[float, ...] | None = None  # simulator
-    wall_s: float = 0.0
-    sim_s: float | None = None  # the trial's duration in the rig's seconds (simulator)
-    phase_s: dict[str, float] = field(default_factory=dict)
-    phase_counts: dict[str, int] = field(default_factory=dict)  # how often each phase ran
-    step_timing_ms: tuple[dict[str, float], ...] = ()  # per excavation, wall ms by phase
-    pred_errors_cm: tuple[float, ...] = ()  # every prediction of a chosen action vs after
-
-    def to_json(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-
-def _mean(values: Sequence[float]) -> float | None:
-    return float(statistics.fmean(values)) if values else None
-
-
-def _pred_errors(step: StepRecord) -> list[float]:
-    """Distances between the chosen action's predictions and the perceived centres after."""
-    doc = step.predictions
-    if step.action_index is None or not isinstance(doc, dict):
-        return []
-    dec = doc.get("decision") or {}
-    preds = dec.get("predictions")
-    col = doc.get("chosen")
-    if not isinstance(preds, dict) or not isinstance(col, int):
-        return []
-    after = {o.id: (o.x_cm, o.y_cm) for o in step.obstacles_after}
-    out = []
-    for key, rows in preds.items():
-        ident = int(key)
-        if ident in after and isinstance(rows, list) and 0 <= col < len(rows):
-            p = rows[col]
-            out.append(math.dist((float(p[0]), float(p[1])), after[ident]))
-    return out
-
-
-def mae_pred_of_steps(steps: Sequence[StepRecord]) -> float | None:
-    errs = [e for s in steps for e in _pred_errors(s)]
-    return _mean(errs)
-
-
-def outcome_from_store(store: TrialStore, trial_id: int) -> dict[str, Any]:
-    """The measures of a recorded manipulate trial, recomputed from its steps:
-    ``{steps, mae_pred_cm, final_distances_cm, mae_final_cm, success}``."""
-    trial = store.get_trial(trial_id)
-    steps = store.steps(trial_id)
-    targets = trial.targets or []
-    final = steps[-1] if steps else None
-    ids = (final.predictions or {}).get("obstacle_ids") if final is not None else None
-    dists: list[float | None] = []
-    if final is not None and isinstance(ids, list):
-        seen = {o.id: (o.x_cm, o.y_cm) for o in final.obstacles_before}
-        for ident, ts in zip(ids, targets, strict=False):
-            p = seen.get(ident)
-            dists.append(None if p is None or not ts else math.dist(p, tuple(ts[-1])))
-    known = [d for d in dists if d is not None]
-    return {
-        "steps": sum(1 for s in steps if s.action_index is not None),
-        "mae_pred_cm": mae_pred_of_steps(steps),
-        "final_distances_cm": dists,
-        "mae_final_cm": _mean(known),
-        "success": trial.success,
-    }
-
-
 # --- the runner -------------------------------------------------------------------------
-
-
-@dataclass
-class _Run:
-    """What a trial gathered so far (kept for the outcome whatever ends it)."""
-
-    request: TrialRequest
-    trial: TrialRecord
-    targets: tuple[tuple[XY, ...], ...]
-    ids: list[int] = field(default_factory=list)  # track id per obstacle
-    stage: list[int] = field(default_factory=list)  # index of the target pursued
-    last_pos: dict[int, XY] = field(default_factory=dict)
-    history: list[StepSummary] = field(default_factory=list)
-    steps: list[StepRecord] = field(default_factory=list)
-    timing: list[dict[str, float]] = field(default_factory=list)
-    truth: list[Any] | None = None
-    stop: str | None = None
-    t0: float = 0.0
 
 
 class TrialRunner:
@@ -392,6 +170,7 @@ class TrialRunner:
         self.options = options or RunnerOptions()
         self.on_step = on_step
         self.faults = faults or FaultLatch()
+        self.life = TrialLife(rig, store, self.faults)
         self.sampling = sampling or TaskSampling()
         self.quadruped = rig.gantry is None
         o = self.options
@@ -419,7 +198,7 @@ class TrialRunner:
             )
             self.workspace = gantry_workspace([c.at_cm for c in self.candidates], tank)
             self.grid_mm = [(float(x), float(y)) for x, y in calib.grid_gantry_mm()]
-        if rig.simulator is not None and not rig.simulator.granular:
+        if not rig.scene.granular:
             raise TrialError("trials on the simulated rig need sim.world = 'granular'")
         self._settings_doc = rig.settings.model_dump(mode="json", exclude={"api"})
         self._calib_doc = calib.to_dict()
@@ -457,8 +236,7 @@ class TrialRunner:
         self.ops.phase_s = {}
         self.ops.motion_s = {}
         self.ops.counts = {}
-        trial = await durably(
-            self.store.create_trial,
+        trial = await self.life.create(
             "manipulate",
             request.method,
             task=request.task,
@@ -467,80 +245,33 @@ class TrialRunner:
             seed=request.seed,
             status=TrialStatus.RUNNING,
         )
-        run = _Run(request, trial, tuple(tuple(t) for t in targets), t0=t0)
+        run = RunState(request, trial, tuple(tuple(t) for t in targets), t0=t0)
         try:
             self.policy.reset(request.seed)
             await self._steps(run, placement, first)
-            success = self._success(run)
-            await durably(
-                self.store.set_status,
-                trial.id,
-                TrialStatus.COMPLETED,
-                success=success,
-                reason=run.stop,
-            )
+            success = run.success(self.options.success_cm)
+            await self.life.complete(trial.id, success=success, reason=run.stop)
             return self._outcome(run, str(TrialStatus.COMPLETED), success, run.stop)
-        except CameraPlaybackEnded as err:
-            # the recording played is over: no fault, the rig just stops
-            await self.rig.stop()
-            reason = f"{type(err).__name__}: {err}"
-            await self._end(trial.id, TrialStatus.ABORTED, reason)
-            return self._outcome(run, str(TrialStatus.ABORTED), None, reason)
-        except DeviceFault as err:
-            await self.rig.emergency_stop()
-            fault = self.faults.cause(err)
-            reason = f"{type(fault).__name__}: {fault}"
-            await self._end(trial.id, TrialStatus.FAULT, reason)
-            return self._outcome(run, str(TrialStatus.FAULT), None, reason)
-        except (asyncio.CancelledError, KeyboardInterrupt):
-            await self.rig.stop()
-            await self._end(trial.id, TrialStatus.ABORTED, "stopped by the operator")
-            raise
         except BaseException as exc:
-            await self.rig.stop()
-            await self._end(trial.id, TrialStatus.ABORTED, f"{type(exc).__name__}: {exc}")
-            raise
-
-    async def _end(self, trial_id: int, status: str, reason: str) -> None:
-        await end_trial(self.store, trial_id, status, reason)
+            end = await self.life.end(trial.id, exc)
+            if not end.by_device:
+                raise
+            # a fault, or the end of the recording played: the trial's outcome
+            return self._outcome(run, str(end.status), None, end.reason)
 
     def _placement(self, request: TrialRequest) -> Placement | None:
         """The simulator's placement (given or drawn); None on hardware."""
-        if self.rig.simulator is None:
+        if not self.rig.scene.resets_itself:
             return None
-        spec = spec_of(request.task)
-        assert request.k is not None
-        if request.obstacles is None:
-            if request.targets is None:
-                return sample_placement(
-                    spec, self.workspace, request.seed, k=request.k, config=self.sampling
-                )
-            rng = np.random.default_rng([request.seed, 0x57A7])
-            kind = spec.kind
-            starts = sample_starts(request.targets, self.workspace, rng, kind, self.sampling)
-            return Placement(starts, request.targets)
-        targets = request.targets
-        if targets is None:
-            rng = np.random.default_rng([request.seed, 0x7A26])
-            targets = sample_targets_for(
-                spec,
-                [(u, v) for _, u, v in request.obstacles],
-                self.workspace,
-                rng,
-                kind=request.obstacles[0][0],
-                config=self.sampling,
-            )
-        return Placement(request.obstacles, targets)
+        return request_placement(request, self.workspace, self.sampling)
 
     def _targets_for(self, request: TrialRequest, view: View) -> tuple[tuple[XY, ...], ...]:
         """Hardware: targets reachable from the obstacles seen, ordered across the slope
         (the order :meth:`_identify` gives them)."""
-        spec = spec_of(request.task)
         assert request.k is not None
         seen = sorted((o for o in view.obs.obstacles if o.missed == 0), key=lambda o: o.u_cm)
         starts = [(o.u_cm, o.v_cm) for o in seen[: request.k]]
-        rng = np.random.default_rng([request.seed, 0x7A26])
-        return sample_targets_for(spec, starts, self.workspace, rng, config=self.sampling)
+        return request_targets(request, starts, self.workspace, self.sampling)
 
     async def _first_view(self, request: TrialRequest) -> View:
         assert request.k is not None
@@ -560,7 +291,7 @@ class TrialRunner:
         placement: Placement | None,
         targets: Sequence[Sequence[XY]],
     ) -> dict[str, Any]:
-        speedup = self.rig.simulator.speedup if self.rig.simulator is not None else None
+        speedup = self.rig.scene.speedup
         return {
             "manipulate": {
                 "request": request.to_json(),
@@ -582,7 +313,7 @@ class TrialRunner:
         g = self.rig.gantry
         return None if g is None else (float(g.position_mm[0]), float(g.position_mm[1]))
 
-    async def _steps(self, run: _Run, placement: Placement | None, first: View | None) -> None:
+    async def _steps(self, run: RunState, placement: Placement | None, first: View | None) -> None:
         req = run.request
         assert req.k is not None
         k = req.k
@@ -607,9 +338,9 @@ class TrialRunner:
         run.truth = view.truth
         stop: Decision | None = None  # why the trial ends: the policy's stop, or a rule's
         while True:
-            positions = self._positions(run, view)
-            targets = self._targets(run, positions)
-            ended = self._rule_stop(run, req.max_steps)
+            positions = run.positions(view)
+            targets = run.pursued(positions, o.success_cm)
+            ended = run.rule_stop(o, req.max_steps)
             if ended is not None:
                 run.stop, why = ended
                 stop = Decision(None, (), None, f"stop: {why}")
@@ -636,7 +367,7 @@ class TrialRunner:
             await self._clear_view(cand, positions, decision)
             after = await self.ops.look(view, self._at())
             run.truth = after.truth
-            after_pos = self._positions(run, after)
+            after_pos = run.positions(after)
             step = await self._record(
                 run, view, after, decision, cand, dig_mm, positions, targets, started
             )
@@ -712,68 +443,9 @@ class TrialRunner:
             raise TrialError("cannot match the perceived obstacles to the placement")
         return [tracks[pairs[i]].id for i in range(k)]
 
-    def _positions(self, run: _Run, view: View) -> dict[int, XY]:
-        """Perceived centres of the trial's obstacles (held tracks included; an obstacle
-        perception lost stays where it was last seen)."""
-        now = view.obs.centres_cm()
-        for ident in run.ids:
-            if ident in now:
-                run.last_pos[ident] = (float(now[ident][0]), float(now[ident][1]))
-        return {ident: run.last_pos[ident] for ident in run.ids if ident in run.last_pos}
-
-    def _targets(self, run: _Run, positions: dict[int, XY]) -> dict[int, XY]:
-        """The target every tracked obstacle has now, placed ones included: a sequential
-        obstacle within ``success_cm`` of ``p`` goes on to ``q``."""
-        tol = self.options.success_cm
-        out: dict[int, XY] = {}
-        for i, ident in enumerate(run.ids):
-            ts = run.targets[i]
-            p = positions.get(ident)
-            if p is None:
-                continue
-            while run.stage[i] < len(ts) - 1 and math.dist(p, ts[run.stage[i]]) < tol:
-                run.stage[i] += 1
-                logger.info(
-                    "trial %d: obstacle %d reached target %d", run.trial.id, i, run.stage[i]
-                )
-            out[ident] = ts[run.stage[i]]
-        return out
-
-    def _rule_stop(self, run: _Run, max_steps: int) -> tuple[str, str] | None:
-        """``(stop, why)`` when one of the runner's own rules ends the trial now."""
-        o = self.options
-        if self._success(run):
-            return "reached", f"every obstacle is within {o.success_cm:g} cm of its target"
-        if len(run.history) >= max_steps:
-            return "step_cap", (
-                f"the trial's cap of {max_steps} excavation{'s' if max_steps != 1 else ''}"
-            )
-        if self._still(run):
-            return "still", (
-                f"the obstacles moved at most {o.still_cm:g} cm in total over the last "
-                f"{o.still_steps} excavations"
-            )
-        return None
-
-    def _still(self, run: _Run) -> bool:
-        """Rule (ii): every obstacle moved at most ``still_cm`` in total over the last
-        ``still_steps`` excavations."""
-        o = self.options
-        moves = [movements(s) for s in run.history[-o.still_steps :]]
-        return still(moves, run.ids, o.still_cm, o.still_steps)
-
-    def _success(self, run: _Run) -> bool:
-        tol = self.options.success_cm
-        for i, ident in enumerate(run.ids):
-            p = run.last_pos.get(ident)
-            ts = run.targets[i]
-            if p is None or run.stage[i] < len(ts) - 1 or math.dist(p, ts[-1]) >= tol:
-                return False
-        return True
-
     async def _record(
         self,
-        run: _Run,
+        run: RunState,
         before: View,
         after: View | None,
         decision: Decision | None,
@@ -790,28 +462,25 @@ class TrialRunner:
             truth = {"before": before.truth}
             if after is not None:
                 truth["after"] = after.truth
-        doc: dict[str, Any] = {
-            "obstacle_ids": list(run.ids),
-            "positions": {str(k): list(v) for k, v in positions.items()},
-            "targets": {str(k): list(v) for k, v in targets.items()},
-            "stage": list(run.stage),
-        }
-        if decision is not None:  # the one that chose ``cand``, or why the trial ends
-            doc["decision"] = decision.to_json()
-            doc["candidates"] = [[c.index, *c.at_cm] for c in self.candidates]
-        if cand is not None:
-            doc["chosen"] = self.candidates.index(cand)
-        else:
-            doc["stop"] = run.stop
-        step = await durably(
-            self.store.add_step,
+        record = DecisionRecord.of_step(
+            obstacle_ids=run.ids,
+            positions=positions,
+            targets=targets,
+            stage=run.stage,
+            # the decision that chose ``cand``, or why the trial ends
+            decision=None if decision is None else decision.to_json(),
+            candidates=None if decision is None else [(c.index, *c.at_cm) for c in self.candidates],
+            chosen=None if cand is None else self.candidates.index(cand),
+            stop=None if cand is not None else run.stop,
+        )
+        step = await self.life.record(
             run.trial.id,
             before.frame,
             action_index=None if cand is None else cand.index,
             action_pos_mm=dig_mm,
             obstacles_before=seen(before),
             obstacles_after=seen(after) if after is not None else [],
-            predictions=doc,
+            predictions=record.to_json(),
             ground_truth=truth,
             started_at=started,
             ended_at=time.time(),
@@ -830,7 +499,7 @@ class TrialRunner:
             await result
 
     def _outcome(
-        self, run: _Run, status: str, success: bool | None, reason: str | None
+        self, run: RunState, status: str, success: bool | None, reason: str | None
     ) -> TrialOutcome:
         final: list[XY | None] = []
         dists: list[float | None] = []
@@ -846,7 +515,7 @@ class TrialRunner:
             )
         wall = time.monotonic() - run.t0
         phases = dict(self.ops.phase_s)
-        sim_s = self.ops.rig_seconds(wall) if self.rig.simulator is not None else None
+        sim_s = self.ops.rig_seconds(wall) if self.rig.scene.speedup is not None else None
         known = [d for d in dists if d is not None]
         return TrialOutcome(
             trial_id=run.trial.id,
@@ -861,14 +530,14 @@ class TrialRunner:
             final_cm=tuple(final),
             final_distances_cm=tuple(dists),
             mae_pred_cm=mae_pred_of_steps(run.steps),
-            mae_final_cm=_mean(known) if len(known) == len(dists) and known else None,
+            mae_final_cm=mean(known) if len(known) == len(dists) and known else None,
             true_final_distances_cm=true_d,
             wall_s=wall,
             sim_s=sim_s,
             phase_s=phases,
             phase_counts=dict(self.ops.counts),
             step_timing_ms=tuple(run.timing),
-            pred_errors_cm=tuple(e for st in run.steps for e in _pred_errors(st)),
+            pred_errors_cm=tuple(e for st in run.steps for e in pred_errors(st)),
         )
 
 

@@ -17,11 +17,10 @@ from grainctl.trials.evaluate import (
     EvaluateError,
     build_policies,
     check_checkpoints,
-    markdown_table,
     schedule,
-    summarize,
 )
-from grainctl.trials.runner import TrialOutcome
+from grainctl.trials.outcome import TrialOutcome
+from grainctl.trials.report import markdown_table, summarize
 
 ROOT = Path(__file__).resolve().parents[3]
 SHIPPED = SHIPPED_MODELS["grain-release-small"]
