@@ -144,7 +144,7 @@ class GranularConfig:
     throw_spread_cm: float = 1.5
     throw_jitter: float = 0.3  # relative per-dig randomness of the throw distance
     flow_depth_cm: float = 0.6  # flowing layer that carries obstacles
-    carry_threshold_cm2: float = 0.8  # grain transport an obstacle resists before moving
+    carry_threshold_cm2: float = 0.5  # grain transport an obstacle resists before moving
     mass_exponent: float = 0.7  # obstacle mobility = mass_rel ** -mass_exponent
     obstacle_friction_deg: float = 26.0  # PLA on BBs
     sink_cm: float = 0.1  # hemisphere's sinking into the bed, scaled by its mass
