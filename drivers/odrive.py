@@ -587,12 +587,17 @@ class OdriveLeg:
         just sent."""
         # A heartbeat put on the wire before the board read the clear may still show the
         # old error; one sent a heartbeat period after it shows an error that did not clear.
+        # A tolerated bit in it cleared and came back (an unfed idle watchdog expires a
+        # timeout after the clear, before that heartbeat when the host or the bus is late),
+        # so the fault names only the others.
         cleared_by = time.monotonic() + self._cfg.heartbeat_period_s
         await self._wait_heartbeat(
             lambda hb: not hb.axis_error & ~tolerated,
             within_s,
             lambda: LegAxisError(
-                self.name, int(self.axis_error), f"{_describe(self.axis_error)} did not clear"
+                self.name,
+                int(self.axis_error),
+                f"{_describe(self.axis_error & ~tolerated)} did not clear",
             ),
             refused_by=lambda hb: self._heartbeat_sent >= cleared_by,
         )

@@ -262,6 +262,30 @@ async def test_reset_refuses_an_error_that_does_not_clear(make_rig: Callable[...
         assert rig.emu.axis(0).state is IDLE
 
 
+async def test_reset_names_the_error_that_did_not_clear_not_the_idle_watchdog(
+    make_rig: Callable[..., Rig],
+) -> None:
+    # Heartbeats 0.25 s apart against the 0.2 s watchdog: every heartbeat a period after
+    # the reset's Clear_Errors shows the idle leg's watchdog expired again, as one does
+    # on a busy host whose heartbeat arrives late.
+    period = 0.25
+    rig = make_rig(
+        arm_timeout_s=SLOW_ARM_S,
+        heartbeat_period_s=period,
+        heartbeat_timeout_s=3 * period,
+        emulator_kw={"heartbeat_period_s": period},
+    )
+    assert period > rig.config.watchdog_timeout_s
+    async with OdriveBus(rig.config) as bus:
+        rig.emu.set_axis_error(0, cs.AxisError.ENCODER_FAILED, persists=True)
+        await until(lambda: bus.fault is not None, 2 * period, "the fault latched")
+        with pytest.raises(LegAxisError, match="0x00000900 ENCODER_FAILED did not clear"):
+            await bus.reset()
+        assert isinstance(bus.fault, LegAxisError)
+        with pytest.raises(LegAxisError):
+            await bus.leg(0).excavate()
+
+
 # --- excavation -----------------------------------------------------------------------
 
 
