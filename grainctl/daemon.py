@@ -136,7 +136,7 @@ TARGET_HALF_CM = 2.5
 _IDLE_OBSERVE_S = 1.0  # at most one idle observation (for the depth view) this often
 _TRIALS_PAGES_KEPT = 8  # trial-history pages (limit, offset, filters) kept encoded
 _PageKey = tuple[int, int, TrialFilter | None]
-_WIND_DOWN_S = 10.0  # an abort waits this long for the trial to record its end
+_WIND_DOWN_S = 10.0  # an abort or a reset waits this long for the trial to record its end
 # an e-stop's reply waits at most this long for the trial's end and the devices' reports
 # after the stop (a leg's heartbeat every 0.1 s, the gantry's status at 5 Hz)
 _ESTOP_SETTLE_S = 1.0
@@ -591,6 +591,9 @@ class Daemon:
         """Clear a latched fault or e-stop if nothing is still failing; no motion."""
         if self.state not in (RigState.FAULT, RigState.ESTOPPED):
             return
+        if self.trial is not None and self.trial.task is not None:
+            # the fault or e-stop is stopping it, and its record may already read as ended
+            await asyncio.wait({self.trial.task}, timeout=_WIND_DOWN_S)
         if self.trial is not None:
             raise Conflict("cannot reset: the trial under way is still stopping; try again")
         rig = self.rig

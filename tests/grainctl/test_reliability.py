@@ -24,6 +24,7 @@ import pytest
 
 from drivers.sim.odrive_emulator import FaultyBus
 from firmware_protocol import cansimple as cs
+from grainctl.daemon import Daemon
 from tests.grainctl.reliability_helpers import Lab, lab
 
 TERMINAL = ("completed", "aborted", "fault", "estopped", "interrupted")
@@ -304,7 +305,20 @@ def _freeze_loop_when(rig: Lab, cond: Callable[[], bool], timeout: float = 20.0)
 
 
 @pytest.mark.timeout(60)
-def test_frozen_control_loop_trips_the_legs_watchdog(tmp_path: Path) -> None:
+@pytest.mark.parametrize("late_s", [0.0, 0.5], ids=["prompt", "late-release"])
+def test_frozen_control_loop_trips_the_legs_watchdog(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, late_s: float
+) -> None:
+    if late_s:
+        # the daemon takes the ended trial back late, as on a loaded host: its record
+        # reads "fault" before the daemon has let it go, and a reset must wait for that
+        settle = Daemon._settle_record
+
+        async def late(self: Daemon, live: Any) -> None:
+            await asyncio.sleep(late_s)
+            await settle(self, live)
+
+        monkeypatch.setattr(Daemon, "_settle_record", late)
     with lab(tmp_path) as rig:
         trial_id = rig.start_trial(GANTRY_TRIAL)
         odrive = rig.odrive
@@ -328,7 +342,9 @@ def test_frozen_control_loop_trips_the_legs_watchdog(tmp_path: Path) -> None:
         trial, _ = rig.wait(f"/api/trials/{trial_id}", lambda t: t["status"] in TERMINAL)
         assert trial["status"] == "fault" and "leg0" in trial["reason"], trial
         _steps_intact(rig, trial_id)
-        assert rig.post("/api/reset").status_code == 200
+        r = rig.post("/api/reset")
+        assert r.status_code == 200, r.text
+        assert rig.get("/api/status")["trial"] is None
 
 
 @pytest.mark.timeout(60)
