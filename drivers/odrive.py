@@ -1269,25 +1269,34 @@ class OdriveBus:
         if fd < 0 or bus is None:
             return
         chunked = bus if isinstance(bus, ChunkedSlcanBus) else None
-        for _ in range(_DRAIN_MAX_FRAMES):
+        read = 0
+        while read < _DRAIN_MAX_FRAMES:
             if self._bus is not bus or self._reader_fd < 0:
                 return
             try:
-                # a line already buffered, else the descriptor readable: a port that hung
-                # up is readable too, and its read raises
-                buffered = chunked is not None and chunked.has_line()
-                if not buffered and not select.select([fd], [], [], 0)[0]:
+                if chunked is not None:
+                    # every whole line buffered or readable, in one read of the port
+                    msgs = chunked.recv_ready()
+                # the descriptor readable: a port that hung up is readable too, and its
+                # read raises
+                elif select.select([fd], [], [], 0)[0]:
+                    msg = bus.recv(0)
+                    msgs = [msg] if msg is not None else []
+                else:
                     return
-                msg = bus.recv(0)
             except (can.CanError, OSError) as exc:
                 # the transport is gone (a serial adapter unplugged, its pty hung up): read
                 # no more, latch the fault once
                 self._stop_reader()
                 self._on_receive_error(exc)
                 return
-            if msg is None:
+            if not msgs:
                 return
-            self._on_frame(msg)
+            read += len(msgs)
+            for msg in msgs:
+                if self._bus is not bus or self._reader_fd < 0:
+                    return
+                self._on_frame(msg)
 
     async def _tick_loop(self) -> None:
         # A leg in motion is supervised every 10 ms; otherwise a tick every half feed

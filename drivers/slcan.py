@@ -5,7 +5,10 @@ and a ``read`` system call for each of a frame's ~25 characters; at the legs' id
 (a board's encoder estimates at 100 Hz and its heartbeat at 10 Hz) that alone is a few
 percent of a core. :class:`ChunkedSlcanBus` reads what the port holds in one call and
 hands out one LAWICEL line (ended by CR, or BEL for an error reply) at a time; a reader
-takes the lines already buffered while :meth:`has_line`, then waits on the descriptor.
+takes the lines already buffered while :meth:`has_line`, then waits on the descriptor;
+or takes every frame to be had without waiting in one call, :meth:`recv_ready` (one
+``select`` and one ``read`` for all of them, none of ``BusABC.recv``'s per-frame
+bookkeeping), as :class:`drivers.odrive.OdriveBus` does at each supervision tick.
 
 Its writes end when the line is in the kernel's buffer, as a socketcan send ends when
 the frame is queued. python-can writes with pyserial's ``write`` and then ``flush``:
@@ -24,8 +27,13 @@ import os
 import select
 import time
 
+import can
 import can.interfaces.slcan as _slcan
 import serial
+
+# one read's most, bytes: a LAWICEL frame line is at most 27 (an extended id, 8 data
+# bytes, CR); a 1 Mbit/s bus at full load brings about 8000 frames/s
+_READ_BYTES = 65536
 
 
 class ChunkedSlcanBus(_slcan.slcanBus):
@@ -47,6 +55,34 @@ class ChunkedSlcanBus(_slcan.slcanBus):
         """A whole line is buffered: ``recv(0)`` returns it without reading the port."""
         buf = self._buffer
         return b"\r" in buf or b"\a" in buf
+
+    def recv_ready(self) -> list[can.Message]:
+        """Every frame to be had now without waiting, in order: the lines buffered, and
+        what the port holds (one read, when it is readable); filtered as :meth:`recv`
+        filters. A port that is readable and gives nothing, or fails (an adapter
+        unplugged, a pty whose other end closed), raises :class:`can.CanOperationError`
+        as :meth:`recv` does."""
+        port = self.serialPortOrig
+        fd = getattr(port, "fd", None)
+        with _slcan.error_check("Could not read from serial device"):
+            if isinstance(fd, int):
+                if select.select([fd], [], [], 0)[0]:
+                    try:
+                        data = os.read(fd, _READ_BYTES)
+                    except BlockingIOError:  # pyserial opens it non-blocking
+                        data = None
+                    if data == b"":
+                        raise serial.SerialException("readable, but returned no data")
+                    if data:
+                        self._buffer.extend(data)
+            elif port.in_waiting:  # not a POSIX port: pyserial's own read
+                self._buffer.extend(port.read(port.in_waiting))
+        frames = []
+        while self.has_line() or self._queue.qsize():
+            msg, _ = self._recv_internal(0)
+            if msg is not None and self._matches_filters(msg):
+                frames.append(msg)
+        return frames
 
     def _write(self, string: str) -> None:
         port = self.serialPortOrig

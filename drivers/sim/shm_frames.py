@@ -29,12 +29,13 @@ was copied), counted and not delivered. With 4 slots at 15 fps a reader has abou
 
 from __future__ import annotations
 
-import collections
 import contextlib
 import logging
+import math
 import os
 import struct
 import threading
+import time
 from dataclasses import dataclass
 from multiprocessing import resource_tracker, shared_memory
 from typing import Any
@@ -58,7 +59,6 @@ HEADER_SIZE = 64
 SLOT_HEADER = struct.Struct("<QQdQ")  # begin, frame number, timestamp ms, end
 SLOT_HEADER_SIZE = 32
 DEFAULT_SLOTS = 4
-_KEEP_BUFFERS = 8
 
 
 class RingError(RuntimeError):
@@ -70,7 +70,7 @@ class RingFrame:
     seq: int
     frame_number: int
     timestamp_ms: float
-    depth: np.ndarray  # (height, width) uint16, a copy
+    depth: np.ndarray  # (height, width) uint16: a copy (read), a view of the slot (peek)
 
 
 def _buf(shm: shared_memory.SharedMemory) -> memoryview:
@@ -195,21 +195,37 @@ class FrameRingReader:
     def read(self, after: int = 0) -> RingFrame | None:
         """The newest whole frame if its sequence number is above ``after``, else None
         (nothing new, or a torn read: counted in :attr:`torn`)."""
+        got = self.peek(after)
+        if got is None:
+            return None
+        frame = RingFrame(got.seq, got.frame_number, got.timestamp_ms, got.depth.copy())
+        del got  # the view of the slot
+        return frame if self.intact(frame) else None
+
+    def peek(self, after: int = 0) -> RingFrame | None:
+        """As :meth:`read`, but ``depth`` is a view of the slot, not a copy: whatever is
+        taken from it is whole only if :meth:`intact` says so afterwards, and no view may
+        be kept past :meth:`close`."""
         n = self.latest
         if n <= after:
             return None
         at = HEADER_SIZE + (n % self.slots) * self._slot_size
         buf = _buf(self._shm)
-        end = struct.unpack_from("<Q", buf, at + 24)[0]
-        _, frame_number, timestamp_ms, _ = SLOT_HEADER.unpack_from(buf, at)
-        pixels = np.ndarray((self.height, self.width), np.uint16, buf, at + SLOT_HEADER_SIZE)
-        depth = pixels.copy()
-        del pixels
-        begin = struct.unpack_from("<Q", buf, at)[0]
-        if not begin == end == n:
+        _, frame_number, timestamp_ms, end = SLOT_HEADER.unpack_from(buf, at)
+        if end != n:  # the writer came round to this slot already
             self.torn += 1
             return None
-        return RingFrame(n, int(frame_number), float(timestamp_ms), depth)
+        pixels = np.ndarray((self.height, self.width), np.uint16, buf, at + SLOT_HEADER_SIZE)
+        return RingFrame(n, int(frame_number), float(timestamp_ms), pixels)
+
+    def intact(self, frame: RingFrame) -> bool:
+        """Whether the writer left ``frame``'s slot alone since :meth:`peek` (else a torn
+        read, counted)."""
+        at = HEADER_SIZE + (frame.seq % self.slots) * self._slot_size
+        if struct.unpack_from("<Q", _buf(self._shm), at)[0] == frame.seq:  # begin
+            return True
+        self.torn += 1
+        return False
 
     def close(self) -> None:
         if not self._closed:
@@ -233,35 +249,56 @@ def camera_model_of(reader: FrameRingReader, base: DepthCameraModel) -> DepthCam
 class ShmDepthTwin(RealSenseTwin):
     """The daemon's half of the simulated camera: a ``software_device`` (the same as
     :class:`RealSenseTwin`'s) fed from a :class:`FrameRingReader`. Each frame keeps the
-    simulator's frame number and sensor timestamp. The thread "sim-camera" looks at the
-    ring four times a frame period (the header's 8 bytes; a frame is copied only when
-    new)."""
+    simulator's frame number and sensor timestamp.
+
+    The thread "sim-camera" looks at the ring (the header's 8 bytes) on the frame clock:
+    ``_EARLY`` of a period after a frame came, then every ``_DUE`` of a period until the
+    next comes (one or two looks a frame, each pushed within ``_DUE`` of a period of its
+    writing); once none came for two periods (the simulator stopped, or its camera is
+    paused), every ``_IDLE`` of a period. ``software_video_frame.pixels`` copies what
+    it is given (pyrealsense2 2.59), so a frame goes from its slot into the library
+    without a copy of its own, and is dropped if the writer came round to the slot
+    meanwhile."""
+
+    _EARLY = 0.9
+    _DUE = 0.125
+    _IDLE = 0.25
 
     def __init__(self, ring_name: str, camera: DepthCameraModel, serial: str = "SIM-D435") -> None:
         self.ring = FrameRingReader(ring_name)
         model = camera_model_of(self.ring, camera)
         super().__init__(None, camera=model, fps=model.fps, serial=serial)
         self._seen = self.ring.latest  # frames written before the twin started are old
-        self._pushed: collections.deque[tuple[np.ndarray, Any]] = collections.deque(
-            maxlen=_KEEP_BUFFERS
-        )
 
     def close(self) -> None:
         super().close()
         self.ring.close()
 
     def _run(self) -> None:
-        poll = 0.25 / self.fps  # s
-        while not self._stop.wait(poll):
-            try:
-                got = self.ring.read(self._seen)
-            except Exception:
-                logger.exception("camera twin: ring read failed")
-                continue
+        period = 1.0 / self.fps  # s
+        came = -math.inf  # when the last new frame was found (monotonic, s)
+        wait = self._IDLE * period
+        while not self._stop.wait(wait):
+            now = time.monotonic()
+            if self._take():
+                came, wait = now, self._EARLY * period
+            elif now - came < 2.0 * period:
+                wait = self._DUE * period
+            else:
+                wait = self._IDLE * period
+
+    def _take(self) -> bool:
+        """Push the ring's newest frame if it is new (and whole); whether there was one."""
+        try:
+            got = self.ring.peek(self._seen)
             if got is None:
-                continue
+                return False
             self._seen = got.seq
             self._push(got)
+        except Exception:
+            logger.exception("camera twin: ring read failed")
+            return False
+        return True
 
     def _push(self, got: RingFrame) -> None:
         cam = self.camera
@@ -273,7 +310,9 @@ class ShmDepthTwin(RealSenseTwin):
                 self._drop -= 1
                 return
             frame = rs.software_video_frame()
-            frame.pixels = got.depth
+            frame.pixels = got.depth  # copied here, out of the slot
+            if not self.ring.intact(got):
+                return
             frame.bpp = 2
             frame.stride = cam.width * 2  # bytes per row
             frame.timestamp = got.timestamp_ms  # ms, the simulated sensor's clock
@@ -281,7 +320,6 @@ class ShmDepthTwin(RealSenseTwin):
             frame.frame_number = got.frame_number
             frame.depth_units = cam.depth_unit_m
             frame.profile = self.profile
-            self._pushed.append((got.depth, frame))
             self.sensor.on_video_frame(frame)
             self.frames_sent += 1
 

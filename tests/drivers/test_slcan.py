@@ -67,11 +67,42 @@ def test_frames_in_one_chunk_come_out_one_at_a_time(
     assert not bus.has_line()
 
 
-def test_a_hung_up_adapter_raises(adapter: tuple[int, ChunkedSlcanBus]) -> None:
+def test_recv_ready_takes_every_whole_frame_at_once(
+    adapter: tuple[int, ChunkedSlcanBus],
+) -> None:
+    master, bus = adapter
+    assert bus.recv_ready() == []  # nothing arrived: no wait, no frame
+    data = b"t0094" + b"01020304" + b"\r\rt0012AABB\a" + b"r0010\rt00"  # OK, BEL, remote
+    os.write(master, data)
+    _arrived(bus, len(data))
+    frames = bus.recv_ready()
+    assert [(f.arbitration_id, bytes(f.data), f.is_remote_frame) for f in frames] == [
+        (0x009, b"\x01\x02\x03\x04", False),
+        (0x001, b"\xaa\xbb", False),
+        (0x001, b"", True),
+    ]
+    assert bus.recv_ready() == []  # the fourth is not whole yet
+    os.write(master, b"7111\r")
+    _arrived(bus, 5)
+    (fourth,) = bus.recv_ready()
+    assert (fourth.arbitration_id, bytes(fourth.data)) == (0x007, b"\x11")
+
+
+def test_recv_ready_filters_as_recv(adapter: tuple[int, ChunkedSlcanBus]) -> None:
+    master, bus = adapter
+    bus.set_filters([{"can_id": 0x001, "can_mask": 0x7FF}])
+    data = b"t0091AA\rt0011BB\r"
+    os.write(master, data)
+    _arrived(bus, len(data))
+    assert [f.arbitration_id for f in bus.recv_ready()] == [0x001]
+
+
+@pytest.mark.parametrize("read", ["recv", "recv_ready"])
+def test_a_hung_up_adapter_raises(adapter: tuple[int, ChunkedSlcanBus], read: str) -> None:
     master, bus = adapter
     os.close(master)  # the adapter's cable pulled: the port reads EIO
     with pytest.raises(can.CanError):
-        bus.recv(0.1)
+        bus.recv(0.1) if read == "recv" else bus.recv_ready()
 
 
 @dataclass
