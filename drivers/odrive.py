@@ -868,6 +868,32 @@ class OdriveLeg:
 
 
 _DRAIN_MAX_FRAMES = 1024  # per tick: a bus flooded faster than this is read by the loop
+_CMD_MASK = (1 << cs.CMD_ID_BITS) - 1
+_ESTIMATES = int(cs.CmdId.GET_ENCODER_ESTIMATES)
+
+
+def _newest_estimates(msgs: list[can.Message]) -> list[can.Message]:
+    """``msgs`` (in arrival order) less each encoder estimate that a later one from the
+    same node follows. With nothing waiting on a leg's frames (no motion, no request, no
+    watcher) an estimate only sets the leg's position, velocity and arrival time, and
+    the next one sets them again: at a tick every 25 ms the boards' 100 Hz estimates are
+    read in full and decoded once a tick and node."""
+    seen: set[int] = set()
+    kept: list[can.Message] = []
+    for msg in reversed(msgs):
+        arb = msg.arbitration_id
+        if (
+            arb & _CMD_MASK == _ESTIMATES
+            and not msg.is_remote_frame
+            and not msg.is_extended_id
+            and not msg.is_error_frame
+        ):
+            if arb in seen:
+                continue
+            seen.add(arb)
+        kept.append(msg)
+    kept.reverse()
+    return kept
 
 
 def _open_bus(**kwargs: Any) -> can.BusABC:
@@ -1293,6 +1319,8 @@ class OdriveBus:
             if not msgs:
                 return
             read += len(msgs)
+            if not self._wants_frames():
+                msgs = _newest_estimates(msgs)
             for msg in msgs:
                 if self._bus is not bus or self._reader_fd < 0:
                     return

@@ -765,6 +765,34 @@ def test_a_position_is_known_only_after_the_first_closed_loop() -> None:
     assert leg.position_rev == pytest.approx(0.4)
 
 
+def test_an_idle_drain_decodes_only_each_nodes_newest_estimate() -> None:
+    from drivers.odrive import _newest_estimates
+
+    def msg(node: int, message: cs.Message) -> can.Message:
+        frame = cs.encode(node, message)
+        return can.Message(
+            arbitration_id=frame.arbitration_id, data=frame.data, is_extended_id=False
+        )
+
+    hb = cs.Heartbeat(cs.AxisError.NONE, CLOSED, False, False, False, True)
+    batch = [
+        msg(0, cs.GetEncoderEstimates(0.1, 0.0)),
+        msg(1, cs.GetEncoderEstimates(0.5, 0.0)),
+        msg(0, hb),
+        msg(0, cs.GetEncoderEstimates(0.2, 0.0)),
+        msg(0, cs.GetEncoderEstimates(0.3, 0.0)),
+        msg(1, hb),
+    ]
+    assert _newest_estimates(batch) == [batch[1], batch[2], batch[4], batch[5]]
+    # the leg ends as it would have after every frame: the heartbeat, then the newest
+    bus = OdriveBus(OdriveConfig(node_ids=(0, 1)))
+    bus._is_open = True  # frames are taken as from an open bus
+    for m in _newest_estimates(batch):
+        bus._on_frame(m)
+    assert bus.leg(0).position_rev == pytest.approx(0.3)
+    assert bus.leg(1).position_rev is None  # its estimate came before its closed loop
+
+
 async def test_the_first_excavation_starts_where_the_leg_stands(
     make_rig: Callable[..., Rig],
 ) -> None:
