@@ -11,8 +11,10 @@ Two sources, one code path after the frame queue:
   device is visible neither to ``rs.context().query_devices()`` nor to ``rs.pipeline``.
 
 A reader thread ("camera-reader") waits on the queue, copies each frame into a
-:class:`DepthFrame` (depth units, intrinsics and timestamps read from the frame) and
-hands it to the event loop with ``call_soon_threadsafe``. Liveness is judged on what
+:class:`DepthFrame` (depth units, intrinsics and timestamps read from the frame), and
+keeps it and the stream's counts itself, under a lock; it wakes the event loop
+(``call_soon_threadsafe``) only for a coroutine waiting in :meth:`~RealSenseCamera.next_frame`,
+so a stream nobody waits on costs the loop nothing. Liveness is judged on what
 arrives: no frame within ``frame_timeout_s`` is :class:`CameraSilent`; a frame with no
 usable depth is :class:`CameraBadFrame`; a device that disappears is
 :class:`CameraTransportLost`. A device offering no depth stream of the configured size,
@@ -324,7 +326,10 @@ class RealSenseCamera:
         self._closed: asyncio.Event | None = None
         self._reader_done = asyncio.Event()
         self._fault: CameraFault | None = None
+        # the reader thread's frames and counts, and the waiters it wakes, under _lock
+        self._lock = threading.Lock()
         self._waiters: set[asyncio.Future[None]] = set()
+        self._intrinsics: tuple[int, DepthIntrinsics] | None = None  # (profile uid, ...)
         self._newest: DepthFrame | _BadFrame | None = None
         self._newest_seq = 0
         self._returned_seq = 0
@@ -425,32 +430,37 @@ class RealSenseCamera:
         loop = asyncio.get_running_loop()
         while True:
             self._check()
-            if self._newest_seq > self._returned_seq and self._newest is not None:
+            waiter: asyncio.Future[None] = loop.create_future()
+            with self._lock:
+                item = self._newest if self._newest_seq > self._returned_seq else None
                 self._returned_seq = self._newest_seq
-                item = self._newest
+                last_rx = self._last_rx
+                if item is None:
+                    # registered with the frames looked at: a frame after this wakes it
+                    self._waiters.add(waiter)
+            if item is not None:
                 if isinstance(item, _BadFrame):
                     raise CameraBadFrame(self._name, f"frame {item.frame_number}: {item.reason}")
                 return item
-            if self._ended:
-                raise CameraPlaybackEnded(
-                    self._name, f"the recording ended ({self.config.playback})"
-                )
-            # measured from the last frame, or from the last CameraSilent raised
-            since = max(self._last_rx or self._opened_at, self._silence_reported)
-            remaining = since + self.config.frame_timeout_s - time.monotonic()
-            if remaining <= 0:
-                self._silence_reported = time.monotonic()
-                raise CameraSilent(
-                    self._name,
-                    f"no depth frame for {time.monotonic() - since:.2f} s "
-                    f"(timeout {self.config.frame_timeout_s} s)",
-                )
-            waiter: asyncio.Future[None] = loop.create_future()
-            self._waiters.add(waiter)
             try:
+                if self._ended:
+                    raise CameraPlaybackEnded(
+                        self._name, f"the recording ended ({self.config.playback})"
+                    )
+                # measured from the last frame, or from the last CameraSilent raised
+                since = max(last_rx or self._opened_at, self._silence_reported)
+                remaining = since + self.config.frame_timeout_s - time.monotonic()
+                if remaining <= 0:
+                    self._silence_reported = time.monotonic()
+                    raise CameraSilent(
+                        self._name,
+                        f"no depth frame for {time.monotonic() - since:.2f} s "
+                        f"(timeout {self.config.frame_timeout_s} s)",
+                    )
                 await asyncio.wait({waiter}, timeout=remaining)
             finally:
-                self._waiters.discard(waiter)
+                with self._lock:
+                    self._waiters.discard(waiter)
                 waiter.cancel()
 
     def latest(self) -> DepthFrame | None:
@@ -459,14 +469,15 @@ class RealSenseCamera:
 
     @property
     def stats(self) -> CameraStats:
-        return CameraStats(
-            self._frames_received,
-            self._bad_frames,
-            self._last_rx,
-            self._max_gap_s,
-            self._dropped_frames,
-            self._frame_gaps,
-        )
+        with self._lock:
+            return CameraStats(
+                self._frames_received,
+                self._bad_frames,
+                self._last_rx,
+                self._max_gap_s,
+                self._dropped_frames,
+                self._frame_gaps,
+            )
 
     @property
     def playback_ended(self) -> bool:
@@ -484,8 +495,10 @@ class RealSenseCamera:
         if self._closing or self._thread is None:
             raise CameraTransportLost(self._name, "camera is closed")
 
-    def _wake(self) -> None:
-        for waiter in self._waiters:
+    def _wake(self, _: object = None) -> None:
+        with self._lock:
+            waiters = list(self._waiters)
+        for waiter in waiters:
             if not waiter.done():
                 waiter.set_result(None)
 
@@ -501,32 +514,6 @@ class RealSenseCamera:
     def _on_open_failed(self, fault: CameraFault) -> None:
         if self._opened is not None and not self._opened.done():
             self._opened.set_exception(fault)
-
-    def _on_item(self, item: DepthFrame | _BadFrame) -> None:
-        self._frames_received += 1
-        last, self._last_number = self._last_number, item.frame_number
-        # a number at or below the last: a looped recording started over (or the
-        # device's counter restarted), not a gap
-        if last is not None and item.frame_number > last + 1:
-            self._dropped_frames += item.frame_number - last - 1
-            self._frame_gaps += 1
-            logger.debug("%s: frames %d-%d dropped", self._name, last + 1, item.frame_number - 1)
-        if self._last_rx is not None:
-            self._max_gap_s = max(self._max_gap_s, item.received_monotonic - self._last_rx)
-        self._last_rx = item.received_monotonic
-        if isinstance(item, _BadFrame):
-            self._bad_frames += 1
-            if not self._in_bad_streak:
-                logger.warning("%s: bad frame %d: %s", self._name, item.frame_number, item.reason)
-            else:
-                logger.debug("%s: bad frame %d: %s", self._name, item.frame_number, item.reason)
-            self._in_bad_streak = True
-        else:
-            self._in_bad_streak = False
-            self._latest = item
-        self._newest = item
-        self._newest_seq += 1
-        self._wake()
 
     def _on_ended(self, _: None) -> None:
         if not self._ended:
@@ -544,6 +531,46 @@ class RealSenseCamera:
         self._wake()
 
     # --- reader thread ------------------------------------------------------------------
+
+    def _on_item(self, item: DepthFrame | _BadFrame) -> bool:
+        """Keep ``item`` and count it; a waiting :meth:`next_frame` is woken through
+        ``self._loop``. False once that loop is closed."""
+        with self._lock:
+            self._frames_received += 1
+            last, self._last_number = self._last_number, item.frame_number
+            # a number at or below the last: a looped recording started over (or the
+            # device's counter restarted), not a gap
+            skipped = item.frame_number - last - 1 if last is not None else 0
+            if skipped > 0:
+                self._dropped_frames += skipped
+                self._frame_gaps += 1
+            if self._last_rx is not None:
+                self._max_gap_s = max(self._max_gap_s, item.received_monotonic - self._last_rx)
+            self._last_rx = item.received_monotonic
+            first_bad = False
+            if isinstance(item, _BadFrame):
+                self._bad_frames += 1
+                first_bad = not self._in_bad_streak
+                self._in_bad_streak = True
+            else:
+                self._in_bad_streak = False
+                self._latest = item
+            self._newest = item
+            self._newest_seq += 1
+            waited = bool(self._waiters)
+        if skipped > 0:
+            logger.debug(
+                "%s: frames %d-%d dropped",
+                self._name,
+                item.frame_number - skipped,
+                item.frame_number - 1,
+            )
+        if isinstance(item, _BadFrame):
+            level = logging.WARNING if first_bad else logging.DEBUG
+            logger.log(level, "%s: bad frame %d: %s", self._name, item.frame_number, item.reason)
+        if waited and self._loop is not None:
+            return self._post(self._loop, self._wake, None)
+        return True
 
     def _reader(self, loop: asyncio.AbstractEventLoop) -> None:
         stream: _Stream | None = None
@@ -594,7 +621,7 @@ class RealSenseCamera:
                 continue
             item = self._convert(frame, time.monotonic())
             del frame
-            if not self._post(loop, self._on_item, item):
+            if not self._on_item(item):
                 return
 
     def _post(
@@ -704,6 +731,14 @@ class RealSenseCamera:
             "(set camera.width, height and fps to one of these)",
         )
 
+    def _intrinsics_of(self, profile: Any) -> DepthIntrinsics:
+        """A stream profile's intrinsics, read once per profile (its unique id)."""
+        uid = int(profile.unique_id())
+        if self._intrinsics is None or self._intrinsics[0] != uid:
+            intr = profile.as_video_stream_profile().get_intrinsics()
+            self._intrinsics = (uid, DepthIntrinsics.from_rs(intr))
+        return self._intrinsics[1]
+
     def _convert(self, frame: Any, received: float) -> DepthFrame | _BadFrame:
         """Copy one library frame out; every check after arrival lives here, for both sources."""
         cfg = self.config
@@ -736,11 +771,10 @@ class RealSenseCamera:
             return _BadFrame(
                 f"no pixel within {cfg.min_depth_m}-{cfg.max_depth_m} m", number, received
             )
-        profile = depth.get_profile().as_video_stream_profile()
         return DepthFrame(
             depth=pixels,
             depth_scale_m=scale,
-            intrinsics=DepthIntrinsics.from_rs(profile.get_intrinsics()),
+            intrinsics=self._intrinsics_of(depth.get_profile()),
             timestamp_ms=float(depth.get_timestamp()),
             timestamp_domain=str(depth.get_frame_timestamp_domain().name),
             frame_number=number,

@@ -416,6 +416,35 @@ async def test_twin_closed_under_the_driver_is_transport_lost() -> None:
         twin.close()
 
 
+async def test_frames_nobody_waits_for_are_kept_without_waking_the_loop(
+    twin: RealSenseTwin, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    async with sim_camera(twin) as cam:
+        await cam.next_frame()
+        loop = asyncio.get_running_loop()
+        posted: list[Any] = []
+        real = loop.call_soon_threadsafe
+
+        def counted(callback: Any, *args: Any) -> Any:
+            posted.append(callback)
+            return real(callback, *args)
+
+        monkeypatch.setattr(loop, "call_soon_threadsafe", counted)
+        n0 = cam.stats.frames_received
+        deadline = time.monotonic() + 5.0
+        while cam.stats.frames_received < n0 + 3:
+            assert time.monotonic() < deadline, "no frames"
+            await asyncio.sleep(0.01)
+        assert posted == []  # counted and kept, the loop left alone
+        latest = cam.latest()
+        assert latest is not None and latest.frame_number >= n0 + 3
+        kept = await cam.next_frame()  # the newest, returned without a wait
+        assert kept.frame_number >= latest.frame_number and posted == []
+        newer = await cam.next_frame()  # waits: the next frame wakes it
+        assert newer.frame_number > kept.frame_number
+        assert posted
+
+
 # --- frame-number gaps -------------------------------------------------------------------
 
 
