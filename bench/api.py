@@ -428,8 +428,13 @@ def measure(
 
 def run(quick: bool = False) -> dict[str, Any]:
     from grainctl.runtime import InterpreterTuning
+    from grainctl.serve import import_policy_code
 
-    with InterpreterTuning():  # the interpreter as `grainctl serve` sets it up
+    # the interpreter as `grainctl serve` sets it up: torch imported, then the heap frozen
+    # (imported after the freeze, torch's objects made one full collection in the loaded
+    # phase a 0.38 s pause of the server's loop)
+    import_policy_code()
+    with InterpreterTuning():
         result = measure(min_load_s=3.0 if quick else MIN_LOAD_S)
     result["quick"] = quick
     return result

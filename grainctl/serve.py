@@ -89,6 +89,15 @@ def server_config(app: Any, **options: Any) -> uvicorn.Config:
     )
 
 
+def import_policy_code() -> None:
+    """The learned policies' code (torch) imported before the heap is frozen, so that the
+    collector's full passes leave it out (the lifespan's preload then finds it loaded);
+    without torch the lifespan logs that the learned policies are unavailable. An entry
+    point calls this before it enters :class:`grainctl.runtime.InterpreterTuning`."""
+    with contextlib.suppress(ImportError):
+        import grainctl.policy.predictor  # noqa: F401
+
+
 def serve(
     settings: Settings,
     *,
@@ -114,11 +123,7 @@ def serve(
             timeout_graceful_shutdown=2,
         )
     )
-    # the learned policies' code (torch) imported before the heap is frozen, so that the
-    # collector's full passes leave it out (the lifespan's preload then finds it loaded)
-    # (without torch the lifespan logs that the learned policies are unavailable)
-    with contextlib.suppress(ImportError):
-        import grainctl.policy.predictor  # noqa: F401
+    import_policy_code()
     # uvicorn turns SIGINT/SIGTERM into a graceful exit, which runs the lifespan's
     # shutdown: every device is stopped and closed once.
     with InterpreterTuning():
