@@ -5,7 +5,9 @@ threads, /proc/<pid>/stat) over a window. Prints percent of one core.
     .venv/bin/python scripts/idle_cpu.py [--in-process] [PORT [WINDOW_S [serve options...]]]
 
 On the default backend (``rig.backend = "sim"``) the simulator is the daemon's child: the
-daemon and the simulator process are reported separately, and their sum.
+daemon and the simulator process are reported separately, and their sum. The machine's
+load average (1, 5, 15 min) at the window's start and end is printed with them: on a
+shared machine a figure means little without it.
 ``--in-process``: the emulators in the daemon's interpreter (``rig.backend =
 "sim-in-process"``, through a config written for the run), one process.
 """
@@ -79,20 +81,26 @@ def main() -> None:
         if not in_process and sim is None:
             raise SystemExit("the daemon has no simulator child (is rig.backend 'sim'?)")
         hz = os.sysconf("SC_CLK_TCK")
+        load_a = os.getloadavg()
         a, ta = _ticks(proc.pid), time.monotonic()
         sa = _ticks(sim) if sim is not None else 0
         time.sleep(window)
         b, tb = _ticks(proc.pid), time.monotonic()
         sb = _ticks(sim) if sim is not None else 0
         span = tb - ta
+        load = " -> ".join(" ".join(f"{x:.2f}" for x in la) for la in (load_a, os.getloadavg()))
         pct = 100.0 * (b - a) / hz / span
         if sim is None:
-            print(f"idle CPU (emulators in the daemon): {pct:.1f} % of one core over {span:.0f} s")
+            print(
+                f"idle CPU (emulators in the daemon): {pct:.1f} % of one core over {span:.0f} s"
+                f" (load average {load})"
+            )
         else:
             spct = 100.0 * (sb - sa) / hz / span
             print(
                 f"idle CPU over {span:.0f} s, percent of one core: daemon {pct:.1f} %, "
-                f"simulator process {spct:.1f} %, together {pct + spct:.1f} %"
+                f"simulator process {spct:.1f} %, together {pct + spct:.1f} % "
+                f"(load average {load})"
             )
     finally:
         proc.terminate()
