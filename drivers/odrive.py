@@ -588,12 +588,18 @@ class OdriveLeg:
         # A heartbeat put on the wire before the board read the clear may still show the
         # old error; one sent a heartbeat period after it shows an error that did not clear.
         cleared_by = time.monotonic() + self._cfg.heartbeat_period_s
+
+        def not_cleared() -> LegFault:
+            # named: the bits that are not tolerated (an idle leg's watchdog expiring again
+            # meanwhile is expected), all of them when only tolerated ones are left
+            error = self.axis_error
+            named = cs.AxisError(error & ~tolerated) or error
+            return LegAxisError(self.name, int(error), f"{_describe(named)} did not clear")
+
         await self._wait_heartbeat(
             lambda hb: not hb.axis_error & ~tolerated,
             within_s,
-            lambda: LegAxisError(
-                self.name, int(self.axis_error), f"{_describe(self.axis_error)} did not clear"
-            ),
+            not_cleared,
             refused_by=lambda hb: self._heartbeat_sent >= cleared_by,
         )
 

@@ -262,6 +262,24 @@ async def test_reset_refuses_an_error_that_does_not_clear(make_rig: Callable[...
         assert rig.emu.axis(0).state is IDLE
 
 
+async def test_an_error_that_did_not_clear_is_named_without_the_idle_watchdog() -> None:
+    # an idle leg's watchdog expires again 0.2 s after a clear (A2): a heartbeat late
+    # enough to show it names the error that stayed, the word carries both
+    bus = OdriveBus(OdriveConfig())
+    bus._is_open = True  # heartbeats are taken as from an open bus
+    leg = bus.leg(0)
+    watchdog = cs.AxisError.WATCHDOG_TIMER_EXPIRED
+    waiting = asyncio.ensure_future(leg._wait_cleared(1.0, watchdog))
+    await asyncio.sleep(0)
+    both = cs.AxisError.ENCODER_FAILED | watchdog
+    late = time.monotonic() + 0.5  # sent well after the clear
+    leg._on_message(cs.Heartbeat(both, IDLE, False, False, False, True), late, late)
+    with pytest.raises(LegAxisError) as info:
+        await waiting
+    assert str(info.value).endswith(" ENCODER_FAILED did not clear")
+    assert info.value.axis_error == both
+
+
 # --- excavation -----------------------------------------------------------------------
 
 
