@@ -873,6 +873,32 @@ class OdriveLeg:
 
 
 _DRAIN_MAX_FRAMES = 1024  # per tick: a bus flooded faster than this is read by the loop
+_CMD_MASK = (1 << cs.CMD_ID_BITS) - 1
+_ESTIMATES = int(cs.CmdId.GET_ENCODER_ESTIMATES)
+
+
+def _newest_estimates(msgs: list[can.Message]) -> list[can.Message]:
+    """``msgs`` (in arrival order) less each encoder estimate that a later one from the
+    same node follows. With nothing waiting on a leg's frames (no motion, no request, no
+    watcher) an estimate only sets the leg's position, velocity and arrival time, and
+    the next one sets them again: at a tick every 25 ms the boards' 100 Hz estimates are
+    read in full and decoded once a tick and node."""
+    seen: set[int] = set()
+    kept: list[can.Message] = []
+    for msg in reversed(msgs):
+        arb = msg.arbitration_id
+        if (
+            arb & _CMD_MASK == _ESTIMATES
+            and not msg.is_remote_frame
+            and not msg.is_extended_id
+            and not msg.is_error_frame
+        ):
+            if arb in seen:
+                continue
+            seen.add(arb)
+        kept.append(msg)
+    kept.reverse()
+    return kept
 
 
 def _open_bus(**kwargs: Any) -> can.BusABC:
@@ -1274,25 +1300,36 @@ class OdriveBus:
         if fd < 0 or bus is None:
             return
         chunked = bus if isinstance(bus, ChunkedSlcanBus) else None
-        for _ in range(_DRAIN_MAX_FRAMES):
+        read = 0
+        while read < _DRAIN_MAX_FRAMES:
             if self._bus is not bus or self._reader_fd < 0:
                 return
             try:
-                # a line already buffered, else the descriptor readable: a port that hung
-                # up is readable too, and its read raises
-                buffered = chunked is not None and chunked.has_line()
-                if not buffered and not select.select([fd], [], [], 0)[0]:
+                if chunked is not None:
+                    # every whole line buffered or readable, in one read of the port
+                    msgs = chunked.recv_ready()
+                # the descriptor readable: a port that hung up is readable too, and its
+                # read raises
+                elif select.select([fd], [], [], 0)[0]:
+                    msg = bus.recv(0)
+                    msgs = [msg] if msg is not None else []
+                else:
                     return
-                msg = bus.recv(0)
             except (can.CanError, OSError) as exc:
                 # the transport is gone (a serial adapter unplugged, its pty hung up): read
                 # no more, latch the fault once
                 self._stop_reader()
                 self._on_receive_error(exc)
                 return
-            if msg is None:
+            if not msgs:
                 return
-            self._on_frame(msg)
+            read += len(msgs)
+            if not self._wants_frames():
+                msgs = _newest_estimates(msgs)
+            for msg in msgs:
+                if self._bus is not bus or self._reader_fd < 0:
+                    return
+                self._on_frame(msg)
 
     async def _tick_loop(self) -> None:
         # A leg in motion is supervised every 10 ms; otherwise a tick every half feed
