@@ -84,6 +84,10 @@ class RigSettings(BaseModel):
     # the model's number format: "auto" takes bf16 where the CPU multiplies it natively
     # (AMX, AVX512-BF16, ARM BF16) and fp32 elsewhere; "bf16" or "fp32" forces one
     model_dtype: Literal["auto", "bf16", "fp32"] = "auto"
+    # "quadruped": where each leg of legs.node_ids (in that order) stands, slope (u, v) cm
+    # of its axis (grainctl.trials.profiles.quadruped_settings: the grid locations the
+    # dynamics model saw excavations at). The gantry's leg rides the carriage: empty.
+    leg_positions_cm: tuple[tuple[float, float], ...] = ()
 
     @property
     def on_simulator(self) -> bool:
@@ -178,7 +182,10 @@ class Settings(BaseModel):
         """Where two sections state one fact of the rig, they must agree: the simulated
         world (where the simulator runs from this config) and perception both know the
         tank's size and where the gantry's origin lies on the slope. A real rig names its
-        CAN adapter: the legs' default interface is the simulator's in-process bus."""
+        CAN adapter: the legs' default interface is the simulator's in-process bus. A
+        quadruped names where each of its legs stands; the simulated world stands them
+        there (:func:`grainctl.rig.world_config`)."""
+        self._check_leg_positions()
         if not self.rig.simulated:
             if self.legs.interface == SIM_CAN_INTERFACE:
                 raise ValueError(
@@ -203,7 +210,45 @@ class Settings(BaseModel):
                 f"perception.gantry_origin_cm {list(p.gantry_origin_cm)} and "
                 f"world.gantry_origin_cm {list(w.gantry_origin_cm)} must be the same point"
             )
+        if self.rig.mode == "quadruped":
+            given = (w.gantry_leg_nodes, w.fixed_leg_nodes, w.fixed_leg_u_cm, w.fixed_leg_v_cm)
+            d = _World()
+            unset = (d.gantry_leg_nodes, d.fixed_leg_nodes, d.fixed_leg_u_cm, d.fixed_leg_v_cm)
+            placed = (
+                (),
+                tuple(self.legs.node_ids),
+                tuple(u for u, _ in self.rig.leg_positions_cm),
+                tuple(v for _, v in self.rig.leg_positions_cm),
+            )
+            if given not in (unset, placed):
+                raise ValueError(
+                    "world: the simulated quadruped stands its legs where "
+                    "rig.leg_positions_cm says; leave world.gantry_leg_nodes and "
+                    "world.fixed_leg_* out, or state the same legs "
+                    f"(fixed_leg_nodes = {list(self.legs.node_ids)}, legs.node_ids)"
+                )
         return self
+
+    def _check_leg_positions(self) -> None:
+        where, nodes = self.rig.leg_positions_cm, self.legs.node_ids
+        if self.rig.mode == "gantry":
+            if where:
+                raise ValueError(
+                    "rig.leg_positions_cm: the gantry's leg rides the carriage; leave it empty"
+                )
+            return
+        if len(where) != len(nodes):
+            raise ValueError(
+                f"rig.leg_positions_cm: the quadruped names where each of legs.node_ids "
+                f"{list(nodes)} stands, slope [u, v] cm each, in that order ({len(where)} given)"
+            )
+        u_max, v_max = self.perception.tank_cm
+        for u, v in where:
+            if not (0.0 <= u <= u_max and 0.0 <= v <= v_max):
+                raise ValueError(
+                    f"rig.leg_positions_cm: [{u}, {v}] is outside the tank "
+                    f"(perception.tank_cm {list(self.perception.tank_cm)})"
+                )
 
     def data_dir(self, base: Path | None = None) -> Path:
         """The data directory: ``$GRAINCTL_DATA_DIR`` if set, else ``rig.data_dir``

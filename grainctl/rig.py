@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import logging
 from collections.abc import Callable
 from pathlib import Path
@@ -47,6 +48,7 @@ from grainctl.sim_link import (
 )
 
 if TYPE_CHECKING:
+    from drivers.sim.granular import GranularConfig
     from drivers.sim.shm_frames import ShmDepthTwin
 
 logger = logging.getLogger(__name__)
@@ -63,7 +65,22 @@ def build_world(settings: Settings, *, streamed: bool = False) -> World:
     from drivers.sim.granular import GranularWorld
 
     return GranularWorld(
-        settings.world, camera=model, seed=settings.sim.seed, reuse_still_frames=streamed
+        world_config(settings), camera=model, seed=settings.sim.seed, reuse_still_frames=streamed
+    )
+
+
+def world_config(settings: Settings) -> GranularConfig:
+    """``world`` with the quadruped's legs (``rig.mode = "quadruped"``) fixed where
+    ``rig.leg_positions_cm`` says; the gantry's world as configured."""
+    if settings.rig.mode != "quadruped":
+        return settings.world
+    where = settings.rig.leg_positions_cm
+    return dataclasses.replace(
+        settings.world,
+        gantry_leg_nodes=(),
+        fixed_leg_nodes=tuple(settings.legs.node_ids),
+        fixed_leg_u_cm=tuple(u for u, _ in where),
+        fixed_leg_v_cm=tuple(v for _, v in where),
     )
 
 

@@ -39,16 +39,6 @@ def check_placement(
             raise ValueError("fixed_leg_u_cm/fixed_leg_v_cm must lie inside the tank")
 
 
-def fixed_positions(
-    fixed_nodes: Sequence[int], fixed_u_cm: Sequence[float], fixed_v_cm: Sequence[float]
-) -> dict[int, tuple[float, float]]:
-    """Node id -> slope (u, v) cm of each fixed leg."""
-    return {
-        int(n): (float(u), float(v))
-        for n, u, v in zip(fixed_nodes, fixed_u_cm, fixed_v_cm, strict=True)
-    }
-
-
 def quadruped_legs_cm(
     grid_mm: Sequence[tuple[float, float]],
     origin_cm: tuple[float, float],

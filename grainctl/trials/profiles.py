@@ -11,13 +11,11 @@ slope, where the dynamics model was trained to see excavations). As a config fil
     mode = "quadruped"
     [legs]
     node_ids = [0, 1]
-    [world]
-    gantry_leg_nodes = []
-    fixed_leg_nodes = [0, 1]
-    fixed_leg_u_cm = [23.62, 35.78]
-    fixed_leg_v_cm = [35.4, 35.4]
+    leg_positions_cm = [[23.62, 35.4], [35.78, 35.4]]
+    [legs]
+    node_ids = [0, 1]
 
-On hardware the ``world.fixed_leg_*`` keys say where the legs stand in the slope frame.
+The simulated world stands the legs there too (:func:`grainctl.rig.world_config`).
 """
 
 from __future__ import annotations
@@ -28,7 +26,7 @@ from typing import TYPE_CHECKING, Any
 from drivers.odrive import OdriveConfig
 from grainctl.errors import TrialError
 from rigspec import legs
-from rigspec.legs import QUADRUPED_LEG_LOCATIONS, QUADRUPED_NODES, fixed_positions
+from rigspec.legs import QUADRUPED_LEG_LOCATIONS, QUADRUPED_NODES
 
 if TYPE_CHECKING:
     from grainctl.config import Settings
@@ -58,15 +56,10 @@ def quadruped_settings(settings: Settings) -> Settings:
     where = quadruped_legs_cm(settings)
     return settings.model_copy(
         update={
-            "rig": settings.rig.model_copy(update={"mode": "quadruped"}),
-            "legs": dataclasses.replace(settings.legs, node_ids=QUADRUPED_NODES),
-            "world": dataclasses.replace(
-                settings.world,
-                gantry_leg_nodes=(),
-                fixed_leg_nodes=QUADRUPED_NODES,
-                fixed_leg_u_cm=tuple(u for u, _ in where),
-                fixed_leg_v_cm=tuple(v for _, v in where),
+            "rig": settings.rig.model_copy(
+                update={"mode": "quadruped", "leg_positions_cm": tuple(where)}
             ),
+            "legs": dataclasses.replace(settings.legs, node_ids=QUADRUPED_NODES),
         }
     )
 
@@ -88,15 +81,14 @@ def sim_settings(settings: Settings, speedup: float | None = None) -> Settings:
 
 
 def leg_positions(settings: Settings) -> dict[int, tuple[float, float]]:
-    """Quadruped: slope (u, v) cm of each front leg of ``legs.node_ids``, from the world's
-    ``fixed_leg_nodes`` / ``fixed_leg_u_cm`` / ``fixed_leg_v_cm``."""
-    w = settings.world
-    where = fixed_positions(w.fixed_leg_nodes, w.fixed_leg_u_cm, w.fixed_leg_v_cm)
-    missing = [n for n in settings.legs.node_ids if n not in where]
-    if missing:
+    """Quadruped: slope (u, v) cm of each front leg of ``legs.node_ids``
+    (``rig.leg_positions_cm``, checked to name one position per leg)."""
+    if len(settings.rig.leg_positions_cm) != len(settings.legs.node_ids):
         raise TrialError(
-            f"quadruped: legs.node_ids {missing} have no position; list them in "
-            "world.fixed_leg_nodes with world.fixed_leg_u_cm and world.fixed_leg_v_cm "
-            "(see grainctl.trials.profiles.quadruped_settings)"
+            f"quadruped: legs.node_ids {list(settings.legs.node_ids)} need one position each "
+            "in rig.leg_positions_cm (see grainctl.trials.profiles.quadruped_settings)"
         )
-    return {int(n): where[int(n)] for n in settings.legs.node_ids}
+    return {
+        int(n): (float(u), float(v))
+        for n, (u, v) in zip(settings.legs.node_ids, settings.rig.leg_positions_cm, strict=True)
+    }

@@ -3,7 +3,6 @@ and a config file overlays them key by key."""
 
 from __future__ import annotations
 
-import dataclasses
 import tomllib
 from pathlib import Path
 
@@ -49,13 +48,7 @@ def test_a_config_file_overlays_the_defaults_key_by_key() -> None:
     assert quad.legs.heartbeat_timeout_s == OdriveConfig().heartbeat_timeout_s
     assert quad.gantry == Settings().gantry
     assert quad.notify == Settings().notify
-    assert quad.world == dataclasses.replace(
-        Settings().world,
-        gantry_leg_nodes=quad.world.gantry_leg_nodes,
-        fixed_leg_nodes=quad.world.fixed_leg_nodes,
-        fixed_leg_u_cm=quad.world.fixed_leg_u_cm,
-        fixed_leg_v_cm=quad.world.fixed_leg_v_cm,
-    )
+    assert quad.world == Settings().world
 
 
 def test_a_hardware_config_names_its_can_adapter(tmp_path: Path) -> None:
@@ -77,3 +70,47 @@ def test_a_hardware_config_names_its_can_adapter(tmp_path: Path) -> None:
 def test_unknown_keys_are_still_refused() -> None:
     with pytest.raises(ConfigError, match=r"legs\.interfce: unknown key"):
         parse_settings({"legs": {"interfce": "socketcan"}})
+
+
+def test_a_quadruped_names_where_each_leg_stands() -> None:
+    hw = {"backend": "hardware", "mode": "quadruped"}
+    legs = {"interface": "socketcan", "node_ids": [0, 1]}
+    with pytest.raises(ConfigError, match=r"rig\.leg_positions_cm: .* \[0, 1\] .*1 given"):
+        parse_settings({"rig": {**hw, "leg_positions_cm": [[20.0, 35.0]]}, "legs": legs})
+    with pytest.raises(ConfigError, match=r"rig\.leg_positions_cm: \[20\.0, 75\.0\] is outside"):
+        parse_settings(
+            {"rig": {**hw, "leg_positions_cm": [[20.0, 35.0], [20.0, 75.0]]}, "legs": legs}
+        )
+    with pytest.raises(ConfigError, match=r"rides the carriage"):
+        parse_settings({"rig": {"leg_positions_cm": [[20.0, 35.0]]}})
+    ok = parse_settings(
+        {"rig": {**hw, "leg_positions_cm": [[20.0, 35.0], [32.0, 35.0]]}, "legs": legs}
+    )
+    assert ok.rig.leg_positions_cm == ((20.0, 35.0), (32.0, 35.0))
+
+
+def test_the_simulated_quadrupeds_world_stands_its_legs_where_the_rig_says() -> None:
+    from grainctl.rig import world_config
+    from grainctl.trials.profiles import leg_positions, quadruped_settings
+
+    quad = quadruped_settings(Settings())
+    assert leg_positions(quad) == dict(zip((0, 1), quad.rig.leg_positions_cm, strict=True))
+    doc = quad.model_dump(mode="json")
+    world = world_config(parse_settings(doc))  # the world's leg keys left out
+    assert world.gantry_leg_nodes == () and world.fixed_leg_nodes == (0, 1)
+    assert (world.fixed_leg_u_cm, world.fixed_leg_v_cm) == ((23.62, 35.78), (35.4, 35.4))
+    doc["world"].update(
+        gantry_leg_nodes=[],
+        fixed_leg_nodes=[0, 1],
+        fixed_leg_u_cm=[23.62, 35.78],
+        fixed_leg_v_cm=[35.4, 35.4],
+    )
+    assert world_config(parse_settings(doc)) == world  # or stated the same
+    doc["world"]["fixed_leg_u_cm"] = [20.0, 35.78]  # one leg of the world elsewhere
+    with pytest.raises(ConfigError, match=r"world: the simulated quadruped stands its legs"):
+        parse_settings(doc)
+    # a gantry's simulated world keeps the legs it is given
+    gantry = parse_settings(
+        {"world": {"fixed_leg_nodes": [3], "fixed_leg_u_cm": [30.0], "fixed_leg_v_cm": [35.0]}}
+    )
+    assert world_config(gantry).fixed_leg_nodes == (3,)

@@ -48,6 +48,7 @@ def test_check_config_accepts_the_quadruped_profile(capsys: pytest.CaptureFixtur
         "data_dir": "/var/lib/grainctl",
         "model_threads": 1,
         "model_dtype": "auto",
+        "leg_positions_cm": [[23.62, 35.4], [35.78, 35.4]],
     }
     assert resolved["legs"]["node_ids"] == [0, 1]
     assert resolved["legs"]["interface"] == "socketcan"
@@ -59,7 +60,7 @@ def test_the_profile_is_the_quadruped_the_trials_know() -> None:
     # the legs stand where the simulator's quadruped and the task sampling put them
     assert leg_positions(settings) == dict(zip((0, 1), quadruped_legs_cm(settings), strict=True))
     reference = quadruped_settings(settings)
-    assert reference.world == settings.world and reference.legs == settings.legs
+    assert reference.rig == settings.rig and reference.legs == settings.legs
 
 
 def test_the_profile_runs_on_the_simulated_rig(

@@ -41,7 +41,11 @@ async def test_sim_rig_moves_digs_and_sees() -> None:
 async def test_quadruped_has_two_legs_and_no_gantry() -> None:
     s = parse_settings(
         {
-            "rig": {"mode": "quadruped", "backend": "sim-in-process"},
+            "rig": {
+                "mode": "quadruped",
+                "backend": "sim-in-process",
+                "leg_positions_cm": [[20.0, 35.0], [32.0, 35.0]],
+            },
             "legs": {"node_ids": [1, 2]},
             "sim": {"world": "flat", "speedup": 20.0},
         }

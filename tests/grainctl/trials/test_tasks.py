@@ -8,6 +8,7 @@ import pytest
 from grainctl.config import parse_settings
 from grainctl.perception.config import PerceptionConfig
 from grainctl.requests import DEFAULT_MAX_STEPS, TrialRequest
+from grainctl.rig import world_config
 from grainctl.trials.profiles import quadruped_legs_cm, quadruped_settings
 from grainctl.trials.tasks import (
     REST_UPHILL_CM,
@@ -105,8 +106,10 @@ def test_quadruped_workspace_is_a_lane_above_each_leg() -> None:
     assert not QUAD.contains(mid)  # between the legs: no dig reaches it
     s = quadruped_settings(parse_settings({}))
     assert s.rig.mode == "quadruped" and s.legs.node_ids == (0, 1)
-    assert s.world.gantry_leg_nodes == () and s.world.fixed_leg_nodes == (0, 1)
-    assert tuple(zip(s.world.fixed_leg_u_cm, s.world.fixed_leg_v_cm, strict=True)) == legs
+    assert s.rig.leg_positions_cm == legs
+    world = world_config(s)  # the simulated quadruped's legs stand there
+    assert world.gantry_leg_nodes == () and world.fixed_leg_nodes == (0, 1)
+    assert tuple(zip(world.fixed_leg_u_cm, world.fixed_leg_v_cm, strict=True)) == legs
 
 
 # --- the draw ---------------------------------------------------------------------------
