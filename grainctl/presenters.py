@@ -13,6 +13,7 @@ from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
 from grainctl.store import StepRecord, TrialRecord, TrialStore
+from grainctl.store.decision import DecisionRecord
 from grainctl.store.filters import TrialFilter
 from grainctl.store.records import jsonable
 
@@ -20,54 +21,29 @@ if TYPE_CHECKING:
     from grainctl.rig import Rig
 
 
-def predicted_points(predictions: Any, action: int | None) -> list[dict[str, Any]]:
+def _points(points: Mapping[int, tuple[float, float]]) -> list[dict[str, Any]]:
+    return [{"id": k, "x_cm": x, "y_cm": y} for k, (x, y) in points.items()]
+
+
+def predicted_points(predictions: Any) -> list[dict[str, Any]]:
     """The predicted next centre of every obstacle for the chosen action, from a step's
-    recorded ``predictions``: the manipulation runner's ``{"decision": {"predictions":
-    {id: [[x, y] per candidate]}}, "chosen": column}``, a bare decision's
-    ``{"predictions": {...}, "action": i}``, or ``{"predicted": {id: [x, y]}}``."""
-    if not isinstance(predictions, Mapping):
-        return []
-    out: list[dict[str, Any]] = []
-    direct = predictions.get("predicted")
-    if isinstance(direct, Mapping):
-        for k, xy in direct.items():
-            with contextlib.suppress(TypeError, ValueError, IndexError):
-                out.append({"id": int(k), "x_cm": float(xy[0]), "y_cm": float(xy[1])})
-        return out
-    decision = predictions.get("decision")
-    doc = decision if isinstance(decision, Mapping) else predictions
-    per = doc.get("predictions")
-    col = predictions.get("chosen")
-    if not isinstance(col, int):
-        col = doc.get("action", action)
-    if not isinstance(per, Mapping) or not isinstance(col, int):
-        return []
-    for k, rows in per.items():
-        with contextlib.suppress(TypeError, ValueError, IndexError):
-            xy = rows[col]
-            out.append({"id": int(k), "x_cm": float(xy[0]), "y_cm": float(xy[1])})
-    return out
+    recorded ``predictions`` (:class:`grainctl.store.decision.DecisionRecord`, any of
+    its shapes); ValueError for a malformed record."""
+    rec = DecisionRecord.read(predictions)
+    return _points(rec.chosen_predictions()) if rec is not None else []
 
 
 def decision_reason(predictions: Any) -> str | None:
     """Why a step's excavation was chosen, or why the trial ended there (the policy's
-    stop or one of the runner's rules), from the step's recorded ``predictions`` (the
-    manipulation runner's ``{"decision": {"reason": ...}}``)."""
-    decision = predictions.get("decision") if isinstance(predictions, Mapping) else None
-    reason = decision.get("reason") if isinstance(decision, Mapping) else None
-    return reason if isinstance(reason, str) and reason else None
+    stop or one of the runner's rules), from the step's recorded ``predictions``."""
+    rec = DecisionRecord.read(predictions)
+    return (rec.reason or None) if rec is not None else None
 
 
 def step_targets(predictions: Any) -> list[dict[str, Any]] | None:
-    """The current targets of a manipulation step, ``{track id: [x, y]}`` in its record."""
-    doc = predictions.get("targets") if isinstance(predictions, Mapping) else None
-    if not isinstance(doc, Mapping):
-        return None
-    out = []
-    for k, xy in doc.items():
-        with contextlib.suppress(TypeError, ValueError, IndexError):
-            out.append({"id": int(k), "x_cm": float(xy[0]), "y_cm": float(xy[1])})
-    return out
+    """The current targets of a manipulation step (None: its record names none)."""
+    rec = DecisionRecord.read(predictions)
+    return _points(rec.targets) if rec is not None and rec.targets is not None else None
 
 
 def record_targets(targets: Any) -> list[dict[str, Any]]:
@@ -109,7 +85,7 @@ def step_event(step: StepRecord) -> dict[str, Any]:
         "obstacles_before": [o.to_json() for o in step.obstacles_before],
         "obstacles_after": [o.to_json() for o in step.obstacles_after],
         "predictions": step.predictions,
-        "predicted": predicted_points(step.predictions, step.action_index),
+        "predicted": predicted_points(step.predictions),
         "why": decision_reason(step.predictions),
         "started_at": step.started_at,
         "ended_at": step.ended_at,
@@ -200,7 +176,7 @@ def trial_summary(t: TrialRecord) -> dict[str, Any]:
 def step_json(s: StepRecord) -> dict[str, Any]:
     d = s.to_json()
     d["action"] = d.pop("action_index")
-    d["predicted"] = predicted_points(s.predictions, s.action_index)
+    d["predicted"] = predicted_points(s.predictions)
     d["why"] = decision_reason(s.predictions)
     return d
 

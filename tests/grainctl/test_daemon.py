@@ -212,11 +212,13 @@ def test_predicted_points_of_the_runners_record() -> None:
         "chosen": 1,
         "candidates": [[6, 1, 1], [7, 2, 2], [8, 3, 3]],
     }
-    assert predicted_points(doc, 7) == [{"id": 3, "x_cm": 30.5, "y_cm": 21.0}]
-    assert predicted_points({"predicted": {"2": [1.5, 2.5]}}, None) == [
+    assert predicted_points(doc) == [{"id": 3, "x_cm": 30.5, "y_cm": 21.0}]
+    assert predicted_points({"predicted": {"2": [1.5, 2.5]}}) == [
         {"id": 2, "x_cm": 1.5, "y_cm": 2.5}
     ]
-    assert predicted_points(None, 3) == [] and predicted_points({"stop": "reached"}, None) == []
+    assert predicted_points(None) == [] and predicted_points({"stop": "reached"}) == []
+    with pytest.raises(ValueError, match="predictions"):  # a malformed record is named
+        predicted_points({"decision": {"predictions": {"3": "nope"}}, "chosen": 0})
 
 
 def test_the_policy_s_reason_of_a_recorded_step() -> None:
