@@ -88,18 +88,26 @@ class Connections:
         if self.writer is None:
             raise StoreReadOnly(f"{self.root}: trial store opened read-only; cannot {what}")
         with self.wlock:
-            conn = self.writer
-            try:
-                conn.execute("BEGIN IMMEDIATE")
+            with self._transaction(self.writer, "BEGIN IMMEDIATE", what) as conn:
                 yield conn
-                conn.execute("COMMIT")
-                self.version += 1
-            except sqlite3.Error as err:
-                self._rollback(conn)
-                raise from_sqlite_error(err, what) from None
-            except BaseException:
-                self._rollback(conn)
-                raise
+            self.version += 1
+
+    @contextmanager
+    def _transaction(
+        self, conn: sqlite3.Connection, begin: str, what: str
+    ) -> Iterator[sqlite3.Connection]:
+        """``begin`` .. ``COMMIT`` on ``conn``; rolled back on any error, an SQLite one
+        raised as the store's error naming ``what``."""
+        try:
+            conn.execute(begin)
+            yield conn
+            conn.execute("COMMIT")
+        except sqlite3.Error as err:
+            self._rollback(conn)
+            raise from_sqlite_error(err, what) from None
+        except BaseException:
+            self._rollback(conn)
+            raise
 
     def _rollback(self, conn: sqlite3.Connection) -> None:
         if conn.in_transaction:
@@ -131,14 +139,5 @@ class Connections:
     @contextmanager
     def snapshot(self, what: str) -> Iterator[sqlite3.Connection]:
         """A read transaction: every query inside sees the same committed state."""
-        conn = self.reader()
-        try:
-            conn.execute("BEGIN")
+        with self._transaction(self.reader(), "BEGIN", what) as conn:
             yield conn
-            conn.execute("COMMIT")
-        except sqlite3.Error as err:
-            self._rollback(conn)
-            raise from_sqlite_error(err, what) from None
-        except BaseException:
-            self._rollback(conn)
-            raise
