@@ -1251,6 +1251,21 @@ class OdriveBus:
             leg._motion is not None or leg._mode is _Mode.ARMING for leg in self._legs.values()
         )
 
+    def _tick_period(self) -> float:
+        """Seconds to the next supervision tick. A leg in motion or arming: 10 ms. An
+        armed leg: half a feed period (it then gets a frame every 1-1.5 feed periods).
+        No leg armed (nothing to feed): a quarter of the heartbeat timeout, at most half
+        the watchdog, so a board that falls silent is named within 1.25 timeouts and an
+        idle daemon wakes about 13 times a second for the bus, not 40. An arm sends its
+        first frames at once and listens to the bus for the answers; the tick it waits
+        for (for the next feed) comes at most half a watchdog later."""
+        cfg = self.config
+        if self._any_moving():
+            return min(0.01, cfg.feed_period_s / 4.0)
+        if any(leg._mode is _Mode.ARMED for leg in self._legs.values()):
+            return cfg.feed_period_s / 2.0
+        return min(cfg.stale_after_s / 4.0, cfg.watchdog_timeout_s / 2.0)
+
     def _on_receive_error(self, exc: Exception) -> None:
         self._latch(LegTransportLost(self.device, f"receive failed: {exc}"))
 
@@ -1332,17 +1347,13 @@ class OdriveBus:
                 self._on_frame(msg)
 
     async def _tick_loop(self) -> None:
-        # A leg in motion is supervised every 10 ms; otherwise a tick every half feed
-        # period is enough (an armed leg then gets a frame every 1-1.5 feed periods).
         # A tick later than its period by more than a feed period is counted and logged:
         # the host did not run the loop (the scheduler, another thread holding the
         # interpreter), and the board's watchdog may have seen that silence.
-        busy_period = min(0.01, self.config.feed_period_s / 4.0)
-        quiet_period = self.config.feed_period_s / 2.0
         watchdog = self.config.watchdog_timeout_s
         last = time.monotonic()
         while True:
-            period = busy_period if self._any_moving() else quiet_period
+            period = self._tick_period()
             await asyncio.sleep(period)
             now = time.monotonic()
             late = now - last - period

@@ -472,6 +472,40 @@ async def test_stale_heartbeats_are_a_silent_leg(make_rig: Callable[..., Rig]) -
         await until(lambda: emu.axis(0).state is IDLE, 0.2, "the leg idled")
 
 
+async def test_an_idle_board_that_falls_silent_is_named_and_an_arm_after_idling_is_fed(
+    make_rig: Callable[..., Rig],
+) -> None:
+    """With no leg armed the bus is supervised at a quarter of the heartbeat timeout (not
+    every 25 ms): a silent board is still named within 1.25 timeouts, and an arm that
+    starts during such a tick is fed before the board's watchdog expires."""
+    rig = make_rig(node_ids=(0, 1), speedup=1.0)
+    emu = rig.emu
+    faults: list[tuple[float, LegFault]] = []
+    async with OdriveBus(
+        rig.config, on_fault=lambda f: faults.append((time.monotonic(), f))
+    ) as bus:
+        leg0, leg1 = bus.leg(0), bus.leg(1)
+        await leg0.excavate()
+        await leg0.stop()
+        await leg1.stop()
+        await until(lambda: emu.axis(0).state is IDLE, 0.3, "leg0 idle")
+        await asyncio.sleep(0.3)  # the ticks are idle ones now
+        trips = emu.axis(0).watchdog_trips
+        await leg0.excavate()  # armed again from an idle tick
+        assert emu.axis(0).watchdog_trips == trips
+        await leg0.stop()
+        await asyncio.sleep(0.2)
+        async with loop_stalls() as stalls:
+            emu.stop_heartbeats(1)
+            await until(lambda: bool(faults), 1.0, "the silent board named")
+    t_fault, fault = faults[0]
+    assert isinstance(fault, LegSilent) and fault.device == "leg1", fault
+    assert leg1.last_heartbeat is not None
+    age = t_fault - leg1.last_heartbeat
+    cfg = rig.config
+    assert cfg.stale_after_s < age <= 1.25 * cfg.stale_after_s + 0.05 + sum(stalls), (age, stalls)
+
+
 async def test_encoder_silence_during_motion_is_a_silent_leg(make_rig: Callable[..., Rig]) -> None:
     rig = make_rig(speedup=1.0)
     emu = rig.emu
