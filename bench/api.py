@@ -1,5 +1,5 @@
-"""API benchmark: the daemon on the simulated rig, served by uvicorn in this process, under
-dashboard-like load.
+"""API benchmark: the daemon on the simulated rig, run as ``grainctl serve`` runs it (its own
+process, the simulator its child), under dashboard-like load.
 
 ``grainctl bench api --json`` prints one JSON object:
 
@@ -11,13 +11,18 @@ dashboard-like load.
   connections on asyncio streams (as a browser's requests cost little on the client
   side; a Python HTTP library's own time and CPU would count in the figures);
 - ``status_p99_floor_ms`` (and ``_p50``): the same load, for as long, against a minimal
-  app in the same kind of server thread that answers ``/api/status`` with a stored copy
-  of the daemon's last status document and streams it to the subscribers: what this
-  machine, uvicorn and FastAPI give with no daemon and no simulator behind them;
+  app served the same way (its own process, uvicorn with the daemon's server settings)
+  that answers ``/api/status`` with a stored copy of the daemon's last status document
+  and streams it to the subscribers: what this machine, uvicorn and FastAPI give with no
+  daemon and no simulator behind them;
 - ``step_time_ratio_under_load``: the median step wall time of the trials run under that
   load over the median of the same trials (same seeds) run without it. A step's wall
   time is the time between two consecutive recorded excavations of a trial (perception,
   decision, motion at the simulator's speedup, settling, the store's write).
+
+The trials are started and watched from this process, the load comes from a third: the
+server's interpreter holds only what ``grainctl serve`` holds (a client in it would take
+the interpreter from the server thread, which the floor's server does not pay for).
 
 The trials: ``task single``, ``method grain`` (the shipped model), seeds 1, 2, ... until
 the unloaded phase has lasted ``min_load_s``, after one warm-up trial, on the simulated
@@ -31,6 +36,8 @@ from __future__ import annotations
 import asyncio
 import itertools
 import json
+import os
+import signal
 import socket
 import statistics
 import subprocess
@@ -48,6 +55,7 @@ SUBSCRIBERS = 4
 MIN_LOAD_S = 10.0
 POLL_INTERVAL_S = 0.05  # each poller: 20 requests/s (160/s in all)
 SPEEDUP = 20.0
+ROOT = Path(__file__).resolve().parent.parent
 _TERMINAL = ("completed", "aborted", "fault", "estopped", "interrupted")
 
 
@@ -172,7 +180,7 @@ def spawn_load(module: str, call: str) -> subprocess.Popen[str]:
         stdin=subprocess.PIPE,
         stdout=subprocess.PIPE,
         text=True,
-        cwd=str(Path(__file__).resolve().parent.parent),
+        cwd=str(ROOT),
     )
     assert proc.stdout is not None
     line = proc.stdout.readline()
@@ -345,9 +353,91 @@ def _floor_app(doc: dict[str, Any]) -> Any:
     return app
 
 
-def _floor(doc: dict[str, Any], seconds: float, interval_s: float) -> list[float]:
+class ServerProcess:
+    """A server in its own process on a free loopback port, up once ``/api/health``
+    answers; a context manager (SIGINT on exit: uvicorn's graceful shutdown, the
+    lifespan's included)."""
+
+    def __init__(self, argv: list[str], env: dict[str, str], port: int, *, name: str) -> None:
+        self.port = port
+        self.url = f"http://127.0.0.1:{port}"
+        self._name = name
+        self._proc = subprocess.Popen(
+            argv,
+            env={**os.environ, **env},
+            cwd=str(ROOT),
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+
+    def __enter__(self) -> ServerProcess:
+        import httpx
+
+        deadline = time.monotonic() + 180.0
+        while True:
+            if self._proc.poll() is not None:
+                err = self._proc.stderr.read() if self._proc.stderr else ""
+                raise RuntimeError(f"{self._name} exited {self._proc.returncode}: {err[-2000:]}")
+            try:
+                if httpx.get(f"{self.url}/api/health", timeout=1.0).status_code == 200:
+                    return self
+            except httpx.HTTPError:
+                pass
+            if time.monotonic() > deadline:
+                self.close()
+                raise RuntimeError(f"{self._name} did not answer /api/health within 180 s")
+            time.sleep(0.2)
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._proc.poll() is None:
+            self._proc.send_signal(signal.SIGINT)
+            try:
+                self._proc.wait(timeout=30.0)
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+                self._proc.wait()
+        if self._proc.stderr is not None:
+            self._proc.stderr.close()
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def serve_floor(port: int, doc_path: str) -> None:
+    """The floor's process: :func:`_floor_app` served as ``grainctl serve`` serves the
+    daemon (:func:`grainctl.serve.server_config`, :class:`InterpreterTuning`)."""
+    import uvicorn
+
+    from grainctl.runtime import InterpreterTuning
+    from grainctl.serve import server_config
+
+    doc = json.loads(Path(doc_path).read_text())
+    config = server_config(
+        _floor_app(doc),
+        host="127.0.0.1",
+        port=port,
+        log_level="warning",
+        access_log=False,
+        timeout_graceful_shutdown=1,
+    )
+    with InterpreterTuning():
+        uvicorn.Server(config).run()
+
+
+def _floor(doc: dict[str, Any], seconds: float, interval_s: float, tmp: Path) -> list[float]:
     """Status latencies (ms) of the load against :func:`_floor_app` for ``seconds``."""
-    with ServerThread(_floor_app(doc), name="bench-floor") as server:
+    doc_path = tmp / "floor-status.json"
+    doc_path.write_text(json.dumps(doc))
+    port = _free_port()
+    code = f"import bench.api as b; b.serve_floor({port}, {str(doc_path)!r})"
+    with ServerProcess([sys.executable, "-c", code], {}, port, name="the floor's server") as server:
         proc = _start_load(server.url, interval_s)
         try:
             time.sleep(seconds)
@@ -362,13 +452,18 @@ def measure(
 ) -> dict[str, Any]:
     import httpx
 
-    from grainctl.api import create_app
+    from grainctl.config import dump_settings
 
     settings = _settings()
-    with tempfile.TemporaryDirectory(prefix="grainctl-bench-api-") as tmp:
-        app = create_app(settings, token=TOKEN, data_dir=tmp)
+    with tempfile.TemporaryDirectory(prefix="grainctl-bench-api-") as name:
+        tmp = Path(name)
+        config = tmp / "bench.toml"
+        config.write_text(dump_settings(settings))
+        port = _free_port()
+        argv = [sys.executable, "-m", "grainctl.cli", "serve", "--config", str(config)]
+        env = {"GRAINCTL_DATA_DIR": str(tmp / "data"), "GRAINCTL_API_TOKEN": TOKEN}
         with (
-            ServerThread(app, name="bench-server") as server,
+            ServerProcess([*argv, "--port", str(port)], env, port, name="grainctl serve") as server,
             httpx.Client(base_url=server.url, timeout=30.0) as client,
         ):
             faults: list[str] = []
@@ -392,7 +487,7 @@ def measure(
             finally:
                 load = _stop_load(proc)
             doc = client.get("/api/status").json()
-    floor = _floor(doc, load["duration_s"], poll_interval_s)
+        floor = _floor(doc, load["duration_s"], poll_interval_s, tmp)
     lat = load["latencies_ms"]
     med_base, med_loaded = statistics.median(base), statistics.median(loaded)
     return {
@@ -427,15 +522,7 @@ def measure(
 
 
 def run(quick: bool = False) -> dict[str, Any]:
-    from grainctl.runtime import InterpreterTuning
-    from grainctl.serve import import_policy_code
-
-    # the interpreter as `grainctl serve` sets it up: torch imported, then the heap frozen
-    # (imported after the freeze, torch's objects made one full collection in the loaded
-    # phase a 0.38 s pause of the server's loop)
-    import_policy_code()
-    with InterpreterTuning():
-        result = measure(min_load_s=3.0 if quick else MIN_LOAD_S)
+    result = measure(min_load_s=3.0 if quick else MIN_LOAD_S)
     result["quick"] = quick
     return result
 

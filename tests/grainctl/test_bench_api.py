@@ -5,9 +5,12 @@ from __future__ import annotations
 
 import asyncio
 import json
+import sys
 from pathlib import Path
 
-from bench.api import _Conn
+import pytest
+
+from bench.api import POLL_INTERVAL_S, ServerProcess, _Conn, _floor, _free_port
 from tests.grainctl.api.support import live_server
 
 
@@ -37,3 +40,19 @@ def test_load_client_requests_and_follows_events(tmp_path: Path) -> None:
     assert any(ln.strip() == "event: status" for ln in lines), lines
     data = next(ln for ln in lines if ln.startswith("data:"))
     assert json.loads(data.removeprefix("data:"))["state"] in ("idle", "fault")
+
+
+def test_the_floor_runs_in_its_own_process_under_the_load(tmp_path: Path) -> None:
+    doc = {"state": "idle", "trial": None, "last_trial": None}
+    latencies = _floor(doc, 1.0, POLL_INTERVAL_S, tmp_path)
+    # 8 pollers at 20 requests/s each for about a second, every one answered
+    assert len(latencies) > 40, len(latencies)
+    assert all(ms > 0 for ms in latencies)
+
+
+def test_a_server_that_exits_at_start_is_named_with_its_error() -> None:
+    argv = [sys.executable, "-c", "import sys; sys.exit('no such config')"]
+    server = ServerProcess(argv, {}, _free_port(), name="grainctl serve")
+    with pytest.raises(RuntimeError, match="grainctl serve exited 1: no such config"):
+        server.__enter__()
+    server.close()
