@@ -356,20 +356,20 @@ def _floor_app(doc: dict[str, Any]) -> Any:
 class ServerProcess:
     """A server in its own process on a free loopback port, up once ``/api/health``
     answers; a context manager (SIGINT on exit: uvicorn's graceful shutdown, the
-    lifespan's included)."""
+    lifespan's included). Its output goes to ``log`` (a pipe nobody reads would fill
+    and stop the server at a log line)."""
 
-    def __init__(self, argv: list[str], env: dict[str, str], port: int, *, name: str) -> None:
+    def __init__(
+        self, argv: list[str], env: dict[str, str], port: int, log: Path, *, name: str
+    ) -> None:
         self.port = port
         self.url = f"http://127.0.0.1:{port}"
         self._name = name
-        self._proc = subprocess.Popen(
-            argv,
-            env={**os.environ, **env},
-            cwd=str(ROOT),
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
+        self._log = log
+        with log.open("wb") as out:
+            self._proc = subprocess.Popen(
+                argv, env={**os.environ, **env}, cwd=str(ROOT), stdout=out, stderr=out
+            )
 
     def __enter__(self) -> ServerProcess:
         import httpx
@@ -377,8 +377,8 @@ class ServerProcess:
         deadline = time.monotonic() + 180.0
         while True:
             if self._proc.poll() is not None:
-                err = self._proc.stderr.read() if self._proc.stderr else ""
-                raise RuntimeError(f"{self._name} exited {self._proc.returncode}: {err[-2000:]}")
+                tail = self._log.read_text(errors="replace")[-2000:].strip()
+                raise RuntimeError(f"{self._name} exited {self._proc.returncode}: {tail}")
             try:
                 if httpx.get(f"{self.url}/api/health", timeout=1.0).status_code == 200:
                     return self
@@ -400,8 +400,6 @@ class ServerProcess:
             except subprocess.TimeoutExpired:
                 self._proc.kill()
                 self._proc.wait()
-        if self._proc.stderr is not None:
-            self._proc.stderr.close()
 
 
 def _free_port() -> int:
@@ -437,7 +435,8 @@ def _floor(doc: dict[str, Any], seconds: float, interval_s: float, tmp: Path) ->
     doc_path.write_text(json.dumps(doc))
     port = _free_port()
     code = f"import bench.api as b; b.serve_floor({port}, {str(doc_path)!r})"
-    with ServerProcess([sys.executable, "-c", code], {}, port, name="the floor's server") as server:
+    argv = [sys.executable, "-c", code]
+    with ServerProcess(argv, {}, port, tmp / "floor.log", name="the floor's server") as server:
         proc = _start_load(server.url, interval_s)
         try:
             time.sleep(seconds)
@@ -463,7 +462,9 @@ def measure(
         argv = [sys.executable, "-m", "grainctl.cli", "serve", "--config", str(config)]
         env = {"GRAINCTL_DATA_DIR": str(tmp / "data"), "GRAINCTL_API_TOKEN": TOKEN}
         with (
-            ServerProcess([*argv, "--port", str(port)], env, port, name="grainctl serve") as server,
+            ServerProcess(
+                [*argv, "--port", str(port)], env, port, tmp / "serve.log", name="grainctl serve"
+            ) as server,
             httpx.Client(base_url=server.url, timeout=30.0) as client,
         ):
             faults: list[str] = []

@@ -50,9 +50,9 @@ def test_the_floor_runs_in_its_own_process_under_the_load(tmp_path: Path) -> Non
     assert all(ms > 0 for ms in latencies)
 
 
-def test_a_server_that_exits_at_start_is_named_with_its_error() -> None:
+def test_a_server_that_exits_at_start_is_named_with_its_error(tmp_path: Path) -> None:
     argv = [sys.executable, "-c", "import sys; sys.exit('no such config')"]
-    server = ServerProcess(argv, {}, _free_port(), name="grainctl serve")
+    server = ServerProcess(argv, {}, _free_port(), tmp_path / "serve.log", name="grainctl serve")
     with pytest.raises(RuntimeError, match="grainctl serve exited 1: no such config"):
         server.__enter__()
     server.close()
