@@ -881,8 +881,8 @@ def _newest_estimates(msgs: list[can.Message]) -> list[can.Message]:
     """``msgs`` (in arrival order) less each encoder estimate that a later one from the
     same node follows. With nothing waiting on a leg's frames (no motion, no request, no
     watcher) an estimate only sets the leg's position, velocity and arrival time, and
-    the next one sets them again: at a tick every 25 ms the boards' 100 Hz estimates are
-    read in full and decoded once a tick and node."""
+    the next one sets them again: at each supervision tick (:meth:`OdriveBus._tick_period`)
+    the boards' 100 Hz estimates are read in full and decoded once a tick and node."""
     seen: set[int] = set()
     kept: list[can.Message] = []
     for msg in reversed(msgs):
