@@ -58,7 +58,7 @@ KEYS = (
 # From the test metrics: how much the 5 % of pairs that moved most weigh.
 TAIL = ("top5_moves_share_of_no_motion", "top5_moves_share_of_error", "ratio_without_top5_moves")
 # Of quantile models: the test trials' 80 % interval coverage and CRPS, the validation's
-# coverage.
+# coverage (after the levels were scaled to cover 80 % of it: level_scale, x and y).
 LEVELS = ("coverage_80", "crps_cm", "val_coverage_80")
 
 
@@ -95,6 +95,7 @@ def _row(split_seed: int, result: dict[str, Any]) -> dict[str, Any]:
         row["coverage_80"] = test["coverage_80"]
         row["crps_cm"] = test["crps_cm"]
         row["val_coverage_80"] = val.get("coverage_80", math.nan)
+        row["level_scale"] = result.get("level_scale")
     members = result.get("members")
     if members:
         row["ensemble"] = len(members)

@@ -51,13 +51,21 @@ class Checkpoint:
         """The model with these weights, in eval mode."""
         model = build_model(self.config)
         try:
-            model.load_state_dict(self.state_dict)
+            load_weights(model, self.state_dict)
         except RuntimeError as err:
             first = str(err).strip().splitlines()[0]
             raise CheckpointError(
                 f"{self.path}: weights do not match the config: {first}"
             ) from None
         return model.to(device).eval()
+
+
+def load_weights(model: nn.Module, state: dict[str, torch.Tensor]) -> None:
+    """``model.load_state_dict(state)``, where a checkpoint written before the quantile
+    models' ``level_scale`` existed keeps it as trained (1)."""
+    own = model.state_dict()
+    missing = {k: own[k] for k in own if k.endswith("level_scale") and k not in state}
+    model.load_state_dict({**state, **missing})
 
 
 def _plain(obj: Any) -> Any:

@@ -79,6 +79,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
             ensemble=args.ensemble,
             shift_px=args.shift_px,
             keep=args.keep,
+            level_scale=args.level_scale,
         )
     except ValueError as err:
         raise GrainctlError(f"train: {err}") from None
@@ -143,6 +144,17 @@ def _cmd_eval_model(args: argparse.Namespace) -> int:
         result["plot"] = str(plot_predictions(model, ds, pre, args.plot))
     print(json.dumps(result, indent=None if args.json else 2, sort_keys=True))
     return 0
+
+
+def _factors(text: str) -> tuple[float, float]:
+    """``"SX,SY"`` -> two floats."""
+    parts = text.split(",")
+    try:
+        if len(parts) != 2:
+            raise ValueError
+        return float(parts[0]), float(parts[1])
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected two numbers SX,SY, not {text!r}") from None
 
 
 def _add_formulation(p: argparse.ArgumentParser) -> None:
@@ -246,6 +258,14 @@ def register(subparsers: Any) -> None:
         default="release",
         help="frame of the positions: 'release' (the release's colour-camera labels) or "
         "'view' (positions in the depth view: data exported by grainctl collect)",
+    )
+    p.add_argument(
+        "--level-scale",
+        type=_factors,
+        default=None,
+        metavar="SX,SY",
+        help="a quantile model's interval factors, set as given (default: fitted on the "
+        "validation trials for 80 %% coverage; for --all-trials, those of split runs)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress output")
     p.add_argument("--json", action="store_true", help="compact single-line JSON")

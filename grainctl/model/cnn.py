@@ -125,6 +125,7 @@ class CNNDynamics(nn.Module):
     """``(images (B, 7, H, W), pos_cm (B, 2), action_xy (B, 2))`` -> next centre ``(B, 2)`` cm."""
 
     grid: torch.Tensor
+    level_scale: torch.Tensor  # (2,)
 
     def __init__(self, cfg: CNNConfig) -> None:
         super().__init__()
@@ -142,6 +143,10 @@ class CNNDynamics(nn.Module):
         n_feat = c_in * (3 if cfg.readout == "roi" else 1)
         self.levels = cfg.quantiles or (0.5,)
         self.median = self.levels.index(0.5)
+        # per output axis, the factor on each level's distance from the median: 1 as
+        # trained, fitted on held-out trials for an 80 % interval that covers 80 %
+        # (grainctl.model.evaluate.calibrate_levels)
+        self.register_buffer("level_scale", torch.ones(2))
         self.head = RegressionHead(
             n_feat + n_extra, cfg.head_hidden, cfg.dropout, 2 * len(self.levels)
         )
@@ -265,6 +270,9 @@ class CNNDynamics(nn.Module):
             extras.append((action_xy / self.cfg.image_size).to(h.dtype))
         out = self.head(torch.cat([h, *extras], dim=1) if extras else h)  # (B, 2 L)
         out = monotone_levels(out.view(-1, 2, len(self.levels)))  # (B, L, 2)
+        if len(self.levels) > 1 and bool((self.level_scale != 1.0).any()):
+            med = out[:, self.median : self.median + 1]  # (B, 1, 2)
+            out = med + (out - med) * self.level_scale.to(out.dtype)
         return to_position(self.cfg, out, pos_cm[:, None])  # (B, L, 2) cm
 
     def forward(

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -195,6 +196,49 @@ def evaluate(
     if spread:
         out["action_spread_cm"] = action_spread_cm(model, dataset, device=device, bf16=bf16)
     return out
+
+
+@torch.inference_mode()
+def calibrate_levels(
+    model: nn.Module,
+    dataset: DynamicsDataset,
+    device: str | torch.device = "cpu",
+    bf16: bool = False,
+    coverage: float = 0.8,
+) -> tuple[float, float] | None:
+    """Fit a quantile model's ``level_scale`` on ``dataset`` (trials it was not trained
+    on) so that its 0.1-0.9 interval covers ``coverage`` of each axis's coordinates
+    there, and set it (on every member of an ensemble alike: the members' quantiles are
+    averaged, so one factor on each scales their mean the same). Per coordinate, the
+    factor on the interval's half-width on the truth's side that would just take it in
+    is a conformity score; the fitted factor is their conformal quantile, the
+    ``ceil((n + 1) coverage)``-th smallest of ``n`` (split conformal prediction).
+    Returns the factors (x, y), None for a point model or an empty dataset."""
+    from grainctl.model.cnn import CNNDynamics
+
+    taus = _quantile_levels(model)
+    if not (0.1 in taus and 0.9 in taus) or len(dataset) == 0:
+        return None
+    if not 0.0 < coverage < 1.0:
+        raise ValueError("coverage must be within (0, 1)")
+    layers = [m for m in model.modules() if isinstance(m, CNNDynamics)]
+    for m in layers:
+        m.level_scale.fill_(1.0)
+    q = predict(model, dataset, device=device, bf16=bf16, levels=True)  # (N, L, 2) cm
+    truth = dataset.target_cm.numpy()  # (N, 2) cm
+    med, lo, hi = (q[:, taus.index(t)] for t in (0.5, 0.1, 0.9))  # each (N, 2)
+    tiny = 1e-6  # cm: a half-width of 0 takes in only the median itself
+    need = np.where(
+        truth >= med,
+        (truth - med) / np.maximum(hi - med, tiny),
+        (med - truth) / np.maximum(med - lo, tiny),
+    )  # (N, 2)
+    n = len(need)
+    k = min(n, math.ceil((n + 1) * coverage))
+    scale = np.sort(need, axis=0)[k - 1].astype(np.float32)  # (2,)
+    for m in layers:
+        m.level_scale.copy_(torch.from_numpy(scale))
+    return float(scale[0]), float(scale[1])
 
 
 def _quantile_levels(model: nn.Module) -> tuple[float, ...]:

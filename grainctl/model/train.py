@@ -35,9 +35,15 @@ from grainctl.model import (
     preset,
     with_formulation,
 )
-from grainctl.model.checkpoint import Checkpoint, CheckpointError, load_checkpoint, save_checkpoint
+from grainctl.model.checkpoint import (
+    Checkpoint,
+    CheckpointError,
+    load_checkpoint,
+    load_weights,
+    save_checkpoint,
+)
 from grainctl.model.common import pinball_loss
-from grainctl.model.evaluate import evaluate
+from grainctl.model.evaluate import calibrate_levels, evaluate
 from grainctl.model.precision import inference_path
 from grainctl.model.train_config import TrainConfig, TrainError
 from grainctl.progress import ProgressBar, bar
@@ -251,6 +257,27 @@ def _final_metrics(
     return out
 
 
+def _calibrate(
+    model: nn.Module, cfg: TrainConfig, val_ds: DynamicsDataset, device: torch.device, bf16: bool
+) -> dict[str, Any]:
+    """A quantile model's ``level_scale``: as given, or fitted on the validation trials;
+    what was set, for the metrics ({} for a point model)."""
+    from grainctl.model.cnn import CNNDynamics
+
+    layers = [m for m in model.modules() if isinstance(m, CNNDynamics) and len(m.levels) > 1]
+    if not layers:
+        return {}
+    if cfg.level_scale is not None:
+        for m in layers:
+            m.level_scale.copy_(torch.tensor(cfg.level_scale, dtype=torch.float32))
+        return {"level_scale": list(cfg.level_scale), "level_scale_from": "given"}
+    scale = calibrate_levels(model, val_ds, device=device, bf16=bf16)
+    if scale is None:
+        return {"level_scale": [1.0, 1.0], "level_scale_from": "none"}
+    logger.info("quantile levels scaled by %.3f (x), %.3f (y) for 80 %% coverage", *scale)
+    return {"level_scale": list(scale), "level_scale_from": "validation"}
+
+
 def _train(
     cfg: TrainConfig,
     ctx: _Dist,
@@ -282,8 +309,10 @@ def _train(
             # Member j starts from the initial ensemble's member j (cyclically).
             prefix = f"members.{member_index % init.config.size}."
             state = {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
+        # a calibrated start is trained as it is: its own scale is fitted again at the end
+        state = {k: v for k, v in state.items() if not k.endswith("level_scale")}
         try:
-            model.load_state_dict(state)
+            load_weights(model, state)
         except RuntimeError:
             raise TrainError(
                 f"{cfg.init_from}: its weights do not fit preset {cfg.preset!r}"
@@ -432,7 +461,8 @@ def _train(
     if not ctx.main:
         return {}
     assert best_state is not None
-    model.load_state_dict(best_state)
+    load_weights(model, best_state)
+    calibration = _calibrate(model, cfg, val_ds, ctx.device, bf16)
     result: dict[str, Any] = {
         "preset": cfg.preset,
         "parameters": count_parameters(model),
@@ -446,6 +476,7 @@ def _train(
         "world_size": ctx.world,
         "split": split,
         "history": history,
+        **calibration,
     }
     parts = {"train": train_ds, "val": val_ds, "test": test_ds}
     result.update(_final_metrics(model, cfg, ctx.device, parts, median_disp))
@@ -497,6 +528,7 @@ def _train_ensemble(
         "test": dataset.subset(test_trials),
     }
     median_disp = _median_displacement(parts["train"])
+    calibration = _calibrate(model, cfg, parts["val"], ctx.device, runs[0]["bf16"])
     keep = ("seed", "best_epoch", "epochs_run", "wall_s")
     members = [
         {
@@ -524,6 +556,7 @@ def _train_ensemble(
         "world_size": ctx.world,
         "split": {"train": train_trials, "val": val_trials, "test": test_trials},
         "members": members,
+        **calibration,
     }
     result.update(_final_metrics(model, cfg, ctx.device, parts, median_disp))
     save_checkpoint(
@@ -562,7 +595,7 @@ def _resume(
     if ckpt.preset != cfg.preset:
         raise TrainError(f"cannot resume: {path} is preset {ckpt.preset!r}, not {cfg.preset!r}")
     try:
-        model.load_state_dict(ckpt.state_dict)
+        load_weights(model, ckpt.state_dict)
         optimizer.load_state_dict(state["optimizer"])
     except (RuntimeError, ValueError, KeyError) as err:
         raise TrainError(f"cannot resume from {path}: {err}") from None

@@ -62,6 +62,10 @@ class TrainConfig:
     # Which epoch the checkpoint keeps: "best" (lowest error on the validation trials) or
     # "last" (the epoch count fixed in advance, the validation trials only measured).
     keep: str = "best"
+    # A quantile model's level_scale (grainctl.model.evaluate.calibrate_levels), per axis:
+    # None fits it on the validation trials (1 without any); given, it is set as it is
+    # (for --all-trials: the factors fitted by split runs of the same settings).
+    level_scale: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         preset(self.preset)
@@ -99,6 +103,10 @@ class TrainConfig:
             raise ValueError("shift_px must be >= 0")
         if self.keep not in KEEP:
             raise ValueError(f"keep must be one of {KEEP}")
+        if self.level_scale is not None and (
+            len(self.level_scale) != 2 or not all(x > 0 for x in self.level_scale)
+        ):
+            raise ValueError("level_scale must be two factors > 0 (x, y)")
 
     @classmethod
     def for_preset(cls, name: str, **overrides: Any) -> TrainConfig:

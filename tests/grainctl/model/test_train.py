@@ -14,7 +14,7 @@ import torch
 
 from grainctl.data import load_dataset
 from grainctl.data.synthetic import synthetic_release
-from grainctl.model.checkpoint import load_checkpoint
+from grainctl.model.checkpoint import load_checkpoint, load_model
 from grainctl.model.cli import main as model_cli
 from grainctl.model.train import last_path, shift_across, train
 from grainctl.model.train_config import TrainConfig, TrainError
@@ -221,3 +221,58 @@ def test_keeping_the_last_epoch(synth: Path, tmp_path: Path) -> None:
     assert load_checkpoint(tmp_path / "m.pt").train["keep"] == "last"
     with pytest.raises(ValueError, match="keep"):
         TrainConfig(keep="first")
+
+
+def test_a_quantile_model_s_interval_is_scaled_to_cover_80_percent_of_held_out_trials(
+    synth: Path, tmp_path: Path
+) -> None:
+    from grainctl.model import build_model, preset
+    from grainctl.model.checkpoint import Checkpoint, load_model, save_checkpoint
+    from grainctl.model.evaluate import calibrate_levels, level_metrics, predict
+
+    data = load_dataset([synth])
+    ds = data.dataset
+    torch.manual_seed(0)
+    model = build_model(preset("small-quantile")).eval()
+    torch.nn.init.normal_(model.head.fc2.weight, std=0.05)
+    taus = model.levels
+    truth = ds.target_cm.numpy()
+    before = level_metrics(predict(model, ds, levels=True), taus, truth)["coverage_80"]
+    median = predict(model, ds)
+    scale = calibrate_levels(model, ds)
+    assert scale is not None and model.level_scale.tolist() == pytest.approx(list(scale))
+    q = predict(model, ds, levels=True)  # (N, L, 2)
+    after = level_metrics(q, taus, truth)["coverage_80"]
+    # the conformal quantile: at least 80 % per axis, at most one coordinate more
+    assert 0.8 <= after <= 0.8 + 1.0 / len(ds) + 1e-9, (before, after)
+    torch.testing.assert_close(torch.from_numpy(predict(model, ds)), torch.from_numpy(median))
+    assert (q[:, 1:] >= q[:, :-1]).all()  # the levels still never cross
+    # kept by the checkpoint; one written before the factor existed loads it as 1
+    ck = Checkpoint(model.cfg, model.state_dict(), data.preprocessing, preset="small-quantile")
+    loaded, _ = load_model(save_checkpoint(tmp_path / "q.pt", ck))
+    assert loaded.level_scale.tolist() == pytest.approx(list(scale))
+    old = {k: v for k, v in model.state_dict().items() if k != "level_scale"}
+    save_checkpoint(tmp_path / "old.pt", Checkpoint(model.cfg, old, data.preprocessing))
+    assert load_model(tmp_path / "old.pt")[0].level_scale.tolist() == [1.0, 1.0]
+    assert calibrate_levels(build_model(preset("small")), ds) is None  # a point model
+
+
+def test_training_a_quantile_model_fits_its_interval_on_the_validation_trials(
+    synth: Path, tmp_path: Path
+) -> None:
+    base = dict(data=(str(synth),), progress=False, threads=1, epochs=2, ensemble=2)
+    fitted = train(TrainConfig.for_preset("small-quantile", out=str(tmp_path / "a.pt"), **base))
+    assert fitted["level_scale_from"] == "validation"
+    assert fitted["val"]["coverage_80"] >= 0.8
+    model = load_model(tmp_path / "a.pt")[0]
+    for member in model.members:
+        assert member.level_scale.tolist() == pytest.approx(fitted["level_scale"])
+    given = train(
+        TrainConfig.for_preset(
+            "small-quantile", out=str(tmp_path / "b.pt"), level_scale=(1.5, 2.0), **base
+        )
+    )
+    assert given["level_scale"] == [1.5, 2.0] and given["level_scale_from"] == "given"
+    assert load_model(tmp_path / "b.pt")[0].members[1].level_scale.tolist() == [1.5, 2.0]
+    with pytest.raises(ValueError, match="level_scale"):
+        TrainConfig.for_preset("small-quantile", level_scale=(1.0, 0.0))
