@@ -9,6 +9,7 @@ from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Any
 
+import anyio.lowlevel
 from fastapi import FastAPI, Request, status
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
@@ -86,6 +87,9 @@ def create_app(
             settings, data_dir=data_dir, preload_model=preload_model, config_path=config_path
         )
         app.state.daemon = daemon
+        # anyio loads its asyncio backend on first use, which is the first event stream's
+        # response: an import of 15-20 ms on the event loop, beside the drivers' traffic
+        await anyio.lowlevel.checkpoint()
         try:
             await daemon.start()
             yield
