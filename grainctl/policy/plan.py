@@ -17,9 +17,11 @@ candidate, jointly (one dig moves several): the members of a model ensemble, or 
 of the simulated world for the evaluation's oracle. With ``depth`` 2 the planner looks
 one dig further: for the ``width`` best first digs and each of their outcomes, the best
 second dig (or none, when stopping there is worth more), so that a far obstacle can be
-brought down by two digs that one alone would not justify. It stops when no excavation
-is expected to raise the value by ``min_gain``, which also answers the trial's rule (ii)
-(three digs that move nothing end it).
+brought down by two digs that one alone would not justify. A stop short of success is
+a failed trial, so it digs on while some excavation's expected value is above
+``min_value``, even one that lowers the value (the best chance left), and stops when
+none is: every outcome lost (an obstacle past its target) or ended by the trial's rule
+(ii) (three digs that move nothing end it).
 """
 
 from __future__ import annotations
@@ -82,7 +84,7 @@ class PlanConfig:
     success_cm: float = SUCCESS_RADIUS_CM
     gamma: float = 0.9  # an obstacle not yet placed is worth at most this
     horizon_cm: float = 15.0  # the distance over which an obstacle's value falls by 1/e
-    min_gain: float = 1e-3  # the least expected gain in value worth a dig
+    min_value: float = 1e-3  # the least expected value worth a dig
     # the trial's rule (ii): it ends when every obstacle moved at most still_cm in total
     # over the last still_steps excavations (grainctl.trials.runner.RunnerOptions)
     still_cm: float = 0.5
@@ -101,8 +103,8 @@ class PlanConfig:
             raise ValueError("gamma must be in (0, 1)")
         if not self.horizon_cm > 0:
             raise ValueError("horizon_cm must be > 0")
-        if not self.min_gain >= 0:
-            raise ValueError("min_gain must be >= 0")
+        if not self.min_value >= 0:
+            raise ValueError("min_value must be >= 0")
         if not self.still_cm > 0 or self.still_steps < 1:
             raise ValueError("still_cm must be > 0 and still_steps >= 1")
 
@@ -221,12 +223,12 @@ class PlanPolicy:
         scores = tuple(float(x) for x in q)
         cand = cands[best]
         what = f"expected value {q[best]:.3f} against {now:.3f} now"
-        if q[best] <= now + self.config.min_gain:
+        if q[best] <= self.config.min_value:
             return Decision(
                 None,
                 scores,
                 predictions,
-                f"stop: no excavation is expected to raise the chance of placing every "
+                f"stop: no excavation is expected to leave a chance of placing every "
                 f"obstacle ({what}, best at {cand.index}; {self.outcomes.name})",
                 spread,
             )

@@ -151,10 +151,17 @@ def test_outcomes_count_as_likely_as_their_weights() -> None:
         assert d.predictions[0][0][1] == pytest.approx(30.0 + 6.0 * weights[1] / sum(weights))
 
 
-def test_it_stops_when_no_dig_is_worth_it_and_before_rule_ii_ends_the_trial() -> None:
-    table = TableOutcomes({0: shift(o0=(0, 0)), 1: shift(o0=(0, 30))})
-    d = PlanPolicy(table).decide(_inp({0: (30.0, 10.0)}, {0: (30.0, 30.0)}, 2))
+def test_it_digs_on_while_a_chance_is_left_and_stops_before_rule_ii_ends_the_trial() -> None:
+    # every dig carries the obstacle past its target: lost whatever it digs
+    lost = TableOutcomes({0: shift(o0=(0, 30)), 1: shift(o0=(0, 40))})
+    d = PlanPolicy(lost).decide(_inp({0: (30.0, 10.0)}, {0: (30.0, 30.0)}, 2))
     assert d.action is None and d.reason.startswith("stop:")
+    # a dig that lowers the value (the obstacle stays 20 cm short) still beats a stop
+    lower = TableOutcomes({0: shift(o0=(-1.5, 0)), 1: shift(o0=(0, 30))})
+    d = PlanPolicy(lower, config=PlanConfig(depth=1)).decide(
+        _inp({0: (30.0, 10.0)}, {0: (30.0, 30.0)}, 2)
+    )
+    assert d.action is not None and d.action.index == 0
     # two still digs behind: a third small nudge would end the trial by rule (ii)
     still = StepSummary(0, {0: (30.0, 10.0)}, {0: (30.0, 10.1)})
     nudge = TableOutcomes({0: shift(o0=(0, 0.2))})
