@@ -33,4 +33,5 @@ SHIPPED_MODELS = {
     "grain-sim-vector": MODELS_DIR / "grain-sim-vector.pt",
     "grain-sim-quantile": MODELS_DIR / "grain-sim-quantile.pt",
     "grain-release-small": MODELS_DIR / "grain-release-small.pt",
+    "grain-release-quantile": MODELS_DIR / "grain-release-quantile.pt",
 }

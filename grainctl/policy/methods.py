@@ -8,8 +8,8 @@ over outcomes where one is shipped) whose action input is ``action_input``.
 :data:`SHIPPED_FOR` names the shipped model (:data:`grainctl.resources.SHIPPED_MODELS`)
 of each kind per rig: on the simulated rig the models trained on its data; on
 hardware the image-action model fine-tuned on the release, the vector ablation trained
-on simulated data only, and for the planner (until one is trained on the release) the
-image-action ensemble, its members as the samples.
+on simulated data only, and for the planner the quantile model fine-tuned on the
+release, its intervals scaled on the release's validation trials.
 """
 
 from __future__ import annotations
@@ -41,6 +41,6 @@ SHIPPED_FOR = {
     "hardware": {
         "image": "grain-release-small",
         "vector": "grain-sim-vector",
-        "plan": "grain-release-small",
+        "plan": "grain-release-quantile",
     },
 }

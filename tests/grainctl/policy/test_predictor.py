@@ -369,3 +369,25 @@ def test_a_tail_model_s_samples_carry_their_levels_weights(
             # the tail levels take the median across (sample 2 is the median both ways)
             np.testing.assert_allclose(own[:, 5:, 0], own[:, 2:3, 0].repeat(2, 1))
             assert len({round(float(u), 6) for u in own[0, :5, 0]}) > 1  # the core spreads
+
+
+def test_the_hardware_planner_s_shipped_model_gives_its_scaled_quantiles_as_samples(
+    calib: Calibration, obs2: Observation
+) -> None:
+    from grainctl.policy.methods import SHIPPED_FOR
+
+    path = SHIPPED_MODELS[SHIPPED_FOR["hardware"]["plan"]]
+    pred = ModelPredictor(path, calib)
+    ck = pred.checkpoint
+    fitted = ck.metrics["level_scale"]
+    assert ck.metrics["level_scale_from"] == "validation" and fitted != [1.0, 1.0]
+    for j in range(3):
+        assert ck.state_dict[f"members.{j}.level_scale"].tolist() == pytest.approx(fitted)
+    cands = _grid(calib)
+    samples = pred.predict_samples(obs2, obs2.centres_cm(), cands)
+    w = pred.sample_weights()
+    assert w.shape == (15,) and w.sum() == pytest.approx(1.0)
+    for s in samples.values():
+        assert s.shape == (len(cands), 15, 2) and np.isfinite(s).all()
+        for m in range(3):  # each member's five levels rise downhill
+            assert (np.diff(s[:, 5 * m : 5 * m + 5, 1], axis=1) >= 0).all()
