@@ -241,6 +241,32 @@ def calibrate_levels(
     return float(scale[0]), float(scale[1])
 
 
+def set_level_scale(
+    model: nn.Module,
+    given: tuple[float, float] | None,
+    dataset: DynamicsDataset,
+    device: str | torch.device = "cpu",
+    bf16: bool = False,
+) -> dict[str, Any]:
+    """A quantile model's ``level_scale`` after training: ``given``, or fitted on
+    ``dataset`` (the validation trials) by :func:`calibrate_levels`, 1 when it is empty;
+    what was set, for the metrics ({} for a point model)."""
+    from grainctl.model.cnn import CNNDynamics
+
+    layers = [m for m in model.modules() if isinstance(m, CNNDynamics) and len(m.levels) > 1]
+    if not layers:
+        return {}
+    if given is not None:
+        for m in layers:
+            m.level_scale.copy_(torch.tensor(given, dtype=torch.float32))
+        return {"level_scale": list(given), "level_scale_from": "given"}
+    scale = calibrate_levels(model, dataset, device=device, bf16=bf16)
+    if scale is None:
+        return {"level_scale": [1.0, 1.0], "level_scale_from": "none"}
+    logger.info("quantile levels scaled by %.3f (x), %.3f (y) for 80 %% coverage", *scale)
+    return {"level_scale": list(scale), "level_scale_from": "validation"}
+
+
 def _quantile_levels(model: nn.Module) -> tuple[float, ...]:
     """The levels of a quantile model (empty for a point model)."""
     cfg = getattr(model, "cfg", None)

@@ -43,7 +43,7 @@ from grainctl.model.checkpoint import (
     save_checkpoint,
 )
 from grainctl.model.common import pinball_loss
-from grainctl.model.evaluate import calibrate_levels, evaluate
+from grainctl.model.evaluate import evaluate, set_level_scale
 from grainctl.model.precision import inference_path
 from grainctl.model.train_config import TrainConfig, TrainError
 from grainctl.progress import ProgressBar, bar
@@ -257,27 +257,6 @@ def _final_metrics(
     return out
 
 
-def _calibrate(
-    model: nn.Module, cfg: TrainConfig, val_ds: DynamicsDataset, device: torch.device, bf16: bool
-) -> dict[str, Any]:
-    """A quantile model's ``level_scale``: as given, or fitted on the validation trials;
-    what was set, for the metrics ({} for a point model)."""
-    from grainctl.model.cnn import CNNDynamics
-
-    layers = [m for m in model.modules() if isinstance(m, CNNDynamics) and len(m.levels) > 1]
-    if not layers:
-        return {}
-    if cfg.level_scale is not None:
-        for m in layers:
-            m.level_scale.copy_(torch.tensor(cfg.level_scale, dtype=torch.float32))
-        return {"level_scale": list(cfg.level_scale), "level_scale_from": "given"}
-    scale = calibrate_levels(model, val_ds, device=device, bf16=bf16)
-    if scale is None:
-        return {"level_scale": [1.0, 1.0], "level_scale_from": "none"}
-    logger.info("quantile levels scaled by %.3f (x), %.3f (y) for 80 %% coverage", *scale)
-    return {"level_scale": list(scale), "level_scale_from": "validation"}
-
-
 def _train(
     cfg: TrainConfig,
     ctx: _Dist,
@@ -462,7 +441,7 @@ def _train(
         return {}
     assert best_state is not None
     load_weights(model, best_state)
-    calibration = _calibrate(model, cfg, val_ds, ctx.device, bf16)
+    calibration = set_level_scale(model, cfg.level_scale, val_ds, ctx.device, bf16)
     result: dict[str, Any] = {
         "preset": cfg.preset,
         "parameters": count_parameters(model),
@@ -528,7 +507,7 @@ def _train_ensemble(
         "test": dataset.subset(test_trials),
     }
     median_disp = _median_displacement(parts["train"])
-    calibration = _calibrate(model, cfg, parts["val"], ctx.device, runs[0]["bf16"])
+    calibration = set_level_scale(model, cfg.level_scale, parts["val"], ctx.device, runs[0]["bf16"])
     keep = ("seed", "best_epoch", "epochs_run", "wall_s")
     members = [
         {
