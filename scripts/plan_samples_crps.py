@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from grainctl.data import load_dataset
+from grainctl.data.samples import DynamicsDataset
 from grainctl.model.checkpoint import load_model
 from grainctl.model.common import level_weights
 from grainctl.model.evaluate import predict
@@ -36,9 +37,9 @@ def crps(samples: np.ndarray, weights: np.ndarray, truth: np.ndarray) -> float:
     return float((near - 0.5 * spread).mean())
 
 
-def score(checkpoint: Path, data: str) -> dict[str, float | int | str]:
+def score(checkpoint: Path, dataset: DynamicsDataset) -> dict[str, float | int | str]:
     model, ckpt = load_model(checkpoint)
-    test = load_dataset([data]).dataset.subset(ckpt.metrics["split"]["test"])
+    test = dataset.subset(ckpt.metrics["split"]["test"])
     truth = test.target_cm.numpy()  # (N, 2)
     members = list(getattr(model, "members", [model]))
     samples, weights = [], []
@@ -57,9 +58,10 @@ def main() -> None:
     parser.add_argument("dirs", type=Path, nargs="+", help="bench heldout --out-dir folders")
     parser.add_argument("--data", default="../shared/data/grain-release")
     args = parser.parse_args()
+    dataset = load_dataset([args.data]).dataset  # read once: every split's trials are in it
     out = {}
     for folder in args.dirs:
-        rows = [score(p, args.data) for p in sorted(folder.glob("*-split*.pt"))]
+        rows = [score(p, dataset) for p in sorted(folder.glob("*-split*.pt"))]
         if not rows:
             raise SystemExit(f"{folder}: no *-split*.pt checkpoints")
         mean = statistics.fmean(float(r["samples_crps_cm"]) for r in rows)

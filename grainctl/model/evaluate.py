@@ -214,16 +214,12 @@ def calibrate_levels(
     is a conformity score; the fitted factor is their conformal quantile, the
     ``ceil((n + 1) coverage)``-th smallest of ``n`` (split conformal prediction).
     Returns the factors (x, y), None for a point model or an empty dataset."""
-    from grainctl.model.cnn import CNNDynamics
-
     taus = _quantile_levels(model)
     if not (0.1 in taus and 0.9 in taus) or len(dataset) == 0:
         return None
     if not 0.0 < coverage < 1.0:
         raise ValueError("coverage must be within (0, 1)")
-    layers = [m for m in model.modules() if isinstance(m, CNNDynamics)]
-    for m in layers:
-        m.level_scale.fill_(1.0)
+    _scale_levels(model, (1.0, 1.0))
     q = predict(model, dataset, device=device, bf16=bf16, levels=True)  # (N, L, 2) cm
     truth = dataset.target_cm.numpy()  # (N, 2) cm
     med, lo, hi = (q[:, taus.index(t)] for t in (0.5, 0.1, 0.9))  # each (N, 2)
@@ -235,9 +231,8 @@ def calibrate_levels(
     )  # (N, 2)
     n = len(need)
     k = min(n, math.ceil((n + 1) * coverage))
-    scale = np.sort(need, axis=0)[k - 1].astype(np.float32)  # (2,)
-    for m in layers:
-        m.level_scale.copy_(torch.from_numpy(scale))
+    scale = np.sort(need, axis=0)[k - 1]  # (2,)
+    _scale_levels(model, (float(scale[0]), float(scale[1])))
     return float(scale[0]), float(scale[1])
 
 
@@ -251,20 +246,25 @@ def set_level_scale(
     """A quantile model's ``level_scale`` after training: ``given``, or fitted on
     ``dataset`` (the validation trials) by :func:`calibrate_levels`, 1 when it is empty;
     what was set, for the metrics ({} for a point model)."""
-    from grainctl.model.cnn import CNNDynamics
-
-    layers = [m for m in model.modules() if isinstance(m, CNNDynamics) and len(m.levels) > 1]
-    if not layers:
+    if len(_quantile_levels(model)) < 2:
         return {}
     if given is not None:
-        for m in layers:
-            m.level_scale.copy_(torch.tensor(given, dtype=torch.float32))
+        _scale_levels(model, given)
         return {"level_scale": list(given), "level_scale_from": "given"}
     scale = calibrate_levels(model, dataset, device=device, bf16=bf16)
     if scale is None:
         return {"level_scale": [1.0, 1.0], "level_scale_from": "none"}
     logger.info("quantile levels scaled by %.3f (x), %.3f (y) for 80 %% coverage", *scale)
     return {"level_scale": list(scale), "level_scale_from": "validation"}
+
+
+def _scale_levels(model: nn.Module, scale: tuple[float, float]) -> None:
+    """Set ``level_scale`` (x, y) on every CNN of ``model`` (each member of an ensemble)."""
+    from grainctl.model.cnn import CNNDynamics
+
+    for m in model.modules():
+        if isinstance(m, CNNDynamics):
+            m.level_scale.copy_(torch.tensor(scale, dtype=torch.float32))
 
 
 def _quantile_levels(model: nn.Module) -> tuple[float, ...]:
